@@ -1,0 +1,56 @@
+"""Model parameters of the discrete filament model (SPEC section 2).
+
+Units: Delta0 = 1. ``gamma = 2 eps R^2 Delta0^2 / (B l0)`` is the fil-vK number.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import require
+
+BENDING_VARIANTS = ("paper", "cosine")
+DELTA0 = 1.0
+
+
+def bending_from_gamma(gamma: float, eps: float, R: float, l0: float) -> float:
+    """Bending stiffness B that gives the fil-vK number ``gamma``."""
+    require(np.isfinite(gamma) and gamma > 0, "gamma", gamma, "gamma > 0")
+    return 2.0 * eps * R**2 * DELTA0**2 / (gamma * l0)
+
+
+def gamma_from_bending(B: float, eps: float, R: float, l0: float) -> float:
+    return 2.0 * eps * R**2 * DELTA0**2 / (B * l0)
+
+
+@dataclass(frozen=True)
+class Model:
+    """Stiffnesses: cohesion ``eps``, bending ``B``, layer spacing ``l0`` and bending variant.
+
+    ``paper``: E_b = B sum (1 - T_n.T_{n+1}) / l_n (first segment's length);
+    ``cosine``: the same with l_n replaced by l0 (LAMMPS ``angle_style cosine``, K = B / l0).
+    """
+
+    B: float
+    eps: float = 1.0
+    l0: float = 0.2
+    bending: str = "paper"
+
+    def __post_init__(self):
+        require(np.isfinite(self.B) and self.B >= 0, "B", self.B, "B >= 0")
+        require(np.isfinite(self.eps) and self.eps >= 0, "eps", self.eps, "eps >= 0")
+        validate_l0(self.l0)
+        require(self.bending in BENDING_VARIANTS, "bending", self.bending, " or ".join(BENDING_VARIANTS))
+
+    @classmethod
+    def from_gamma(cls, gamma: float, R: float, eps: float = 1.0, l0: float = 0.2, bending: str = "paper"):
+        return cls(bending_from_gamma(gamma, eps, R, l0), eps, l0, bending)
+
+    def gamma(self, R: float) -> float:
+        return gamma_from_bending(self.B, self.eps, R, self.l0)
+
+
+def validate_l0(l0: float) -> None:
+    require(np.isfinite(l0) and 0 < l0 <= 1, "l0", l0, "0 < l0 <= 1 (units of Delta0)")
