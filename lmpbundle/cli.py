@@ -1,0 +1,141 @@
+"""Command-line interface: ``lmpbundle build | energy | minimize``."""
+
+from __future__ import annotations
+
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import click
+
+from . import __version__
+from .bundle import apply_seed, extrude
+from .crosssection import DEFECTS, disclination
+from .errors import InputError, require
+from .lammps_io import read_bundle, topology_path, write_bundle
+from .model import BENDING_VARIANTS, Model
+
+
+def _fail(exc: Exception):
+    click.echo(f"error: {exc}", err=True)
+    sys.exit(2)
+
+
+def _model(bundle, gamma, R, B, eps, bending) -> Model:
+    if B is None:
+        if gamma is None or R is None:
+            raise InputError("give either --B, or --gamma together with --R")
+        require(R >= 1, "R", R, "R >= 1")
+        return Model.from_gamma(gamma, R, eps=eps, l0=bundle.l0, bending=bending)
+    if gamma is not None:
+        raise InputError("give --B or --gamma/--R, not both")
+    return Model(B=B, eps=eps, l0=bundle.l0, bending=bending)
+
+
+def _model_options(f):
+    for opt in reversed([
+        click.option("--topology", type=click.Path(path_type=Path), default=None,
+                     help="Topology file (default: the data file's stem + .topology)."),
+        click.option("--gamma", type=float, default=None, help="fil-vK number (with --R)."),
+        click.option("--R", "R", type=float, default=None, help="Bundle radius in Delta0 (with --gamma)."),
+        click.option("--B", "B", type=float, default=None, help="Bending stiffness (instead of --gamma)."),
+        click.option("--eps", type=float, default=1.0, show_default=True, help="Cohesive stiffness."),
+        click.option("--bending", type=click.Choice(BENDING_VARIANTS), default="paper", show_default=True),
+        click.option("--np", "np_ranks", type=int, default=1, show_default=True, help="MPI ranks for LAMMPS."),
+        click.option("--json", "as_json", is_flag=True, help="Print one JSON object."),
+    ]):
+        f = opt(f)
+    return f
+
+
+@click.group()
+@click.version_option(__version__)
+def main():
+    """lmpbundle: twist, wrinkles and buckling of defective filament bundles."""
+
+
+@main.command()
+@click.option("--defect", type=click.Choice(DEFECTS), default="5", show_default=True)
+@click.option("--R", "R", type=float, default=5.0, show_default=True, help="Bundle radius (Delta0).")
+@click.option("--length-ratio", type=float, default=2.0, show_default=True, help="L / R.")
+@click.option("--l0", type=float, default=0.2, show_default=True, help="Layer spacing (Delta0).")
+@click.option("--rd", type=float, default=0.0, show_default=True, help="Defect distance from the axis.")
+@click.option("--seed-n", type=int, default=None, help="Twist seed: number of handedness reversals.")
+@click.option("--seed-A", "seed_A", type=float, default=0.2, show_default=True, help="Twist seed amplitude.")
+@click.option("-o", "output", type=click.Path(path_type=Path), required=True, help="PATH.data")
+def build(defect, R, length_ratio, l0, rd, seed_n, seed_A, output):
+    """Write PATH.data and PATH.topology: the unrelaxed (Volterra-mapped) bundle."""
+    try:
+        cs = disclination(R, defect, rd)
+        bundle = extrude(cs, R, length_ratio, l0)
+        if seed_n is not None:
+            bundle = apply_seed(bundle, R, seed_n, seed_A)
+        data, topo = write_bundle(bundle, output, title=f"lmpbundle {cs.description}")
+    except InputError as exc:
+        _fail(exc)
+    content = cs.defect_content()
+    click.echo(f"wrote {data} and {topo}: N_f={bundle.n_filaments} N_v={bundle.n_layers} "
+               f"net charge {content['net_charge']}")
+
+
+@main.command()
+@click.argument("data", type=click.Path(path_type=Path))
+@_model_options
+@click.option("--engine", type=click.Choice(["reference", "lammps"]), default="reference", show_default=True)
+def energy(data, topology, gamma, R, B, eps, bending, np_ranks, as_json, engine):
+    """Energy of a data file, from the numpy reference or from LAMMPS with the plugin."""
+    try:
+        bundle = read_bundle(data, topology)
+        model = _model(bundle, gamma, R, B, eps, bending)
+        if engine == "reference":
+            from .reference import energy as reference_energy
+
+            e = reference_energy(bundle.xy, bundle.pairs, model)
+            out = {"E_bend": e.E_bend, "E_coh": e.E_coh, "E_total": e.E_total}
+        else:
+            from .runner import lammps_energy
+
+            with tempfile.TemporaryDirectory(prefix="lmpbundle-energy-") as tmp:
+                res = lammps_energy(bundle, model, Path(tmp), np_ranks)
+            out = {k: res[k] for k in ("E_bend", "E_coh", "E_total")}
+    except InputError as exc:
+        _fail(exc)
+    out.update(N_f=bundle.n_filaments, N_v=bundle.n_layers, engine=engine, B=model.B,
+               eps=model.eps, l0=model.l0, bending=model.bending)
+    click.echo(json.dumps(out) if as_json else "\n".join(f"{k} = {v}" for k, v in out.items()))
+
+
+@main.command()
+@click.argument("data", type=click.Path(path_type=Path))
+@_model_options
+@click.option("--min-style", default="cg", show_default=True)
+@click.option("--etol", type=float, default=1e-12, show_default=True)
+@click.option("--ftol", type=float, default=1e-8, show_default=True)
+@click.option("--maxiter", type=int, default=20000, show_default=True)
+@click.option("--maxeval", type=int, default=200000, show_default=True)
+@click.option("-o", "output", type=click.Path(path_type=Path), required=True, help="OUT.data")
+def minimize(data, topology, gamma, R, B, eps, bending, np_ranks, as_json, min_style, etol, ftol,
+             maxiter, maxeval, output):
+    """One LAMMPS minimisation; writes OUT.data and OUT.topology."""
+    from .decks import Minimizer
+    from .runner import lammps_minimize
+
+    try:
+        bundle = read_bundle(data, topology)
+        model = _model(bundle, gamma, R, B, eps, bending)
+        minimizer = Minimizer(min_style, etol, ftol, maxiter, maxeval)
+        with tempfile.TemporaryDirectory(prefix="lmpbundle-min-") as tmp:
+            rec = lammps_minimize(bundle, model, Path(tmp), minimizer, np_ranks)
+            output.parent.mkdir(parents=True, exist_ok=True)
+            output.write_text((Path(tmp) / "minimum.data").read_text())
+            topology_path(output).write_text((Path(tmp) / "minimum.topology").read_text())
+    except InputError as exc:
+        _fail(exc)
+    out = rec.as_dict()
+    out.update(N_f=bundle.n_filaments, N_v=bundle.n_layers, output=str(output))
+    click.echo(json.dumps(out) if as_json else "\n".join(f"{k} = {v}" for k, v in out.items()))
+
+
+if __name__ == "__main__":
+    main()

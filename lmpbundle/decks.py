@@ -1,0 +1,68 @@
+"""LAMMPS input decks rendered from the Jinja2 templates in ``templates/``."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import jinja2
+import numpy as np
+
+from . import __version__
+from .bundle import Bundle
+from .errors import require
+from .model import Model
+from .plugin import templates_directory
+
+MIN_STYLES = ("cg", "sd", "fire", "hftn", "quickmin")
+
+
+@dataclass(frozen=True)
+class Minimizer:
+    """LAMMPS ``minimize etol ftol maxiter maxeval`` with ``min_style``."""
+
+    style: str = "cg"
+    etol: float = 1e-12
+    ftol: float = 1e-8
+    maxiter: int = 20000
+    maxeval: int = 200000
+
+    def __post_init__(self):
+        require(self.style in MIN_STYLES, "min_style", self.style, ", ".join(MIN_STYLES))
+        require(0 <= self.etol < 1, "etol", self.etol, "0 <= etol < 1")
+        require(self.ftol >= 0, "ftol", self.ftol, "ftol >= 0")
+        require(int(self.maxiter) == self.maxiter and self.maxiter >= 1, "maxiter", self.maxiter, "integer >= 1")
+        require(int(self.maxeval) == self.maxeval and self.maxeval >= 1, "maxeval", self.maxeval, "integer >= 1")
+
+
+def communication_cutoff(bundle: Bundle) -> float:
+    """Ghost cutoff that holds every segment a closest-contact search can reach.
+
+    The closest point of j to vertex (i, n) is no farther than x_{j,n} (distance rho), so it
+    lies within a height offset rho; its segment reaches one more layer. We allow neighbours
+    to separate by half again during the minimisation.
+    """
+    p = bundle.pairs
+    rho = np.linalg.norm(bundle.xy[p[:, 0]] - bundle.xy[p[:, 1]], axis=-1).max() if len(p) else 1.0
+    return float(max(2.0, 1.5 * rho + 2.0 * bundle.l0))
+
+
+def _environment() -> jinja2.Environment:
+    return jinja2.Environment(loader=jinja2.FileSystemLoader(str(templates_directory())),
+                              undefined=jinja2.StrictUndefined, keep_trailing_newline=True)
+
+
+def render_deck(*, data_file: str, topology_file: str, model: Model, comm_cutoff: float,
+                mode: str = "minimize", minimizer: Minimizer | None = None,
+                output_data: str | None = None, dump_file: str | None = None,
+                forces_file: str | None = None, title: str = "lmpbundle run") -> str:
+    """Text of a deck that reads ``data_file``, applies the model and minimises (``mode =
+    "minimize"``) or just evaluates (``mode = "energy"``: ``run 0``)."""
+    require(mode in ("minimize", "energy"), "mode", mode, "minimize or energy")
+    minimizer = minimizer or Minimizer()
+    return _environment().get_template("minimize.in.j2").render(
+        title=title, version=__version__, data_file=data_file, topology_file=topology_file,
+        bending=model.bending, B=model.B, l0=model.l0, eps=model.eps, comm_cutoff=comm_cutoff,
+        skin=0.3, mode=mode, min_style=minimizer.style, etol=minimizer.etol,
+        ftol=minimizer.ftol, maxiter=int(minimizer.maxiter), maxeval=int(minimizer.maxeval),
+        thermo_every=100, output_data=output_data, dump_file=dump_file, forces_file=forces_file,
+        minimizer=asdict(minimizer))

@@ -1,0 +1,143 @@
+"""Run LAMMPS as a real process (``lmp``, or ``mpirun -np K lmp``) and read its log.
+
+Convergence: a minimisation is ``converged`` when LAMMPS stopped on its energy or force
+tolerance. Any other stop (``linesearch alpha is zero``, ``quadratic factors are zero``,
+``max iterations``, ``max force evaluations``) is recorded with its criterion and flagged
+``converged = False``; E_coh has kinks where the closest segment switches, so line searches
+can stall in the last digits: the record keeps fnorm and fmax for the caller to judge.
+"""
+
+from __future__ import annotations
+
+import re
+import subprocess
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .bundle import Bundle
+from .decks import Minimizer, communication_cutoff, render_deck
+from .errors import require
+from .lammps_io import topology_path, write_bundle
+from .model import Model
+from .plugin import lammps_binary, lammps_environment, mpirun_binary
+
+CONVERGED_CRITERIA = ("energy tolerance", "force tolerance")
+
+
+class LammpsError(RuntimeError):
+    """LAMMPS failed; the message quotes the end of its log."""
+
+
+@dataclass(frozen=True)
+class MinimizationRecord:
+    E_total: float
+    E_bend: float
+    E_coh: float
+    stop_criterion: str
+    converged: bool
+    fnorm: float
+    fmax: float
+    iterations: int
+    evaluations: int
+    E_initial: float
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def lammps_command(np_ranks: int = 1) -> list[str]:
+    require(int(np_ranks) == np_ranks and np_ranks >= 1, "np", np_ranks, "integer >= 1")
+    lmp = str(lammps_binary())
+    if np_ranks == 1:
+        return [lmp]
+    return [str(mpirun_binary()), "-np", str(int(np_ranks)), lmp]
+
+
+def run_deck(deck_path: Path, workdir: Path, np_ranks: int = 1, log_name: str = "log.lammps") -> str:
+    """Run one deck in ``workdir``; return the log text, raise :class:`LammpsError` on failure."""
+    workdir = Path(workdir)
+    log = workdir / log_name
+    cmd = lammps_command(np_ranks) + ["-in", str(Path(deck_path).name), "-log", log_name, "-screen", "none", "-nocite"]
+    proc = subprocess.run(cmd, cwd=workdir, env=lammps_environment(), capture_output=True, text=True)
+    text = log.read_text() if log.exists() else ""
+    error_lines = [ln for ln in (text + "\n" + proc.stdout + "\n" + proc.stderr).splitlines() if "ERROR" in ln]
+    if proc.returncode != 0 or error_lines:
+        tail = "\n".join((text or proc.stdout + proc.stderr).strip().splitlines()[-15:])
+        head = error_lines[0].strip() if error_lines else f"exit code {proc.returncode}"
+        raise LammpsError(f"LAMMPS failed in {workdir}: {head}\n--- end of log ---\n{tail}\n{proc.stderr[-2000:]}")
+    return text
+
+
+_FLOAT = r"([-+0-9.eEinfINFnaN]+)"
+
+
+def parse_result(log: str) -> dict:
+    """Energies printed by the deck's LMPBUNDLE_RESULT line (the last one)."""
+    found = re.findall(rf"^LMPBUNDLE_RESULT E_total={_FLOAT} E_bend={_FLOAT} E_coh={_FLOAT}", log, re.M)
+    if not found:
+        raise LammpsError("LAMMPS log has no LMPBUNDLE_RESULT line")
+    e_total, e_bend, e_coh = (float(v) for v in found[-1])
+    return {"E_total": e_total, "E_bend": e_bend, "E_coh": e_coh}
+
+
+def parse_minimization(log: str) -> dict:
+    """Stop criterion, energies, force norms, iterations and evaluations of the last
+    ``Minimization stats`` block."""
+    blocks = log.split("Minimization stats:")
+    if len(blocks) < 2:
+        raise LammpsError("LAMMPS log has no 'Minimization stats' block")
+    b = blocks[-1]
+    crit = re.search(r"Stopping criterion = (.+)", b).group(1).strip()
+    e = re.search(rf"Energy initial, next-to-last, final =\s*\n\s*{_FLOAT}\s+{_FLOAT}\s+{_FLOAT}", b)
+    fn = re.search(rf"Force two-norm initial, final = {_FLOAT} {_FLOAT}", b)
+    fm = re.search(rf"Force max component initial, final = {_FLOAT} {_FLOAT}", b)
+    it = re.search(r"Iterations, force evaluations = (\d+) (\d+)", b)
+    return {"stop_criterion": crit, "converged": crit in CONVERGED_CRITERIA,
+            "E_initial": float(e.group(1)), "fnorm": float(fn.group(2)), "fmax": float(fm.group(2)),
+            "iterations": int(it.group(1)), "evaluations": int(it.group(2))}
+
+
+def read_forces(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """IDs and forces (N, 3) from a ``write_dump ... id x y z fx fy fz`` file."""
+    lines = Path(path).read_text().splitlines()
+    start = next(k for k, ln in enumerate(lines) if ln.startswith("ITEM: ATOMS")) + 1
+    arr = np.loadtxt(lines[start:])
+    return arr[:, 0].astype(np.int64), arr[:, 4:7]
+
+
+def _prepare(bundle: Bundle, workdir: Path) -> tuple[Path, Path]:
+    workdir.mkdir(parents=True, exist_ok=True)
+    return write_bundle(bundle, workdir / "input.data")
+
+
+def lammps_energy(bundle: Bundle, model: Model, workdir: Path, np_ranks: int = 1) -> dict:
+    """E_bend, E_coh, E_total and forces (N_f, N_v, 3) of ``bundle`` from LAMMPS (``run 0``)."""
+    workdir = Path(workdir)
+    data, topo = _prepare(bundle, workdir)
+    deck = render_deck(data_file=data.name, topology_file=topo.name, model=model,
+                       comm_cutoff=communication_cutoff(bundle), mode="energy",
+                       forces_file="forces.dump", title="energy evaluation")
+    (workdir / "energy.in").write_text(deck)
+    log = run_deck(workdir / "energy.in", workdir, np_ranks)
+    out = parse_result(log)
+    ids, f = read_forces(workdir / "forces.dump")
+    out["forces"] = f[np.argsort(ids)].reshape(bundle.n_filaments, bundle.n_layers, 3)
+    return out
+
+
+def lammps_minimize(bundle: Bundle, model: Model, workdir: Path, minimizer: Minimizer | None = None,
+                    np_ranks: int = 1, output_data: str = "minimum.data",
+                    dump_file: str | None = None) -> MinimizationRecord:
+    """Minimise ``bundle`` with LAMMPS; writes ``output_data`` (and its topology) in workdir."""
+    workdir = Path(workdir)
+    data, topo = _prepare(bundle, workdir)
+    deck = render_deck(data_file=data.name, topology_file=topo.name, model=model,
+                       comm_cutoff=communication_cutoff(bundle), mode="minimize",
+                       minimizer=minimizer, output_data=output_data, dump_file=dump_file,
+                       title="minimisation")
+    (workdir / "minimize.in").write_text(deck)
+    log = run_deck(workdir / "minimize.in", workdir, np_ranks)
+    topology_path(workdir / output_data).write_text(topo.read_text())
+    return MinimizationRecord(**parse_result(log), **parse_minimization(log))
