@@ -25,8 +25,10 @@ class Minimizer:
     ftol: float = 1e-8
     maxiter: int = 20000
     maxeval: int = 200000
+    polish: str | None = "hftn"
 
     def __post_init__(self):
+        require(self.polish in (None,) + MIN_STYLES, "polish", self.polish, "none or " + ", ".join(MIN_STYLES))
         require(self.style in MIN_STYLES, "min_style", self.style, ", ".join(MIN_STYLES))
         require(0 <= self.etol < 1, "etol", self.etol, "0 <= etol < 1")
         require(self.ftol >= 0, "ftol", self.ftol, "ftol >= 0")
@@ -63,6 +65,6 @@ def render_deck(*, data_file: str, topology_file: str, model: Model, comm_cutoff
         title=title, version=__version__, data_file=data_file, topology_file=topology_file,
         bending=model.bending, B=model.B, l0=model.l0, eps=model.eps, comm_cutoff=comm_cutoff,
         skin=0.3, mode=mode, min_style=minimizer.style, etol=minimizer.etol,
-        ftol=minimizer.ftol, maxiter=int(minimizer.maxiter), maxeval=int(minimizer.maxeval),
+        ftol=minimizer.ftol, polish=minimizer.polish, maxiter=int(minimizer.maxiter), maxeval=int(minimizer.maxeval),
         thermo_every=100, output_data=output_data, dump_file=dump_file, forces_file=forces_file,
         minimizer=asdict(minimizer))

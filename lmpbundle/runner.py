@@ -1,7 +1,10 @@
 """Run LAMMPS as a real process (``lmp``, or ``mpirun -np K lmp``) and read its log.
 
-Convergence: a minimisation is ``converged`` when LAMMPS stopped on its energy or force
-tolerance. Any other stop (``linesearch alpha is zero``, ``quadratic factors are zero``,
+Convergence: a minimisation runs the caller's style (cg by default) and then, by default, a
+``hftn`` polish stage from its result: E_coh has convex kinks (a compressed contact whose
+closest segment switches) and minima sit on them, where the force does not vanish and the cg
+line search stalls ("linesearch alpha is zero"). It is ``converged`` when the last stage
+stopped on its energy or force tolerance; the criteria of all stages are recorded. Any other stop (``linesearch alpha is zero``, ``quadratic factors are zero``,
 ``max iterations``, ``max force evaluations``) is recorded with its criterion and flagged
 ``converged = False``; E_coh has kinks where the closest segment switches, so line searches
 can stall in the last digits: the record keeps fnorm and fmax for the caller to judge.
@@ -42,6 +45,7 @@ class MinimizationRecord:
     iterations: int
     evaluations: int
     E_initial: float
+    stage_criteria: str
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -83,20 +87,24 @@ def parse_result(log: str) -> dict:
 
 
 def parse_minimization(log: str) -> dict:
-    """Stop criterion, energies, force norms, iterations and evaluations of the last
-    ``Minimization stats`` block."""
-    blocks = log.split("Minimization stats:")
-    if len(blocks) < 2:
+    """Stop criterion, force norms of the last ``Minimization stats`` block; initial energy of
+    the first; iterations and evaluations summed over all stages (main + polish)."""
+    blocks = log.split("Minimization stats:")[1:]
+    if not blocks:
         raise LammpsError("LAMMPS log has no 'Minimization stats' block")
-    b = blocks[-1]
-    crit = re.search(r"Stopping criterion = (.+)", b).group(1).strip()
-    e = re.search(rf"Energy initial, next-to-last, final =\s*\n\s*{_FLOAT}\s+{_FLOAT}\s+{_FLOAT}", b)
-    fn = re.search(rf"Force two-norm initial, final = {_FLOAT} {_FLOAT}", b)
-    fm = re.search(rf"Force max component initial, final = {_FLOAT} {_FLOAT}", b)
-    it = re.search(r"Iterations, force evaluations = (\d+) (\d+)", b)
-    return {"stop_criterion": crit, "converged": crit in CONVERGED_CRITERIA,
+    crits, iters, evals = [], 0, 0
+    for b in blocks:
+        crits.append(re.search(r"Stopping criterion = (.+)", b).group(1).strip())
+        it = re.search(r"Iterations, force evaluations = (\d+) (\d+)", b)
+        iters += int(it.group(1))
+        evals += int(it.group(2))
+    e = re.search(rf"Energy initial, next-to-last, final =\s*\n\s*{_FLOAT}\s+{_FLOAT}\s+{_FLOAT}", blocks[0])
+    fn = re.search(rf"Force two-norm initial, final = {_FLOAT} {_FLOAT}", blocks[-1])
+    fm = re.search(rf"Force max component initial, final = {_FLOAT} {_FLOAT}", blocks[-1])
+    return {"stop_criterion": crits[-1], "converged": crits[-1] in CONVERGED_CRITERIA,
+            "stage_criteria": "; ".join(crits),
             "E_initial": float(e.group(1)), "fnorm": float(fn.group(2)), "fmax": float(fm.group(2)),
-            "iterations": int(it.group(1)), "evaluations": int(it.group(2))}
+            "iterations": iters, "evaluations": evals}
 
 
 def read_forces(path: Path) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,31 @@
+# Two commands do everything on a fresh machine:
+#   make demo   install into .venv and run the main job on the small built-in default
+#   make test   install into .venv and run the test suite
+PYTHON ?= python3
+VENV   ?= .venv
+BIN     = $(VENV)/bin
+
+.PHONY: install demo test test-slow clean
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+
+install: $(BIN)/python
+	$(BIN)/pip install --quiet ".[test]"
+
+demo: install
+	mkdir -p runs/demo
+	cd runs/demo && ../../$(BIN)/lmpbundle build --defect 5 --R 4 --length-ratio 2 --l0 0.2 --seed-n 1 -o bundle.data
+	cd runs/demo && ../../$(BIN)/lmpbundle energy bundle.data --gamma 200 --R 4 --engine reference --json
+	cd runs/demo && ../../$(BIN)/lmpbundle energy bundle.data --gamma 200 --R 4 --engine lammps --json
+	cd runs/demo && ../../$(BIN)/lmpbundle minimize bundle.data --gamma 200 --R 4 --json -o minimum.data
+
+test: install
+	cd tests && ../$(BIN)/python -m pytest -q -p no:cacheprovider .
+
+test-slow: install
+	cd tests && ../$(BIN)/python -m pytest -q -m slow .
+
+clean:
+	rm -rf $(VENV) build runs/demo

@@ -1,0 +1,125 @@
+"""LAMMPS with the lmpbundle plugin against the numpy reference."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from scipy.optimize import minimize
+
+from lmpbundle import reference
+from lmpbundle.decks import Minimizer
+from lmpbundle.lammps_io import read_bundle, write_bundle
+from lmpbundle.model import Model
+from lmpbundle.runner import LammpsError, lammps_energy, lammps_minimize, run_deck
+
+from conftest import wrinkled_bundle
+
+
+@pytest.mark.parametrize("defect", ["5", "7"])
+@pytest.mark.parametrize("bending", ["paper", "cosine"])
+def test_energy_and_forces_match_reference(tmp_path, defect, bending):
+    b = wrinkled_bundle(defect, R=3, length_ratio=2, seed_n=2, A=0.3, wrinkle=0.08)
+    m = Model.from_gamma(200, 3, eps=1.3, l0=b.l0, bending=bending)
+    ref = reference.energy(b.xy, b.pairs, m)
+    out = lammps_energy(b, m, tmp_path)
+    assert out["E_bend"] == pytest.approx(ref.E_bend, rel=1e-10)
+    assert out["E_coh"] == pytest.approx(ref.E_coh, rel=1e-10)
+    f = out["forces"]
+    assert np.abs(f[..., :2] + ref.gradient).max() < 1e-8 * np.abs(ref.gradient).max()
+    assert np.all(f[..., 2] == 0.0)  # fixed z-layers
+
+
+def test_one_and_two_ranks_agree(tmp_path):
+    b = wrinkled_bundle("7", R=3, length_ratio=10, seed_n=3, A=0.3, wrinkle=0.1)
+    m = Model.from_gamma(100, 3, l0=b.l0)
+    one = lammps_energy(b, m, tmp_path / "np1", 1)
+    two = lammps_energy(b, m, tmp_path / "np2", 2)
+    log = (tmp_path / "np2" / "log.lammps").read_text()
+    assert "1 by 1 by 2 MPI processor grid" in log  # the ranks split the bundle along z
+    assert two["E_coh"] == pytest.approx(one["E_coh"], rel=1e-10)
+    assert two["E_bend"] == pytest.approx(one["E_bend"], rel=1e-10)
+    assert np.abs(two["forces"] - one["forces"]).max() < 1e-10 * np.abs(one["forces"]).max()
+
+
+def test_minimum_matches_scipy_lbfgs_on_reference(tmp_path):
+    b = wrinkled_bundle("5", R=2, length_ratio=2, seed_n=0, A=0.2, wrinkle=0.0)
+    m = Model.from_gamma(300, 2, l0=b.l0)
+    rec = lammps_minimize(b, m, tmp_path, Minimizer("cg", etol=1e-14, ftol=1e-10))
+    assert rec.E_total < rec.E_initial
+    shape = b.xy.shape
+
+    def fun(flat):
+        e = reference.energy(flat.reshape(shape), b.pairs, m)
+        return e.E_total, e.gradient.ravel()
+
+    res = minimize(fun, b.xy.ravel(), jac=True, method="L-BFGS-B",
+                   options={"maxiter": 50000, "maxcor": 30, "ftol": 1e-16, "gtol": 1e-10})
+    assert rec.E_total == pytest.approx(res.fun, rel=1e-6)
+    # the written minimum scores the same energy in the reference
+    back = read_bundle(tmp_path / "minimum.data")
+    e = reference.energy(back.xy, back.pairs, m)
+    assert e.E_total == pytest.approx(rec.E_total, rel=1e-12)
+    assert rec.stop_criterion and rec.iterations > 0 and rec.evaluations >= rec.iterations
+
+
+def test_non_converged_minimisation_is_flagged(tmp_path):
+    b = wrinkled_bundle("5", R=2, length_ratio=2, seed_n=1, A=0.3)
+    rec = lammps_minimize(b, Model.from_gamma(300, 2, l0=b.l0), tmp_path,
+                          Minimizer("cg", etol=0.0, ftol=0.0, maxiter=5, maxeval=50))
+    assert not rec.converged
+    assert rec.stop_criterion in ("max iterations", "max force evaluations")
+    assert "max" in rec.stage_criteria.split(";")[0]
+
+
+def _deck_with_topology(tmp_path, topo_text):
+    b = wrinkled_bundle("5", R=2)
+    write_bundle(b, tmp_path / "in.data")
+    (tmp_path / "t.topology").write_text(topo_text)
+    from lmpbundle.decks import render_deck
+
+    deck = render_deck(data_file="in.data", topology_file="t.topology", model=Model(B=1.0),
+                       comm_cutoff=2.0, mode="energy")
+    (tmp_path / "e.in").write_text(deck)
+    return b
+
+
+@pytest.mark.parametrize("text,message", [
+    (None, "cannot open topology file"),
+    ("this is not\na topology\n", "garbled"),
+    ("5 11\n1 2\n", "the system has"),
+    ("{nf} {nv}\n1 999\n", "invalid"),
+])
+def test_bad_topology_gives_clear_lammps_error(tmp_path, text, message):
+    b = wrinkled_bundle("5", R=2)
+    if text is not None:
+        text = text.format(nf=b.n_filaments, nv=b.n_layers)
+    _deck_with_topology(tmp_path, "" if text is None else text)
+    if text is None:
+        (tmp_path / "t.topology").unlink()
+    with pytest.raises(LammpsError, match=message):
+        run_deck(tmp_path / "e.in", tmp_path)
+
+
+def _cli(*args, cwd):
+    return subprocess.run([sys.executable, "-m", "lmpbundle.cli", *args], cwd=cwd, capture_output=True, text=True)
+
+
+def test_cli_lammps_energy_and_minimize(tmp_path):
+    assert _cli("build", "--defect", "7", "--R", "2", "--length-ratio", "2", "--seed-n", "1",
+                "-o", "b.data", cwd=tmp_path).returncode == 0
+    ref = json.loads(_cli("energy", "b.data", "--gamma", "80", "--R", "2", "--json", cwd=tmp_path).stdout)
+    lmp = json.loads(_cli("energy", "b.data", "--gamma", "80", "--R", "2", "--json", "--engine", "lammps",
+                          "--np", "2", cwd=tmp_path).stdout)
+    assert lmp["engine"] == "lammps"
+    for k in ("E_bend", "E_coh", "E_total"):
+        assert lmp[k] == pytest.approx(ref[k], rel=1e-10)
+    r = _cli("minimize", "b.data", "--gamma", "80", "--R", "2", "--json", "-o", "out/m.data", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    for k in ("E_total", "E_bend", "E_coh", "stop_criterion", "converged", "fnorm", "fmax", "iterations", "evaluations"):
+        assert k in out
+    again = json.loads(_cli("energy", "out/m.data", "--gamma", "80", "--R", "2", "--json", cwd=tmp_path).stdout)
+    assert again["E_total"] == pytest.approx(out["E_total"], rel=1e-12)
+    assert out["E_total"] < ref["E_total"]
