@@ -11,6 +11,7 @@
 #include <cmath>
 #include <cstdio>
 #include <cstring>
+#include <initializer_list>
 #include <fstream>
 #include <sstream>
 #include <string>
@@ -53,6 +54,8 @@ FixBundleContact::FixBundleContact(LAMMPS *lmp, int narg, char **arg) :
   dynamic_group_allow = 0;
   tau_local.assign(nfil, 0.0);
   tau.assign(nfil, 0.0);
+  const size_t nv = (size_t) nfil * nlayer;
+  for (auto *v : {&px, &py, &ex, &ey, &einv, &fx, &fy}) v->assign(nv, NAN);
   stats_local[0] = stats_local[1] = stats_all[0] = stats_all[1] = 0.0;
 }
 
@@ -178,16 +181,6 @@ void FixBundleContact::min_post_force(int vflag)
   post_force(vflag);
 }
 
-int FixBundleContact::vertex(int filament, int layer, int tag_of_query)
-{
-  int m = atom->map((tagint) filament * nlayer + layer + 1);
-  if (m < 0)
-    error->one(FLERR, "fix bundle/contact: vertex {} of filament {} (atom {}), needed by atom {}, "
-               "is not on rank {}; increase comm_modify cutoff",
-               layer, filament + 1, (tagint) filament * nlayer + layer + 1, tag_of_query, comm->me);
-  return m;
-}
-
 void FixBundleContact::post_force(int /*vflag*/)
 {
   compute_contacts();
@@ -199,6 +192,13 @@ void FixBundleContact::post_force(int /*vflag*/)
   }
 }
 
+void FixBundleContact::missing(int filament, int layer, tagint needed_by)
+{
+  error->one(FLERR, "fix bundle/contact: vertex {} of filament {} (atom {}), needed by atom {}, "
+             "is not on rank {}; increase comm_modify cutoff",
+             layer, filament + 1, (tagint) filament * nlayer + layer + 1, needed_by, comm->me);
+}
+
 void FixBundleContact::compute_contacts()
 {
   const int nlocal = atom->nlocal;
@@ -208,50 +208,68 @@ void FixBundleContact::compute_contacts()
     memory->destroy(fc);
     memory->create(fc, maxfc, 2, "bundle/contact:fc");
   }
-  for (int a = 0; a < nall; ++a) fc[a][0] = fc[a][1] = 0.0;
-
   double **x = atom->x;
   tagint *tag = atom->tag;
+  const double l02 = l0 * l0;
 
-  // largest tilt slope of each filament: every segment's lower vertex is owned by one rank
+  // gather local and ghost vertices into tables ordered by atom ID (filament-major), so the
+  // searches below walk contiguous memory; entries of vertices absent on this rank are NaN
+  for (tagint t : touched) px[t] = py[t] = ex[t] = ey[t] = einv[t] = NAN;    // last call's
+  touched.resize(nall);
+  for (int a = 0; a < nall; ++a) {
+    const tagint t = tag[a] - 1;
+    touched[a] = t;
+    px[t] = x[a][0];
+    py[t] = x[a][1];
+    fx[t] = fy[t] = 0.0;
+  }
+  // per-segment edge vectors and inverse squared lengths, shared by every query; tau_j
   std::fill(tau_local.begin(), tau_local.end(), 0.0);
-  for (int a = 0; a < nlocal; ++a) {
-    const tagint t0 = tag[a] - 1;
-    const int i = (int) (t0 / nlayer), n = (int) (t0 % nlayer);
-    if (n == nlayer - 1) continue;
-    const int b = vertex(i, n + 1, (int) tag[a]);
-    const double dx = x[b][0] - x[a][0], dy = x[b][1] - x[a][1];
-    const double run = sqrt(dx * dx + dy * dy) / l0;
-    if (run > tau_local[i]) tau_local[i] = run;
+  for (int a = 0; a < nall; ++a) {
+    const tagint t = tag[a] - 1;
+    if ((int) (t % nlayer) == nlayer - 1) continue;
+    const double dx = px[t + 1] - px[t], dy = py[t + 1] - py[t];
+    ex[t] = dx;
+    ey[t] = dy;
+    einv[t] = 1.0 / (dx * dx + dy * dy + l02);    // NaN when vertex t+1 is absent
+    if (a < nlocal) {
+      const int i = (int) (t / nlayer);
+      const double run = sqrt(dx * dx + dy * dy) / l0;
+      if (std::isnan(run)) missing(i, (int) (t % nlayer) + 1, t + 1);
+      if (run > tau_local[i]) tau_local[i] = run;
+    }
   }
   MPI_Allreduce(tau_local.data(), tau.data(), nfil, MPI_DOUBLE, MPI_MAX, world);
 
   double e = 0.0, tested = 0.0, widened = 0.0;
-  const double l02 = l0 * l0;
+  const double *PX = px.data(), *PY = py.data(), *EX = ex.data(), *EY = ey.data(), *EI = einv.data();
+  double *FX = fx.data(), *FY = fy.data();
   for (int a = 0; a < nlocal; ++a) {
-    const tagint t0 = tag[a] - 1;
-    const int i = (int) (t0 / nlayer), n = (int) (t0 % nlayer);
-    const double xa = x[a][0], ya = x[a][1];
+    const tagint ta = tag[a] - 1;
+    const int i = (int) (ta / nlayer), n = (int) (ta % nlayer);
+    const double xa = PX[ta], ya = PY[ta];
     for (int q = nbr_start[i]; q < nbr_start[i + 1]; ++q) {
       const int j = nbr_list[q];
-      const int c = vertex(j, n, (int) tag[a]);
-      const double rho = sqrt((xa - x[c][0]) * (xa - x[c][0]) + (ya - x[c][1]) * (ya - x[c][1]));
+      const tagint base = (tagint) j * nlayer;
+      const double rx0 = xa - PX[base + n], ry0 = ya - PY[base + n];
+      const double rho = sqrt(rx0 * rx0 + ry0 * ry0);
+      if (std::isnan(rho)) missing(j, n, ta + 1);
       const double tj = tau[j];
       const double ustar = rho * tj / (1.0 + tj * tj);
       double best = INFINITY, bt = 0.0, bdx = 0.0, bdy = 0.0;
-      int bs = -1, bs1 = -1;
+      tagint bs = -1;
       // segments m in [n-k, n+k-1]: start with k = 1, add one on each side until certified
       for (int k = 1;; ++k) {
         for (int side = 0; side < 2; ++side) {
           const int m = side ? n + k - 1 : n - k;
           if (m < 0 || m > nlayer - 2) continue;
-          const int s0 = (m == n) ? c : vertex(j, m, (int) tag[a]);
-          const int s1 = (m + 1 == n) ? c : vertex(j, m + 1, (int) tag[a]);
-          const double ex = x[s1][0] - x[s0][0], ey = x[s1][1] - x[s0][1];
-          const double rx = xa - x[s0][0], ry = ya - x[s0][1], rz = (n - m) * l0;
-          double t = (rx * ex + ry * ey + rz * l0) / (ex * ex + ey * ey + l02);
+          const tagint s = base + m;
+          const double inv = EI[s];
+          if (std::isnan(inv)) missing(j, std::isnan(PX[s]) ? m : m + 1, ta + 1);
+          const double rx = xa - PX[s], ry = ya - PY[s], rz = (n - m) * l0;
+          double t = (rx * EX[s] + ry * EY[s] + rz * l0) * inv;
           t = t < 0.0 ? 0.0 : (t > 1.0 ? 1.0 : t);
-          const double dx = rx - t * ex, dy = ry - t * ey, dz = rz - t * l0;
+          const double dx = rx - t * EX[s], dy = ry - t * EY[s], dz = rz - t * l0;
           const double d2 = dx * dx + dy * dy + dz * dz;
           tested += 1.0;
           if (d2 < best) {
@@ -259,8 +277,7 @@ void FixBundleContact::compute_contacts()
             bt = t;
             bdx = dx;
             bdy = dy;
-            bs = s0;
-            bs1 = s1;
+            bs = s;
           }
         }
         if (n - k <= 0 && n + k - 1 >= nlayer - 2) break;    // every segment tested
@@ -276,13 +293,18 @@ void FixBundleContact::compute_contacts()
       e += 0.25 * eps * stretch * stretch;
       const double coef = 0.5 * eps * stretch / dist;    // dE/dDelta / Delta
       const double gx = coef * bdx, gy = coef * bdy;
-      fc[a][0] -= gx;
-      fc[a][1] -= gy;
-      fc[bs][0] += (1.0 - bt) * gx;
-      fc[bs][1] += (1.0 - bt) * gy;
-      fc[bs1][0] += bt * gx;
-      fc[bs1][1] += bt * gy;
+      FX[ta] -= gx;
+      FY[ta] -= gy;
+      FX[bs] += (1.0 - bt) * gx;
+      FY[bs] += (1.0 - bt) * gy;
+      FX[bs + 1] += bt * gx;
+      FY[bs + 1] += bt * gy;
     }
+  }
+  for (int a = 0; a < nall; ++a) {
+    const tagint t = tag[a] - 1;
+    fc[a][0] = FX[t];
+    fc[a][1] = FY[t];
   }
   // forces on ghost segment ends go back to their owners
   comm->reverse_comm(this);
@@ -333,5 +355,5 @@ void FixBundleContact::unpack_reverse_comm(int n, int *list, double *buf)
 double FixBundleContact::memory_usage()
 {
   return (double) maxfc * 2 * sizeof(double) + (double) (nbr_list.size() + nbr_start.size()) * sizeof(int) +
-      2.0 * nfil * sizeof(double);
+      2.0 * nfil * sizeof(double) + 7.0 * px.size() * sizeof(double);
 }

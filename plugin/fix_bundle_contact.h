@@ -33,12 +33,16 @@ class FixBundleContact : public Fix {
  private:
   void read_topology(const char *path);
   void compute_contacts();
-  int vertex(int filament, int layer, int tag_of_query);
+  void missing(int filament, int layer, tagint needed_by);
 
   double eps, delta0, l0;
   int nfil, nlayer;
   std::vector<int> nbr_start, nbr_list;    // CSR adjacency over filaments (0-based)
   std::vector<double> tau_local, tau;      // largest tilt slope of each filament
+  // tables indexed by atom ID - 1 (global size N_f N_v; only this rank's local and ghost
+  // vertices are filled each evaluation): positions, segment edges and 1/|edge|^2, forces
+  std::vector<double> px, py, ex, ey, einv, fx, fy;
+  std::vector<tagint> touched;             // IDs - 1 filled in the last evaluation
   double **fc;                             // cohesion forces (x, y) incl. ghosts
   int maxfc;
   double energy_local, energy_all;
