@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import jinja2
 import numpy as np
@@ -66,5 +66,4 @@ def render_deck(*, data_file: str, topology_file: str, model: Model, comm_cutoff
         bending=model.bending, B=model.B, l0=model.l0, eps=model.eps, comm_cutoff=comm_cutoff,
         skin=0.3, mode=mode, min_style=minimizer.style, etol=minimizer.etol,
         ftol=minimizer.ftol, polish=minimizer.polish, maxiter=int(minimizer.maxiter), maxeval=int(minimizer.maxeval),
-        thermo_every=100, output_data=output_data, dump_file=dump_file, forces_file=forces_file,
-        minimizer=asdict(minimizer))
+        thermo_every=100, output_data=output_data, dump_file=dump_file, forces_file=forces_file)
