@@ -272,8 +272,8 @@ def _covering_pairs(keys, index, centres, spans, turns, ext_angle, extended, K):
     for n, key in enumerate(keys):
         pab = np.array(key[:2])
         sheets = list(key[2:])
-        candidates = [(pab + e, None) for e in _NEIGHBOURS]
-        for qab, _ in candidates:
+        for e in _NEIGHBOURS:
+            qab = pab + e
             qsheets = [0] * K
             glued = None
             for k in range(K):
