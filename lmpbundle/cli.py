@@ -1,4 +1,4 @@
-"""Command-line interface: ``lmpbundle build | energy | minimize``."""
+"""Command-line interface: ``lmpbundle build | energy | minimize | run | demo``."""
 
 from __future__ import annotations
 
@@ -135,6 +135,59 @@ def minimize(data, topology, gamma, R, B, eps, bending, np_ranks, as_json, min_s
     out = rec.as_dict()
     out.update(N_f=bundle.n_filaments, N_v=bundle.n_layers, output=str(output))
     click.echo(json.dumps(out) if as_json else "\n".join(f"{k} = {v}" for k, v in out.items()))
+
+
+def _execute(config, out, force, quiet):
+    from .sweep import execute
+
+    summary = execute(config, out, force=force, quiet=quiet)
+    if summary.failed:
+        click.echo(f"error: {len(summary.failed)} task(s) failed: {', '.join(summary.failed)}", err=True)
+        sys.exit(1)
+    return summary
+
+
+@main.command()
+@click.argument("config", type=click.Path(path_type=Path))
+@click.option("--out", type=click.Path(path_type=Path), default=None,
+              help="Run directory (default: runs/<name> in the current directory).")
+@click.option("--force", is_flag=True, help="Delete an existing run of this name and start over.")
+@click.option("--quiet", is_flag=True, help="No progress bar or summary table.")
+def run(config, out, force, quiet):
+    """Run (or resume) the sweeps of CONFIG.toml into a run directory with results.h5."""
+    from .config import load_config
+
+    try:
+        cfg = load_config(config)
+        _execute(cfg, out or Path("runs") / cfg.name, force, quiet)
+    except InputError as exc:
+        _fail(exc)
+
+
+@main.command()
+@click.option("--out", type=click.Path(path_type=Path), default=Path("runs/demo"), show_default=True,
+              help="Directory for the two demo runs and their figures.")
+@click.option("--quiet", is_flag=True, help="No progress bar or summary table.")
+def demo(out, quiet):
+    """The built-in demo: a small 5-fold sweep and a tiny 7-fold one, with figures.
+    Running it again on the same directory resumes or does nothing."""
+    from importlib import resources
+
+    from .config import parse_config
+    from .plots import plot_run
+
+    import tomllib
+
+    try:
+        for name in ("demo-5fold", "demo-7fold"):
+            text = resources.files("lmpbundle").joinpath("configs", f"{name}.toml").read_text()
+            cfg = parse_config(tomllib.loads(text), source_text=text)
+            _execute(cfg, out / name, False, quiet)
+            figures = plot_run(out / name, out / name / "figures")
+            click.echo(f"{name}: results in {out / name / 'results.h5'}, figures: "
+                       + ", ".join(str(p) for p in figures))
+    except InputError as exc:
+        _fail(exc)
 
 
 if __name__ == "__main__":

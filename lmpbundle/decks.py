@@ -53,6 +53,17 @@ def _environment() -> jinja2.Environment:
                               undefined=jinja2.StrictUndefined, keep_trailing_newline=True)
 
 
+def _minimizer_vars(minimizer: Minimizer) -> dict:
+    return dict(min_style=minimizer.style, etol=minimizer.etol, ftol=minimizer.ftol, polish=minimizer.polish,
+                maxiter=int(minimizer.maxiter), maxeval=int(minimizer.maxeval))
+
+
+def _system_vars(data_file: str, topology_file: str, model: Model, comm_cutoff: float, title: str) -> dict:
+    return dict(title=title, version=__version__, data_file=data_file, topology_file=topology_file,
+                bending=model.bending, B=model.B, l0=model.l0, eps=model.eps, comm_cutoff=comm_cutoff,
+                skin=0.3, thermo_every=100)
+
+
 def render_deck(*, data_file: str, topology_file: str, model: Model, comm_cutoff: float,
                 mode: str = "minimize", minimizer: Minimizer | None = None,
                 output_data: str | None = None, dump_file: str | None = None,
@@ -60,10 +71,31 @@ def render_deck(*, data_file: str, topology_file: str, model: Model, comm_cutoff
     """Text of a deck that reads ``data_file``, applies the model and minimises (``mode =
     "minimize"``) or just evaluates (``mode = "energy"``: ``run 0``)."""
     require(mode in ("minimize", "energy"), "mode", mode, "minimize or energy")
-    minimizer = minimizer or Minimizer()
     return _environment().get_template("minimize.in.j2").render(
-        title=title, version=__version__, data_file=data_file, topology_file=topology_file,
-        bending=model.bending, B=model.B, l0=model.l0, eps=model.eps, comm_cutoff=comm_cutoff,
-        skin=0.3, mode=mode, min_style=minimizer.style, etol=minimizer.etol,
-        ftol=minimizer.ftol, polish=minimizer.polish, maxiter=int(minimizer.maxiter), maxeval=int(minimizer.maxeval),
-        thermo_every=100, output_data=output_data, dump_file=dump_file, forces_file=forces_file)
+        **_system_vars(data_file, topology_file, model, comm_cutoff, title),
+        **_minimizer_vars(minimizer or Minimizer()), mode=mode,
+        output_data=output_data, dump_file=dump_file, forces_file=forces_file)
+
+
+@dataclass(frozen=True)
+class SweepStep:
+    """One step of a continuation deck and the files it writes (names relative to the run)."""
+
+    index: int
+    gamma: float
+    B: float
+    log: str
+    dump: str
+    data: str
+    done: str
+
+
+def render_sweep_deck(*, data_file: str, topology_file: str, model: Model, comm_cutoff: float,
+                      steps: list[SweepStep], minimizer: Minimizer | None = None,
+                      main_log: str = "log.lammps", title: str = "continuation sweep") -> str:
+    """Text of a deck that minimises at each step's B in turn, in one LAMMPS process, starting
+    from ``data_file`` (``model.B`` is replaced by each step's B; eps, l0, bending are kept)."""
+    require(len(steps) >= 1, "steps", len(steps), ">= 1")
+    return _environment().get_template("sweep.in.j2").render(
+        **_system_vars(data_file, topology_file, model, comm_cutoff, title),
+        **_minimizer_vars(minimizer or Minimizer()), steps=steps, main_log=main_log)

@@ -12,6 +12,7 @@ Topology file: ``#`` lines are comments; the first other line is ``N_f N_v``; th
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -109,11 +110,49 @@ def read_positions(data_path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     start = next((k for k, ln in enumerate(lines) if ln.split()[:1] == ["Atoms"]), None)
     if natoms is None or start is None:
         raise InputError(f"data file {data_path} has no atom count or Atoms section")
-    body = [ln.split("#")[0].split() for ln in lines[start + 1:]]
-    rows = [r for r in body if r][:natoms]
-    arr = np.array([[float(v) for v in r[:6]] for r in rows])
+    body = (ln.split("#")[0] for ln in lines[start + 1:])
+    rows = itertools.islice((ln for ln in body if ln.strip()), natoms)
+    arr = np.loadtxt(rows, usecols=range(6), ndmin=2)
     order = np.argsort(arr[:, 0])
     return arr[order, 0].astype(np.int64), arr[order, 3:6]
+
+
+def format_dump_frame(bundle: Bundle, timestep: int = 0) -> str:
+    """A LAMMPS custom dump frame (``id mol type x y z``, sorted by ID) of a bundle, as
+    ``write_dump`` writes it; OVITO, VMD and MDAnalysis read it."""
+    nf, nv = bundle.n_filaments, bundle.n_layers
+    pos = bundle.positions3d().reshape(-1, 3)
+    lo = pos.min(axis=0) - [BOX_MARGIN, BOX_MARGIN, 0.5 * bundle.l0]
+    hi = pos.max(axis=0) + [BOX_MARGIN, BOX_MARGIN, 0.5 * bundle.l0]
+    head = ["ITEM: TIMESTEP", str(timestep), "ITEM: NUMBER OF ATOMS", str(nf * nv), "ITEM: BOX BOUNDS ss ss ff"]
+    head += [f"{a:.17g} {b:.17g}" for a, b in zip(lo, hi)] + ["ITEM: ATOMS id mol type x y z"]
+    ids = np.arange(1, nf * nv + 1)
+    mol = np.repeat(np.arange(1, nf + 1), nv)
+    rows = [f"{i} {m} 1 {x:.17g} {y:.17g} {z:.17g}" for i, m, (x, y, z) in zip(ids, mol, pos)]
+    return "\n".join(head + rows) + "\n"
+
+
+def read_dump_positions(path: str | Path) -> tuple[int, np.ndarray]:
+    """Timestep and positions (N, 3) sorted by ID from a one-frame custom dump with columns
+    ``id ... x y z`` (any order; x, y, z located by name)."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"dump file {path} does not exist")
+    with path.open() as fh:
+        lines = [fh.readline() for _ in range(9)]
+        if not lines[0].startswith("ITEM: TIMESTEP") or not lines[8].startswith("ITEM: ATOMS"):
+            raise InputError(f"dump file {path} is not a LAMMPS custom dump frame")
+        cols = lines[8].split()[2:]
+        natoms = int(lines[3])
+        try:
+            use = [cols.index(c) for c in ("id", "x", "y", "z")]
+        except ValueError:
+            raise InputError(f"dump file {path} lacks one of the columns id x y z (has {' '.join(cols)})") from None
+        arr = np.loadtxt(fh, usecols=use, max_rows=natoms, ndmin=2)
+    if len(arr) != natoms:
+        raise InputError(f"dump file {path} is truncated: {len(arr)} of {natoms} atoms")
+    order = np.argsort(arr[:, 0])
+    return int(lines[1]), arr[order, 1:]
 
 
 def read_bundle(data_path: str | Path, topology: str | Path | None = None) -> Bundle:

@@ -12,7 +12,9 @@ can stall in the last digits: the record keeps fnorm and fmax for the caller to 
 
 from __future__ import annotations
 
+import ctypes
 import re
+import signal
 import subprocess
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -59,12 +61,23 @@ def lammps_command(np_ranks: int = 1) -> list[str]:
     return [str(mpirun_binary()), "-np", str(int(np_ranks)), lmp]
 
 
+_LIBC = ctypes.CDLL(None, use_errno=True)
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:
+    """In the child before exec: get SIGKILL when the Python parent dies (Linux), so a killed
+    sweep leaves no orphan LAMMPS writing into the run directory."""
+    _LIBC.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+
+
 def run_deck(deck_path: Path, workdir: Path, np_ranks: int = 1, log_name: str = "log.lammps") -> str:
     """Run one deck in ``workdir``; return the log text, raise :class:`LammpsError` on failure."""
     workdir = Path(workdir)
     log = workdir / log_name
     cmd = lammps_command(np_ranks) + ["-in", str(Path(deck_path).name), "-log", log_name, "-screen", "none", "-nocite"]
-    proc = subprocess.run(cmd, cwd=workdir, env=lammps_environment(), capture_output=True, text=True)
+    proc = subprocess.run(cmd, cwd=workdir, env=lammps_environment(), capture_output=True, text=True,
+                          preexec_fn=_die_with_parent)
     text = log.read_text() if log.exists() else ""
     error_lines = [ln for ln in (text + "\n" + proc.stdout + "\n" + proc.stderr).splitlines() if "ERROR" in ln]
     if proc.returncode != 0 or error_lines:

@@ -1,0 +1,279 @@
+"""Run configurations: a TOML file validated into frozen dataclasses (schema in the README).
+
+Every value is checked before anything is written; an :class:`~lmpbundle.errors.InputError`
+names the field (``section.key``), the value and the allowed range. Unknown keys are errors
+too, so a typo never silently falls back to a default.
+
+Scans: ``bundle.R``, ``bundle.length_ratio``, ``bundle.l0`` and ``bundle.r_d`` take a number
+or a list; the run is the Cartesian product of the lists (the *branches*) times the seed modes.
+Each (branch, seed) is one *task*: one continuation path in gamma (or one rigid minimisation).
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import tomllib
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .crosssection import DEFECTS
+from .decks import MIN_STYLES, Minimizer
+from .errors import InputError, require
+from .model import BENDING_VARIANTS
+
+PROTOCOLS = ("sweep", "rigid")
+SPACINGS = ("log", "linear")
+
+
+@dataclass(frozen=True)
+class BundleSpec:
+    """Cross-section and extrusion. ``defects`` is ``"none"``, ``"5"``, ``"7"`` or a tuple of
+    ``(x, y, q)`` disclinations (q = +1 five-fold, -1 seven-fold); lists are scans."""
+
+    defects: str | tuple = "5"
+    R: tuple[float, ...] = (10.0,)
+    length_ratio: tuple[float, ...] = (8.0,)
+    l0: tuple[float, ...] = (0.2,)
+    r_d: tuple[float, ...] = (0.0,)
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    eps: float = 1.0
+    bending: str = "paper"
+
+
+@dataclass(frozen=True)
+class GammaPath:
+    """gamma values of a continuation path, in the order they are visited."""
+
+    values: tuple[float, ...]
+
+    @property
+    def direction(self) -> str:
+        if len(self.values) < 2:
+            return "single"
+        return "down" if self.values[-1] < self.values[0] else "up"
+
+
+@dataclass(frozen=True)
+class ProtocolSpec:
+    kind: str = "sweep"
+    seeds: tuple[int, ...] = (0,)
+    amplitude: float = 0.2
+    gamma: GammaPath = GammaPath((25000.0,))
+
+
+@dataclass(frozen=True)
+class Resources:
+    ranks_per_run: int = 1
+    parallel_runs: int = 1
+
+
+@dataclass(frozen=True)
+class Task:
+    """One continuation path (sweep) or one rigid minimisation: a branch and a seed mode."""
+
+    name: str
+    R: float
+    length_ratio: float
+    l0: float
+    r_d: float
+    seed: int
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    name: str
+    bundle: BundleSpec
+    model: ModelSpec
+    protocol: ProtocolSpec
+    minimizer: Minimizer
+    resources: Resources
+    source_text: str = field(default="", compare=False)
+
+    def tasks(self) -> list[Task]:
+        """Tasks in a fixed order; names show the scanned parameters and the seed."""
+        b = self.bundle
+        scanned = [k for k in ("R", "length_ratio", "l0", "r_d") if len(getattr(b, k)) > 1]
+        short = {"R": "R", "length_ratio": "LR", "l0": "l0", "r_d": "rd"}
+        out = []
+        for R, lr, l0, rd, n in itertools.product(b.R, b.length_ratio, b.l0, b.r_d, self.protocol.seeds):
+            vals = {"R": R, "length_ratio": lr, "l0": l0, "r_d": rd}
+            name = "-".join([f"{short[k]}{vals[k]:g}" for k in scanned] + [f"n{n}"])
+            out.append(Task(name, R, lr, l0, rd, n))
+        return out
+
+    def resolved(self) -> dict:
+        """The configuration with every default filled in (JSON-serialisable)."""
+        d = {"name": self.name, "bundle": asdict(self.bundle), "model": asdict(self.model),
+             "protocol": {"kind": self.protocol.kind, "seeds": list(self.protocol.seeds),
+                          "amplitude": self.protocol.amplitude,
+                          "gamma": list(self.protocol.gamma.values)},
+             "minimizer": asdict(self.minimizer), "resources": asdict(self.resources),
+             "tasks": [asdict(t) for t in self.tasks()]}
+        return json.loads(json.dumps(d))
+
+
+_SCHEMA = {
+    "": {"name", "bundle", "model", "protocol", "minimizer", "resources"},
+    "bundle": {"defects", "R", "length_ratio", "l0", "r_d"},
+    "model": {"eps", "bending"},
+    "protocol": {"kind", "seeds", "amplitude", "gamma"},
+    "protocol.gamma": {"start", "stop", "steps", "spacing", "direction", "values"},
+    "minimizer": {"style", "polish", "etol", "ftol", "maxiter", "maxeval"},
+    "resources": {"ranks_per_run", "parallel_runs"},
+}
+
+
+def _check_keys(section: str, table) -> dict:
+    require(isinstance(table, dict), section or "config", table, "a TOML table")
+    unknown = sorted(set(table) - _SCHEMA[section])
+    if unknown:
+        where = f"[{section}]" if section else "the top level"
+        raise InputError(f"unknown key {unknown[0]!r} in {where}: allowed {', '.join(sorted(_SCHEMA[section]))}")
+    return table
+
+
+def _number(field_name: str, v, allowed: str, ok) -> float:
+    is_num = isinstance(v, (int, float)) and not isinstance(v, bool)
+    require(is_num and np.isfinite(v) and ok(float(v)), field_name, v, allowed)
+    return float(v)
+
+
+def _integer(field_name: str, v, allowed: str, ok) -> int:
+    require(isinstance(v, int) and not isinstance(v, bool) and ok(v), field_name, v, allowed)
+    return int(v)
+
+
+def _numbers(field_name: str, v, allowed: str, ok) -> tuple[float, ...]:
+    values = v if isinstance(v, list) else [v]
+    require(len(values) >= 1, field_name, v, "a number or a non-empty list of numbers")
+    return tuple(_number(field_name, x, allowed, ok) for x in values)
+
+
+def _defects(v):
+    if isinstance(v, str):
+        require(v in DEFECTS, "bundle.defects", v, ", ".join(DEFECTS) + " or a list of [x, y, q]")
+        return v
+    ok = isinstance(v, list) and len(v) >= 1 and all(
+        isinstance(d, list) and len(d) == 3 and all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in d)
+        and d[2] in (1, -1) for d in v)
+    require(ok, "bundle.defects", v, '"none", "5", "7" or a list of [x, y, q] with q = +1 or -1')
+    return tuple((float(x), float(y), int(q)) for x, y, q in v)
+
+
+def _gamma_path(t: dict) -> GammaPath:
+    t = _check_keys("protocol.gamma", t)
+    pos = lambda x: x > 0  # noqa: E731
+    if "values" in t:
+        extra = sorted(set(t) & {"start", "stop", "steps", "spacing"})
+        require(not extra, f"protocol.gamma.{extra[0]}" if extra else "", "given with values",
+                "either values = [...] or start/stop/steps/spacing, not both")
+        vals = _numbers("protocol.gamma.values", t["values"], "gamma > 0", pos)
+    else:
+        start = _number("protocol.gamma.start", t.get("start", 25000.0), "gamma > 0", pos)
+        stop = _number("protocol.gamma.stop", t.get("stop", start), "gamma > 0", pos)
+        steps = _integer("protocol.gamma.steps", t.get("steps", 0), "integer 0 <= steps <= 10000",
+                         lambda s: 0 <= s <= 10000)
+        require(steps > 0 or start == stop, "protocol.gamma.steps", steps, ">= 1 when start != stop")
+        spacing = t.get("spacing", "log")
+        require(spacing in SPACINGS, "protocol.gamma.spacing", spacing, " or ".join(SPACINGS))
+        grid = np.geomspace if spacing == "log" else np.linspace
+        vals = tuple(float(g) for g in grid(start, stop, steps + 1)) if steps else (start,)
+    path = GammaPath(vals)
+    if "direction" in t:
+        require(t["direction"] in ("up", "down"), "protocol.gamma.direction", t["direction"], "up or down")
+        require(path.direction in (t["direction"], "single"), "protocol.gamma.direction", t["direction"],
+                f"'{path.direction}' for a path from {vals[0]:g} to {vals[-1]:g}")
+    return path
+
+
+def parse_config(data: dict, default_name: str = "run", source_text: str = "") -> RunConfig:
+    """Validate a configuration dictionary (as read from TOML)."""
+    data = _check_keys("", data)
+    name = data.get("name", default_name)
+    require(isinstance(name, str) and name and all(c.isalnum() or c in "-_." for c in name) and name[0] != ".",
+            "name", name, "a non-empty run name of letters, digits, '-', '_' and '.'")
+
+    b = _check_keys("bundle", data.get("bundle", {}))
+    defects = _defects(b.get("defects", "5"))
+    bundle = BundleSpec(
+        defects=defects,
+        R=_numbers("bundle.R", b.get("R", 10.0), "1 <= R <= 100 (units of Delta0)", lambda x: 1 <= x <= 100),
+        length_ratio=_numbers("bundle.length_ratio", b.get("length_ratio", 8.0), "0 < L/R <= 1000",
+                              lambda x: 0 < x <= 1000),
+        l0=_numbers("bundle.l0", b.get("l0", 0.2), "0 < l0 <= 1 (units of Delta0)", lambda x: 0 < x <= 1),
+        r_d=_numbers("bundle.r_d", b.get("r_d", 0.0), "r_d >= 0 (units of Delta0)", lambda x: x >= 0))
+    for R in bundle.R:
+        for rd in bundle.r_d:
+            require(rd <= R, "bundle.r_d", rd, f"0 <= r_d <= R = {R:g}")
+    require(not isinstance(defects, tuple) or bundle.r_d == (0.0,), "bundle.r_d", list(bundle.r_d),
+            "0 when bundle.defects is a list of positioned disclinations")
+    require(defects != "none" or bundle.r_d == (0.0,), "bundle.r_d", list(bundle.r_d), "0 for defects = 'none'")
+    for R in bundle.R:
+        for lr in bundle.length_ratio:
+            for l0 in bundle.l0:
+                require(round(lr * R / l0) >= 2, "bundle.length_ratio", lr,
+                        f"L = L/R * R >= 2 l0 (R = {R:g}, l0 = {l0:g})")
+
+    m = _check_keys("model", data.get("model", {}))
+    model = ModelSpec(eps=_number("model.eps", m.get("eps", 1.0), "eps > 0", lambda x: x > 0),
+                      bending=m.get("bending", "paper"))
+    require(model.bending in BENDING_VARIANTS, "model.bending", model.bending, " or ".join(BENDING_VARIANTS))
+
+    p = _check_keys("protocol", data.get("protocol", {}))
+    kind = p.get("kind", "sweep")
+    require(kind in PROTOCOLS, "protocol.kind", kind, " or ".join(PROTOCOLS))
+    seeds = p.get("seeds", [0])
+    seeds = seeds if isinstance(seeds, list) else [seeds]
+    require(len(seeds) >= 1 and len(set(map(str, seeds))) == len(seeds), "protocol.seeds", seeds,
+            "a non-empty list of distinct integers n >= 0")
+    seeds = tuple(_integer("protocol.seeds", n, "integers 0 <= n <= 100", lambda x: 0 <= x <= 100) for n in seeds)
+    amplitude = _number("protocol.amplitude", p.get("amplitude", 0.2), "0 <= A <= 2 (tilt slope at the rim)",
+                        lambda x: 0 <= x <= 2)
+    if kind == "rigid":
+        require("gamma" not in p, "protocol.gamma", p.get("gamma"), "absent for the rigid protocol (gamma -> 0)")
+        gamma = GammaPath((0.0,))
+    else:
+        gamma = _gamma_path(p.get("gamma", {}))
+    protocol = ProtocolSpec(kind, seeds, amplitude, gamma)
+
+    mn = _check_keys("minimizer", data.get("minimizer", {}))
+    style = mn.get("style", "cg")
+    require(style in MIN_STYLES, "minimizer.style", style, ", ".join(MIN_STYLES))
+    polish = mn.get("polish", "hftn")
+    require(polish in MIN_STYLES + ("none",), "minimizer.polish", polish, "none or " + ", ".join(MIN_STYLES))
+    minimizer = Minimizer(
+        style=style, polish=None if polish == "none" else polish,
+        etol=_number("minimizer.etol", mn.get("etol", 1e-12), "0 <= etol < 1", lambda x: 0 <= x < 1),
+        ftol=_number("minimizer.ftol", mn.get("ftol", 1e-8), "ftol >= 0", lambda x: x >= 0),
+        maxiter=_integer("minimizer.maxiter", mn.get("maxiter", 20000), "integer >= 1", lambda x: x >= 1),
+        maxeval=_integer("minimizer.maxeval", mn.get("maxeval", 200000), "integer >= 1", lambda x: x >= 1))
+
+    r = _check_keys("resources", data.get("resources", {}))
+    resources = Resources(
+        ranks_per_run=_integer("resources.ranks_per_run", r.get("ranks_per_run", 1), "integer >= 1",
+                               lambda x: x >= 1),
+        parallel_runs=_integer("resources.parallel_runs", r.get("parallel_runs", 1), "integer >= 1",
+                               lambda x: x >= 1))
+    if kind == "rigid":
+        require(resources.ranks_per_run == 1, "resources.ranks_per_run", resources.ranks_per_run,
+                "1 for the rigid protocol (scipy on the numpy reference)")
+    return RunConfig(name, bundle, model, protocol, minimizer, resources, source_text)
+
+
+def load_config(path: str | Path) -> RunConfig:
+    """Read and validate a TOML configuration file."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"config file {path} does not exist")
+    text = path.read_text()
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"config file {path} is not valid TOML: {exc}") from None
+    return parse_config(data, default_name=path.stem, source_text=text)

@@ -1,0 +1,125 @@
+"""``results.h5``: every minimum of a run (schema in the README, version ``SCHEMA_VERSION``).
+
+Layout::
+
+    /                  attrs: schema_version, run_name, protocol, config_toml (as given),
+                       config_resolved (JSON), versions (JSON: lmpbundle, lammps, numpy, ...)
+    /tasks/<task>/     attrs: R, length_ratio, l0, r_d, seed, amplitude, eps, bending,
+                       defects (JSON), n_filaments, n_layers, n_steps_planned
+        pairs          (P, 2) int64   neighbour filaments (0-based, i < j)
+        initial_xy     (N_f, N_v, 2)  the seeded, unrelaxed start
+        gamma, B, eps, E_bend, E_coh, E_total, E_initial, fnorm, fmax, mean_tilt   (S,) float64
+        iterations, evaluations                                                    (S,) int64
+        converged                                                                  (S,) bool
+        stop_criterion, stage_criteria                                             (S,) str
+        positions      (S, N_f, N_v, 2) float64   x, y of each minimum (z_n = n l0)
+
+Step k of a task is row k. The durable record of a step is its files in the task directory
+(dump, log, done marker); ``results.h5`` is appended one step at a time (open, write, flush,
+close) and rebuilt from those files if an interruption left it unreadable.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+SCHEMA_VERSION = 1
+FLOAT_FIELDS = ("gamma", "B", "eps", "E_bend", "E_coh", "E_total", "E_initial", "fnorm", "fmax", "mean_tilt")
+INT_FIELDS = ("iterations", "evaluations")
+STR_FIELDS = ("stop_criterion", "stage_criteria")
+STEP_FIELDS = FLOAT_FIELDS + INT_FIELDS + ("converged",) + STR_FIELDS
+_STR = h5py.string_dtype()
+
+
+def create(path: Path, attrs: dict) -> None:
+    """A new, empty results file with the run's attributes."""
+    with h5py.File(path, "w") as f:
+        f.attrs["schema_version"] = SCHEMA_VERSION
+        for k, v in attrs.items():
+            f.attrs[k] = v
+        f.create_group("tasks")
+
+
+def is_readable(path: Path) -> bool:
+    try:
+        with h5py.File(path, "r") as f:
+            return f.attrs.get("schema_version") == SCHEMA_VERSION and "tasks" in f
+    except (OSError, KeyError):
+        return False
+
+
+def add_task(path: Path, name: str, attrs: dict, pairs: np.ndarray, initial_xy: np.ndarray) -> None:
+    """Create the group of a task (no-op if it exists)."""
+    with h5py.File(path, "a") as f:
+        if name in f["tasks"]:
+            return
+        g = f["tasks"].create_group(name)
+        for k, v in attrs.items():
+            g.attrs[k] = v
+        g["pairs"] = np.asarray(pairs, np.int64)
+        g["initial_xy"] = initial_xy
+        nf, nv, _ = initial_xy.shape
+        for k in FLOAT_FIELDS:
+            g.create_dataset(k, (0,), np.float64, maxshape=(None,))
+        for k in INT_FIELDS:
+            g.create_dataset(k, (0,), np.int64, maxshape=(None,))
+        g.create_dataset("converged", (0,), bool, maxshape=(None,))
+        for k in STR_FIELDS:
+            g.create_dataset(k, (0,), _STR, maxshape=(None,))
+        g.create_dataset("positions", (0, nf, nv, 2), np.float64, maxshape=(None, nf, nv, 2),
+                         chunks=(1, nf, nv, 2))
+
+
+def task_progress(path: Path, name: str) -> tuple[int, dict, list[int]]:
+    """Steps stored, the last step's record and the indices of non-converged steps."""
+    with h5py.File(path, "r") as f:
+        g = f["tasks"][name]
+        n = int(g["gamma"].shape[0])
+        last = {k: g[k][n - 1] for k in STEP_FIELDS} if n else {}
+        return n, last, [int(k) for k in np.flatnonzero(~g["converged"][()])]
+
+
+def append_step(path: Path, name: str, index: int, record: dict, xy: np.ndarray) -> None:
+    """Write step ``index`` (must be the next row) of task ``name``."""
+    with h5py.File(path, "a") as f:
+        g = f["tasks"][name]
+        n = g["gamma"].shape[0]
+        if index != n:
+            raise ValueError(f"task {name}: step {index} appended after {n} stored steps")
+        for k in STEP_FIELDS:
+            g[k].resize((n + 1,))
+            g[k][n] = record[k]
+        g["positions"].resize((n + 1,) + g["positions"].shape[1:])
+        g["positions"][n] = xy
+        f.flush()
+
+
+def _read_group(g, positions: bool) -> dict:
+    out = {k: g[k][()] for k in g if positions or k != "positions"}
+    for k in STR_FIELDS:
+        out[k] = np.array([s.decode() if isinstance(s, bytes) else s for s in out[k]], dtype=object)
+    out["attrs"] = dict(g.attrs)
+    return out
+
+
+def read_task(path: Path, name: str, positions: bool = True) -> dict:
+    """All step fields and attributes of one task as numpy arrays."""
+    with h5py.File(path, "r") as f:
+        return _read_group(f["tasks"][name], positions)
+
+
+def read_results(path: str | Path, positions: bool = False) -> dict:
+    """``{"attrs": run attributes, "tasks": {name: fields}}`` of a results file or run
+    directory; positions only if asked."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "results.h5"
+    with h5py.File(path, "r") as f:
+        attrs = dict(f.attrs)
+        tasks = {name: _read_group(g, positions) for name, g in f["tasks"].items()}
+    attrs["versions"] = json.loads(attrs.get("versions", "{}"))
+    return {"attrs": attrs, "tasks": tasks}

@@ -1,0 +1,222 @@
+"""Sweeps end to end: config validation, run directories, results.h5, resume after SIGKILL."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from lmpbundle import reference
+from lmpbundle.config import load_config, parse_config
+from lmpbundle.errors import InputError
+from lmpbundle.lammps_io import read_bundle
+from lmpbundle.model import Model
+from lmpbundle.protocols import richardson
+from lmpbundle.storage import read_results
+from lmpbundle.sweep import execute
+
+TINY = """
+name = "tiny"
+[bundle]
+defects = "5"
+R = 2.0
+length_ratio = 2.0
+l0 = 0.2
+[protocol]
+seeds = [0, 1]
+amplitude = 0.2
+[protocol.gamma]
+start = 1000.0
+stop = 100.0
+steps = 2
+spacing = "log"
+[minimizer]
+etol = 1e-10
+[resources]
+parallel_runs = 2
+"""
+
+
+def _config(tmp_path, text=TINY, name="cfg.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return load_config(p)
+
+
+def test_tiny_sweep_end_to_end(tmp_path):
+    cfg = _config(tmp_path)
+    out = tmp_path / "run"
+    summary = execute(cfg, out, quiet=True)
+    assert not summary.failed and summary.computed_steps == 6
+    res = read_results(out, positions=True)
+    assert set(res["tasks"]) == {"n0", "n1"}
+    assert res["attrs"]["versions"]["lammps"] == "2025.7.22.4.0"
+    assert "numpy" in res["attrs"]["versions"] and "lmpbundle" in res["attrs"]["versions"]
+    for name, t in res["tasks"].items():
+        np.testing.assert_allclose(t["gamma"], [1000.0, np.sqrt(1000.0 * 100.0), 100.0], rtol=1e-12)
+        np.testing.assert_allclose(t["B"], 2 * 1.0 * 2.0**2 / (t["gamma"] * 0.2), rtol=1e-12)
+        assert t["converged"].all(), t["stop_criterion"]
+        assert np.all(t["evaluations"] >= t["iterations"]) and np.all(t["iterations"] > 0)
+        # every stored minimum scores its stored energies in the independent numpy reference
+        for k in range(3):
+            m = Model(B=t["B"][k], eps=1.0, l0=0.2)
+            e = reference.energy(t["positions"][k], t["pairs"], m)
+            assert e.E_bend == pytest.approx(t["E_bend"][k], rel=1e-10)
+            assert e.E_coh == pytest.approx(t["E_coh"][k], rel=1e-10)
+            assert t["E_total"][k] == pytest.approx(t["E_bend"][k] + t["E_coh"][k], rel=1e-12)
+            # the data file of the minimum holds the same positions
+            back = read_bundle(out / "tasks" / name / f"step_{k:04d}.data")
+            np.testing.assert_allclose(back.xy, t["positions"][k], atol=1e-14)
+    for f in ("config.toml", "config.resolved.json", "tasks/n0/deck_0000.in", "tasks/n0/step_0002.dump"):
+        assert (out / f).exists(), f
+    # re-running a finished run computes nothing
+    again = execute(cfg, out, quiet=True)
+    assert again.computed_steps == 0
+    with pytest.raises(InputError, match="different configuration"):
+        execute(_config(tmp_path, TINY.replace("steps = 2", "steps = 3"), "other.toml"), out, quiet=True)
+
+
+RESUME = """
+name = "resume"
+[bundle]
+defects = "5"
+R = 3.0
+length_ratio = 2.0
+[protocol]
+seeds = [1]
+[protocol.gamma]
+start = 20000.0
+stop = 20.0
+steps = 5
+[minimizer]
+etol = 1e-10
+"""
+
+
+def _lmpbundle(*args):
+    return [sys.executable, "-c", "from lmpbundle.cli import main; main()", *args]
+
+
+def _datasets(path):
+    out = {}
+    with h5py.File(path, "r") as f:
+        f.visititems(lambda k, v: out.__setitem__(k, v[()]) if isinstance(v, h5py.Dataset) else None)
+    return out
+
+
+def test_sigkill_then_resume_is_bitwise_identical(tmp_path):
+    cfg_path = tmp_path / "resume.toml"
+    cfg_path.write_text(RESUME)
+    ref, cut = tmp_path / "uninterrupted", tmp_path / "killed"
+    subprocess.run(_lmpbundle("run", str(cfg_path), "--out", str(ref), "--quiet"), check=True)
+
+    proc = subprocess.Popen(_lmpbundle("run", str(cfg_path), "--out", str(cut), "--quiet"))
+    marker = cut / "tasks" / "n1" / "step_0002.done"
+    t0 = time.time()
+    while not marker.exists() and proc.poll() is None and time.time() - t0 < 300:
+        time.sleep(0.01)
+    assert proc.poll() is None, "the sweep finished before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    time.sleep(0.5)                             # LAMMPS dies with its parent (PDEATHSIG)
+    assert not (cut / "tasks" / "n1" / "step_0005.done").exists()
+    done_before = sorted(p.name for p in (cut / "tasks" / "n1").glob("*.done"))
+    assert 3 <= len(done_before) < 6
+
+    subprocess.run(_lmpbundle("run", str(cfg_path), "--out", str(cut), "--quiet"), check=True)
+    # nothing finished was recomputed: the resumed deck starts after the last complete step
+    decks = sorted(p.name for p in (cut / "tasks" / "n1").glob("deck_*.in"))
+    assert decks[0] == "deck_0000.in" and len(decks) == 2
+    assert int(decks[1][5:9]) >= len(done_before)
+    a, b = _datasets(ref / "results.h5"), _datasets(cut / "results.h5")
+    assert a.keys() == b.keys()
+    for k in a:
+        assert np.array_equal(a[k], b[k]), k
+
+
+@pytest.mark.parametrize("edit, field", [
+    ("R = 2.0", "bundle.R", ),
+    ("defects = \"5\"", "bundle.defects"),
+    ("length_ratio = 2.0", "bundle.length_ratio"),
+    ("l0 = 0.2", "bundle.l0"),
+    ("seeds = [0, 1]", "protocol.seeds"),
+    ("amplitude = 0.2", "protocol.amplitude"),
+    ("start = 1000.0", "protocol.gamma.start"),
+    ("steps = 2", "protocol.gamma.steps"),
+    ("spacing = \"log\"", "protocol.gamma.spacing"),
+    ("etol = 1e-10", "minimizer.etol"),
+    ("parallel_runs = 2", "resources.parallel_runs"),
+])
+def test_invalid_values_name_the_field_and_write_nothing(tmp_path, edit, field):
+    bad = {"R = 2.0": "R = -1.0", "defects = \"5\"": "defects = \"6\"", "length_ratio = 2.0": "length_ratio = 0",
+           "l0 = 0.2": "l0 = 2.0", "seeds = [0, 1]": "seeds = [-1]", "amplitude = 0.2": "amplitude = \"big\"",
+           "start = 1000.0": "start = -5.0", "steps = 2": "steps = 2.5", "spacing = \"log\"": "spacing = \"cubic\"",
+           "etol = 1e-10": "etol = 2.0", "parallel_runs = 2": "parallel_runs = 0"}[edit]
+    p = tmp_path / "bad.toml"
+    p.write_text(TINY.replace(edit, bad))
+    out = tmp_path / "never"
+    proc = subprocess.run(_lmpbundle("run", str(p), "--out", str(out)), capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert field in proc.stderr and "allowed" in proc.stderr
+    assert not out.exists()
+
+
+def test_unknown_keys_and_core_budget(tmp_path):
+    with pytest.raises(InputError, match="unknown key 'Radius'.*allowed"):
+        parse_config({"bundle": {"Radius": 3}})
+    with pytest.raises(InputError, match="protocol.gamma.direction"):
+        parse_config({"protocol": {"gamma": {"start": 1.0, "stop": 10.0, "steps": 2, "direction": "down"}}})
+    cfg = _config(tmp_path, TINY.replace("parallel_runs = 2", "parallel_runs = 64"))
+    with pytest.raises(InputError, match="ranks_per_run \\* resources.parallel_runs"):
+        execute(cfg, tmp_path / "no", quiet=True)
+    assert not (tmp_path / "no").exists()
+
+
+def test_non_converged_step_is_flagged_and_the_sweep_goes_on(tmp_path):
+    text = TINY.replace("etol = 1e-10", "etol = 0.0\nftol = 0.0\nmaxeval = 5\npolish = \"none\"")
+    text = text.replace("seeds = [0, 1]", "seeds = [1]")
+    summary = execute(_config(tmp_path, text), tmp_path / "run", quiet=True)
+    assert not summary.failed
+    t = read_results(tmp_path / "run")["tasks"]["n1"]
+    assert len(t["gamma"]) == 3 and not t["converged"].any()
+    assert set(t["stop_criterion"]) <= {"max force evaluations", "max iterations"}
+    assert summary.non_converged == {"n1": [0, 1, 2]}
+
+
+def test_rigid_protocol_straight_filaments_and_l0_scan(tmp_path):
+    text = """
+name = "rigid"
+[bundle]
+defects = "7"
+R = 2.0
+length_ratio = 1.0
+l0 = [0.2, 0.1]
+[protocol]
+kind = "rigid"
+seeds = [0]
+amplitude = 0.1
+[minimizer]
+ftol = 1e-9
+"""
+    summary = execute(_config(tmp_path, text), tmp_path / "run", quiet=True)
+    assert not summary.failed
+    res = read_results(tmp_path / "run", positions=True)
+    assert set(res["tasks"]) == {"l00.2-n0", "l00.1-n0"}
+    for t in res["tasks"].values():
+        xy = t["positions"][0]
+        np.testing.assert_allclose(np.diff(xy, 2, axis=1), 0.0, atol=1e-12)   # straight lines
+        assert t["E_bend"][0] == 0.0 and t["converged"][0]
+        l0 = t["attrs"]["l0"]
+        e = reference.energy(xy, t["pairs"], Model(B=0.0, l0=l0))
+        assert e.E_coh == pytest.approx(t["E_coh"][0], rel=1e-12)
+        assert t["E_coh"][0] < t["E_initial"][0]
+
+
+def test_richardson_removes_a_linear_error():
+    h = np.array([0.4, 0.2, 0.1])
+    assert richardson(h, 3.0 + 2.5 * h) == pytest.approx(3.0, rel=1e-14)
