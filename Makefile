@@ -15,11 +15,7 @@ install: $(BIN)/python
 	$(BIN)/pip install --quiet ".[test]"
 
 demo: install
-	mkdir -p runs/demo
-	cd runs/demo && ../../$(BIN)/lmpbundle build --defect 5 --R 4 --length-ratio 2 --l0 0.2 --seed-n 1 -o bundle.data
-	cd runs/demo && ../../$(BIN)/lmpbundle energy bundle.data --gamma 200 --R 4 --engine reference --json
-	cd runs/demo && ../../$(BIN)/lmpbundle energy bundle.data --gamma 200 --R 4 --engine lammps --json
-	cd runs/demo && ../../$(BIN)/lmpbundle minimize bundle.data --gamma 200 --R 4 --json -o minimum.data
+	$(BIN)/lmpbundle demo --out runs/demo
 
 test: install
 	cd tests && ../$(BIN)/python -m pytest -q -p no:cacheprovider .

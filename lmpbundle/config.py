@@ -210,7 +210,7 @@ def parse_config(data: dict, default_name: str = "run", source_text: str = "") -
         r_d=_numbers("bundle.r_d", b.get("r_d", 0.0), "r_d >= 0 (units of Delta0)", lambda x: x >= 0))
     for R in bundle.R:
         for rd in bundle.r_d:
-            require(rd <= R, "bundle.r_d", rd, f"0 <= r_d <= R = {R:g}")
+            require(rd < R, "bundle.r_d", rd, f"0 <= r_d < R = {R:g}")
     require(not isinstance(defects, tuple) or bundle.r_d == (0.0,), "bundle.r_d", list(bundle.r_d),
             "0 when bundle.defects is a list of positioned disclinations")
     require(defects != "none" or bundle.r_d == (0.0,), "bundle.r_d", list(bundle.r_d), "0 for defects = 'none'")

@@ -220,3 +220,15 @@ ftol = 1e-9
 def test_richardson_removes_a_linear_error():
     h = np.array([0.4, 0.2, 0.1])
     assert richardson(h, 3.0 + 2.5 * h) == pytest.approx(3.0, rel=1e-14)
+
+
+def test_every_example_config_is_valid():
+    examples = sorted((Path(__file__).parent.parent / "examples").glob("*.toml"))
+    assert len(examples) == 8
+    tasks = {p.stem: len(load_config(p).tasks()) for p in examples}
+    assert tasks["fivefold-sweeps-paper"] == 7 and tasks["sevenfold-sweeps-paper"] == 5
+    assert tasks["sevenfold-rigid-paper"] == 2 * 7 * 6 and tasks["fivefold-offcentre-paper"] == 10
+    five = load_config(Path(__file__).parent.parent / "examples" / "fivefold-sweeps-paper.toml")
+    g = five.protocol.gamma.values
+    assert len(g) == 51 and g[0] == 25000.0 and g[-1] == pytest.approx(0.25, rel=1e-12)
+    np.testing.assert_allclose(np.diff(np.log(g)), np.log(1e-5) / 50, rtol=1e-10)
