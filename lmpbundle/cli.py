@@ -1,4 +1,4 @@
-"""Command-line interface: ``lmpbundle build | energy | minimize | run | demo``."""
+"""Command-line interface: ``lmpbundle build | energy | minimize | run | demo | stability | filvk``."""
 
 from __future__ import annotations
 
@@ -188,6 +188,83 @@ def demo(out, quiet):
                        + ", ".join(str(p) for p in figures))
     except InputError as exc:
         _fail(exc)
+
+
+@main.command()
+@click.option("--defect", type=click.Choice(["5", "7"]), required=True, help="Disclination: s = +pi/3 or -pi/3.")
+@click.option("--mode", type=str, required=True, help="splay (radial) or torsion (azimuthal).")
+@click.option("--kR-min", "kR_min", type=float, default=0.05, show_default=True)
+@click.option("--kR-max", "kR_max", type=float, default=60.0, show_default=True)
+@click.option("--points", type=int, default=120, show_default=True, help="Log-spaced kR values.")
+@click.option("--nu", type=float, default=1 / 3, show_default=True, help="2D Poisson ratio (-1 < nu < 1).")
+@click.option("--resolution", type=int, default=64, show_default=True, help="Chebyshev nodes in t = ln r.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+@click.option("--plot", type=click.Path(path_type=Path), default=None,
+              help="Draw the stability map of both defects (both modes) to FILE (.png/.pdf).")
+def stability(defect, mode, kR_min, kR_max, points, nu, resolution, as_json, plot):
+    """Continuum linear stability: gamma_c(kR) of the splay or torsional mode."""
+    from .continuum import MODES, Grid, stability_curve, validate
+
+    try:
+        validate(mode, nu)
+        grid = Grid(resolution)
+        curve = stability_curve(mode, defect, kR_min, kR_max, points, nu, grid)
+        if plot is not None:
+            from .plots import plot_stability_map
+
+            curves = [curve if (m, d) == (mode, defect) else stability_curve(m, d, kR_min, kR_max, points, nu, grid)
+                      for m in MODES for d in ("5", "7")]
+            plot_stability_map(curves, plot)
+    except InputError as exc:
+        _fail(exc)
+    out = curve.as_dict()
+    if as_json:
+        click.echo(json.dumps(out))
+    else:
+        m = out["min"]
+        click.echo(f"{defect}-fold {mode}, nu = {nu:.4g}: " + (
+            f"minimum gamma_c = {m['gamma_c']:.6g} at kR = {m['kR']:.6g}" if m else "never unstable in this kR range"))
+        for a, b in out["stable_ranges"]:
+            click.echo(f"  no instability for {a:.4g} <= kR <= {b:.4g}")
+
+
+@main.command()
+@click.option("--diameter", default=None, help='Filament diameter d, e.g. "1.4 nm".')
+@click.option("--radius", default=None, help='Bundle radius R, e.g. "10 nm".')
+@click.option("--bending", default=None, help='Bending stiffness B, e.g. "4e-26 J*m".')
+@click.option("--cohesion", default=None, help='Cohesion per length eps, e.g. "0.8 eV/nm".')
+@click.option("--range", "range_", default=None, help='Cohesive range sigma, e.g. "0.2 nm".')
+@click.option("--json", "as_json", is_flag=True)
+def filvk(diameter, radius, bending, cohesion, range_, as_json):
+    """Estimate gamma ~ (eps/sigma^2) R^2 d^2 / B, and print the table of material classes."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from .materials import MACROSCOPIC_NOTE, MATERIALS, filvk as estimate
+
+    given = [diameter, radius, bending, cohesion, range_]
+    try:
+        if any(v is not None for v in given) and not all(v is not None for v in given):
+            raise InputError("give all of --diameter --radius --bending --cohesion --range, or none (table only)")
+        gamma = estimate(*given) if diameter is not None else None
+        table = [{"class": m.name, "gamma_min": m.gamma_range()[0], "gamma_max": m.gamma_range()[1],
+                  "diameter": m.diameter, "radius": m.radius, "bending": m.bending, "cohesion": m.cohesion,
+                  "range": m.range_, "note": m.note} for m in MATERIALS]
+    except InputError as exc:
+        _fail(exc)
+    if as_json:
+        click.echo(json.dumps({"gamma": gamma, "materials": table, "macroscopic": MACROSCOPIC_NOTE}))
+        return
+    if gamma is not None:
+        click.echo(f"gamma = {gamma:.4g}")
+    t = Table(title="fil-vK number of material classes (order of magnitude)")
+    for col in ("class", "gamma", "d", "R", "B", "eps", "sigma"):
+        t.add_column(col)
+    for row in table:
+        t.add_row(row["class"], f"{row['gamma_min']:.2g} - {row['gamma_max']:.2g}",
+                  *[" - ".join(row[k]) for k in ("diameter", "radius", "bending", "cohesion", "range")])
+    Console().print(t)
+    click.echo(MACROSCOPIC_NOTE)
 
 
 if __name__ == "__main__":

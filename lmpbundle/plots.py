@@ -60,3 +60,38 @@ def plot_run(run_dir: str | Path, out_dir: str | Path | None = None) -> list[Pat
     out_dir = Path(out_dir) if out_dir is not None else run_dir / "figures"
     results = read_results(run_dir)
     return plot_energy_tilt(results, out_dir)
+
+
+def plot_stability_map(curves: list, path: str | Path) -> list[Path]:
+    """gamma_c(kR) of both defects for each mode, the unstable region (gamma > gamma_c) shaded.
+    ``curves``: :class:`lmpbundle.continuum.StabilityCurve` objects; writes PATH (and its PDF
+    or PNG twin)."""
+    path = Path(path)
+    modes = sorted({c.mode for c in curves}, key=["splay", "torsion"].index)
+    fig, axes = plt.subplots(1, len(modes), figsize=(5 * len(modes), 4), squeeze=False)
+    colours = {"5": "tab:blue", "7": "tab:red"}
+    for ax, mode in zip(axes[0], modes):
+        top = max([np.nanmax(c.gamma_c) for c in curves if c.mode == mode and np.isfinite(c.gamma_c).any()],
+                  default=1.0) * 3
+        for c in (c for c in curves if c.mode == mode):
+            g = c.gamma_c
+            label = f"{c.defect}-fold (s = {'+' if c.defect == '5' else '-'}$\\pi/3$)"
+            ax.plot(c.kR, g, color=colours.get(c.defect, "k"), label=label)
+            ax.fill_between(c.kR, np.where(np.isfinite(g), g, top), top, where=np.isfinite(g),
+                            color=colours.get(c.defect, "k"), alpha=0.15)
+            if c.minimum is not None:
+                ax.plot(*c.minimum, "o", color=colours.get(c.defect, "k"))
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlim(min(c.kR[0] for c in curves), max(c.kR[-1] for c in curves))
+        ax.set_ylim(top=top)
+        ax.set_xlabel(r"wavenumber $kR$")
+        ax.set_ylabel(r"critical fil-vK number $\gamma_c$")
+        ax.set_title(f"{mode} mode, $\\nu$ = {curves[0].nu:.3g} (shaded: unstable)")
+        ax.legend(fontsize=8)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    paths = [path] + [path.with_suffix(s) for s in (".png", ".pdf") if s != path.suffix]
+    for p in paths:
+        fig.savefig(p, dpi=150, bbox_inches="tight")
+    plt.close(fig)
+    return paths
