@@ -19,3 +19,125 @@ def mean_tilt(xy: np.ndarray, l0: float) -> float:
     """<theta>: mean over all segments of the angle between T_{i,n} and z."""
     d = np.linalg.norm(np.diff(xy, axis=1), axis=-1)
     return float(np.mean(np.arctan2(d, l0)))
+
+
+def vertex_tangents(xy: np.ndarray, l0: float) -> np.ndarray:
+    """Unit 3D tangents at the vertices (N_f, N_v, 3): central differences inside, one-sided
+    at the ends."""
+    d = np.gradient(xy, l0, axis=1)
+    t = np.concatenate([d, np.ones(d.shape[:-1] + (1,))], axis=-1)
+    return t / np.linalg.norm(t, axis=-1, keepdims=True)
+
+
+def centreline(xy: np.ndarray) -> np.ndarray:
+    """Mean x, y of all filaments at each layer (N_v, 2)."""
+    return xy.mean(axis=0)
+
+
+def mean_dtheta(xy: np.ndarray, l0: float) -> float:
+    """<delta theta>: mean angle between each segment and the centreline's segment there."""
+    T = tangents(xy, l0)
+    Tc = tangents(centreline(xy)[None], l0)[0]
+    return float(np.mean(np.arccos(np.clip(np.einsum("fnk,nk->fn", T, Tc), -1.0, 1.0))))
+
+
+def tilt_profile(xy: np.ndarray, l0: float) -> tuple[np.ndarray, np.ndarray]:
+    """theta(r): each filament's mean distance from the centreline and its mean tilt angle."""
+    r = np.linalg.norm(xy - centreline(xy)[None], axis=-1).mean(axis=1)
+    theta = np.arctan2(np.linalg.norm(np.diff(xy, axis=1), axis=-1), l0).mean(axis=1)
+    return r, theta
+
+
+def twist_rate(xy: np.ndarray, l0: float) -> np.ndarray:
+    """Mean azimuthal tilt about the centreline per segment, (N_v - 1,), in radians per unit
+    length times radius: sum_i r_i t_phi,i / sum_i r_i^2 (the rotation rate dphi/dz of a rigid
+    twist). Positive: right-handed about +z."""
+    rel = xy - centreline(xy)[None]
+    mid = 0.5 * (rel[:, 1:] + rel[:, :-1])
+    d = np.diff(rel, axis=1) / l0
+    cross = mid[..., 0] * d[..., 1] - mid[..., 1] * d[..., 0]          # r t_phi
+    return cross.sum(axis=0) / np.maximum((mid**2).sum(axis=(0, 2)), 1e-300)
+
+
+def twist_reversals(xy: np.ndarray, l0: float, threshold: float = 0.05) -> int:
+    """Number of sign changes of the twist rate along z, ignoring layers where its magnitude is
+    below ``threshold`` times its maximum (nodes of the pattern)."""
+    w = twist_rate(xy, l0)
+    big = np.abs(w) > threshold * np.abs(w).max() if np.abs(w).max() > 0 else np.zeros(len(w), bool)
+    s = np.sign(w[big])
+    return int(np.sum(s[1:] != s[:-1]))
+
+
+def centreline_curvature(xy: np.ndarray, l0: float) -> np.ndarray:
+    """Curvature kappa_c(z_n) of the 3D centreline (c_x(z), c_y(z), z) at each layer, by
+    second-order finite differences: |c' x c''| / |c'|^3."""
+    c = centreline(xy)
+    d1 = np.gradient(c, l0, axis=0)
+    d2 = np.gradient(d1, l0, axis=0)
+    v1 = np.concatenate([d1, np.ones((len(c), 1))], axis=1)
+    v2 = np.concatenate([d2, np.zeros((len(c), 1))], axis=1)
+    return np.linalg.norm(np.cross(v1, v2), axis=1) / np.linalg.norm(v1, axis=1) ** 3
+
+
+def layer_keff(points: np.ndarray, tangents3d: np.ndarray) -> tuple[np.ndarray, float]:
+    """K_eff of one layer (SPEC section 5) and the layer total.
+
+    Delaunay triangulation of the layer's points; each edge (a, b) gets the closest-contact
+    length |Delta_perp| = |Delta - t (Delta . t)| (Delta the in-plane separation as a 3D vector,
+    t a unit tangent), made symmetric as the mean of the values with t_a and with t_b. Triangle
+    angles psi from the corrected lengths (law of cosines), areas by Heron's formula;
+    K = 3 (2 pi - sum psi) / A at interior vertices, A the summed area of the vertex's faces.
+    Boundary vertices (on the convex hull) get NaN. The total is the summed angle deficit of
+    the interior vertices (the integral of K_eff over the layer).
+    """
+    from scipy.spatial import Delaunay
+
+    n = len(points)
+    tri = Delaunay(points)
+    simp = tri.simplices
+    boundary = np.zeros(n, bool)
+    boundary[np.unique(tri.convex_hull)] = True
+
+    def length(a, b):
+        delta = np.concatenate([points[b] - points[a], np.zeros((len(a), 1))], axis=1)
+        perp = lambda t: np.linalg.norm(delta - t * np.einsum("ek,ek->e", delta, t)[:, None], axis=1)  # noqa: E731
+        return 0.5 * (perp(tangents3d[a]) + perp(tangents3d[b]))
+
+    i, j, k = simp.T
+    a, b, c = length(j, k), length(k, i), length(i, j)          # opposite vertices i, j, k
+    ang_i = np.arccos(np.clip((b**2 + c**2 - a**2) / (2 * b * c), -1, 1))
+    ang_j = np.arccos(np.clip((c**2 + a**2 - b**2) / (2 * c * a), -1, 1))
+    ang_k = np.pi - ang_i - ang_j
+    s = 0.5 * (a + b + c)
+    area = np.sqrt(np.maximum(s * (s - a) * (s - b) * (s - c), 0.0))
+    angle_sum = np.bincount(simp.ravel(), np.stack([ang_i, ang_j, ang_k], axis=1).ravel(), n)
+    area_sum = np.bincount(simp.ravel(), np.repeat(area, 3), n)
+    deficit = 2 * np.pi - angle_sum
+    K = np.where(boundary, np.nan, 3 * deficit / np.where(area_sum > 0, area_sum, np.nan))
+    return K, float(deficit[~boundary].sum())
+
+
+def keff(xy: np.ndarray, l0: float) -> tuple[np.ndarray, np.ndarray]:
+    """K_eff per filament per layer (N_f, N_v; NaN at boundary vertices) and the layer totals
+    (N_v,). Loops over layers (one Delaunay each); the work per layer is vectorised."""
+    T = vertex_tangents(xy, l0)
+    out = np.empty(xy.shape[:2])
+    totals = np.empty(xy.shape[1])
+    for n in range(xy.shape[1]):
+        out[:, n], totals[n] = layer_keff(xy[:, n], T[:, n])
+    return out, totals
+
+
+def summary(xy: np.ndarray, l0: float) -> dict:
+    """The observables of one configuration (angles in degrees), as ``lmpbundle analyze``
+    prints them."""
+    K, totals = keff(xy, l0)
+    mid = K[:, xy.shape[1] // 2]
+    kappa = centreline_curvature(xy, l0)
+    return {"mean_tilt_deg": float(np.degrees(mean_tilt(xy, l0))),
+            "mean_dtheta_deg": float(np.degrees(mean_dtheta(xy, l0))),
+            "reversals": twist_reversals(xy, l0),
+            "centreline_curvature": float(kappa.mean()),
+            "centreline_curvature_max": float(kappa.max()),
+            "keff_layer_total": [float(v) for v in totals],
+            "keff_mid": [None if np.isnan(v) else float(v) for v in mid]}

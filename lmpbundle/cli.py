@@ -191,6 +191,27 @@ def demo(out, quiet):
 
 
 @main.command()
+@click.argument("data", type=click.Path(path_type=Path))
+@click.option("--topology", type=click.Path(path_type=Path), default=None,
+              help="Topology file (default: the data file's stem + .topology).")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def analyze(data, topology, as_json):
+    """Observables of one configuration: tilt, reversals, centreline curvature, K_eff."""
+    from .analysis import summary
+
+    try:
+        bundle = read_bundle(data, topology)
+    except InputError as exc:
+        _fail(exc)
+    out = summary(bundle.xy, bundle.l0)
+    if as_json:
+        click.echo(json.dumps(out))
+    else:
+        for k in ("mean_tilt_deg", "mean_dtheta_deg", "reversals", "centreline_curvature"):
+            click.echo(f"{k} = {out[k]}")
+
+
+@main.command()
 @click.option("--defect", type=click.Choice(["5", "7"]), required=True, help="Disclination: s = +pi/3 or -pi/3.")
 @click.option("--mode", type=str, required=True, help="splay (radial) or torsion (azimuthal).")
 @click.option("--kR-min", "kR_min", type=float, default=0.05, show_default=True)

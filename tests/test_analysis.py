@@ -1,0 +1,108 @@
+"""Observables with answers fixed by geometry: tilt, K_eff, reversals, centreline curvature."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from lmpbundle import analysis as an
+from lmpbundle.bundle import apply_seed, extrude
+from lmpbundle.crosssection import disclination, hexagonal_disk
+from lmpbundle.lammps_io import write_bundle
+
+
+def _rotated(cs, R, omega, length_ratio=1.0, l0=0.2):
+    b = extrude(cs, R, length_ratio, l0)
+    phi = omega * b.z
+    c, s = np.cos(phi)[None], np.sin(phi)[None]
+    x, y = b.xy[..., 0], b.xy[..., 1]
+    return b.with_xy(np.stack([c * x - s * y, s * x + c * y], axis=-1))
+
+
+def test_rigid_uniform_tilt_gives_its_angle_and_zero_keff():
+    cs = disclination(4, "5")
+    b = extrude(cs, 4, 2.0, 0.2)
+    slope = np.array([0.3, -0.1])
+    xy = b.xy + b.z[None, :, None] * slope[None, None, :]
+    assert an.mean_tilt(xy, 0.2) == pytest.approx(np.arctan(np.hypot(*slope)), rel=1e-13)
+    assert an.mean_dtheta(xy, 0.2) == pytest.approx(0.0, abs=1e-7)
+    K, totals = an.keff(xy, 0.2)
+    # the projection along a common tangent is an affine map of the (flat) layer: K_eff = 0
+    np.testing.assert_allclose(K[~np.isnan(K)], 0.0, atol=1e-9)
+    np.testing.assert_allclose(totals, 0.0, atol=1e-9)
+
+
+def test_parallel_bundle_has_zero_keff_at_every_interior_vertex():
+    cs = hexagonal_disk(5)
+    K, totals = an.keff(extrude(cs, 5, 1.0, 0.2).xy, 0.2)
+    interior = ~np.isnan(K)
+    assert interior.sum() > 0.5 * K.size
+    np.testing.assert_allclose(K[interior], 0.0, atol=1e-10)
+    np.testing.assert_allclose(totals, 0.0, atol=1e-10)
+
+
+def test_uniform_double_twist_keff_approaches_three_omega_squared():
+    R = 10
+    cs = hexagonal_disk(R)
+    r = np.linalg.norm(cs.positions, axis=1)
+    errors = []
+    for omega in (0.02, 0.01, 0.005):
+        b = _rotated(cs, R, omega)
+        K, _ = an.keff(b.xy, b.l0)
+        inner = K[r < R / 2, b.n_layers // 2]
+        errors.append(np.max(np.abs(inner / (3 * omega**2) - 1)))
+    assert errors[-1] < 3e-3
+    assert errors[0] > errors[1] > errors[2]          # converges as Omega R -> 0
+
+
+def test_counter_twist_pattern_has_negative_keff_between_the_domains():
+    R = 10
+    cs = hexagonal_disk(R)
+    b = extrude(cs, R, 1.0, 0.2)
+    x, y = cs.positions.T
+    tm, dt = 0.1, 0.2
+    tx = tm + dt * (0.25 - y**2 / R**2)
+    ty = dt * x * y / R**2
+    xy = b.xy + b.z[None, :, None] * np.stack([tx, ty], axis=-1)[:, None, :]
+    K, _ = an.keff(xy, 0.2)
+    mid = K[:, b.n_layers // 2]
+    between = (np.abs(y) < 1.5) & (np.abs(x) < 3)
+    assert np.all(mid[between] < 0)
+    # continuum formula: K = (1/2)[d_xx(ty^2) + d_yy(tx^2) - 2 d_xy(tx ty)] at the centre
+    # tx ty = dt x y (tm + dt (1/4 - y^2/R^2)) / R^2 -> d_xy at 0 = dt (tm + dt/4) / R^2
+    # tx^2 -> d_yy at 0 = 2 (-2 dt / R^2)(tm + dt/4);  ty^2 -> d_xx = 0 at y = 0
+    k0 = 0.5 * (-4 * dt / R**2 * (tm + dt / 4) - 2 * dt * (tm + dt / 4) / R**2)
+    centre = np.argmin(np.hypot(x, y))
+    assert mid[centre] == pytest.approx(k0, rel=0.05)
+
+
+@pytest.mark.parametrize("n", [0, 1, 2, 3, 5])
+def test_seeds_with_n_reversals_are_counted_as_n(n):
+    b = apply_seed(extrude(disclination(5, "5"), 5, 8.0, 0.2), 5, n, 0.2)
+    assert an.twist_reversals(b.xy, b.l0) == n
+
+
+def test_centreline_curvature_of_a_bent_bundle():
+    cs = hexagonal_disk(3)
+    b = extrude(cs, 3, 4.0, 0.1)
+    kappa = 0.02
+    z = b.z - b.length / 2
+    bend = np.sqrt(1 / kappa**2 - z**2) - 1 / kappa          # an arc of radius 1/kappa in x-z
+    xy = b.xy + np.stack([bend, 0 * bend], axis=-1)[None]
+    k = an.centreline_curvature(xy, b.l0)
+    np.testing.assert_allclose(k[2:-2], kappa, rtol=1e-4)
+
+
+def test_analyze_cli_json(tmp_path):
+    b = apply_seed(extrude(disclination(3, "5"), 3, 2.0, 0.2), 3, 1, 0.2)
+    write_bundle(b, tmp_path / "b.data")
+    proc = subprocess.run([sys.executable, "-c", "from lmpbundle.cli import main; main()", "analyze",
+                           str(tmp_path / "b.data"), "--json"], capture_output=True, text=True, check=True)
+    out = json.loads(proc.stdout)
+    assert out["reversals"] == 1
+    assert out["mean_tilt_deg"] == pytest.approx(np.degrees(an.mean_tilt(b.xy, 0.2)), rel=1e-12)
+    assert len(out["keff_layer_total"]) == b.n_layers and len(out["keff_mid"]) == b.n_filaments
+    boundary = disclination(3, "5").boundary_mask()
+    assert all(out["keff_mid"][i] is None for i in np.flatnonzero(boundary))
