@@ -77,6 +77,13 @@ def test_tiny_sweep_end_to_end(tmp_path):
     # re-running a finished run computes nothing
     again = execute(cfg, out, quiet=True)
     assert again.computed_steps == 0
+    # a results file left unreadable (killed mid-write) is rebuilt from the step files
+    before = _datasets(out / "results.h5")
+    (out / "results.h5").write_bytes(b"\x89HDF garbage")
+    rebuilt = execute(cfg, out, quiet=True)
+    assert rebuilt.computed_steps == 0
+    after = _datasets(out / "results.h5")
+    assert before.keys() == after.keys() and all(np.array_equal(before[k], after[k]) for k in before)
     with pytest.raises(InputError, match="different configuration"):
         execute(_config(tmp_path, TINY.replace("steps = 2", "steps = 3"), "other.toml"), out, quiet=True)
 
