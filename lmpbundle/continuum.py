@@ -195,17 +195,8 @@ def stability_curve(mode: str, defect: str, kR_min: float = 0.05, kR_max: float 
             minimum = (float(res.x), float(res.fun))
         else:
             minimum = (float(ks[i]), float(g[i]))            # at the edge of the range
-    stable = np.isnan(g)
-    ranges, start = [], None
-    for k, st in zip(ks, stable):
-        if st and start is None:
-            start = k
-        if not st and start is not None:
-            ranges.append((start, prev))
-            start = None
-        prev = k
-    if start is not None:
-        ranges.append((start, ks[-1]))
+    edges = np.diff(np.concatenate([[0], np.isnan(g).astype(int), [0]]))   # runs of "never unstable"
+    ranges = [(ks[a], ks[b - 1]) for a, b in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1))]
     return StabilityCurve(mode, str(defect), float(nu), ks, g, minimum, ranges)
 
 

@@ -26,10 +26,9 @@ import json
 import os
 import re
 import shutil
-import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
 
@@ -40,10 +39,11 @@ from rich.table import Table
 
 from . import __version__, storage
 from .analysis import mean_tilt
+from .bundle import Bundle
 from .config import RunConfig, Task
 from .decks import SweepStep, communication_cutoff, render_sweep_deck
 from .errors import InputError, require
-from .lammps_io import format_dump_frame, read_dump_positions, topology_path, write_bundle
+from .lammps_io import format_dump_frame, read_dump_positions, write_bundle
 from .model import Model
 from .protocols import bending_values, initial_bundle, minimize_rigid
 from .runner import LammpsError, parse_minimization, parse_result, run_deck
@@ -69,6 +69,7 @@ class TaskState:
     task: Task
     directory: Path
     n_total: int
+    seed: Bundle | None = None       # the seeded start
     n_stored: int = 0
     status: str = "pending"          # pending, running, done, failed
     error: str = ""
@@ -161,7 +162,7 @@ def _initialise(run: RunDirectory) -> list[TaskState]:
             os.replace(d / "initial.tmp.topology", d / "initial.topology")
             os.replace(d / "initial.tmp.data", d / "initial.data")
         storage.add_task(run.results, task.name, _task_attrs(cfg, task, bundle), bundle.pairs, bundle.xy)
-        st = TaskState(task, d, len(cfg.protocol.gamma.values))
+        st = TaskState(task, d, len(cfg.protocol.gamma.values), bundle)
         st.n_stored, st.last, st.non_converged = storage.task_progress(run.results, task.name)
         states.append(st)
     return states
@@ -226,7 +227,7 @@ def _run_sweep_task(run: RunDirectory, state: TaskState) -> None:
     start = state.n_stored
     gammas = cfg.protocol.gamma.values
     Bs = bending_values(cfg, task)
-    seed = initial_bundle(cfg, task)
+    seed = state.seed
     if start == 0:
         data = "initial.data"
     else:                                       # resume from the stored minimum, all digits
@@ -256,7 +257,7 @@ def _run_sweep_task(run: RunDirectory, state: TaskState) -> None:
 def _run_rigid_task(run: RunDirectory, state: TaskState) -> None:
     """One rigid-filament minimisation (scipy on the reference); writes the step files."""
     cfg, d = run.config, state.directory
-    seed = initial_bundle(cfg, state.task)
+    seed = state.seed
     res = minimize_rigid(seed, cfg.model.eps, cfg.minimizer)
     name = _step_name(0)
     out = seed.with_xy(res.xy)
@@ -351,11 +352,9 @@ def execute(config: RunConfig, root: str | Path, force: bool = False, quiet: boo
         worker = _run_rigid_task if config.protocol.kind == "rigid" else _run_sweep_task
         pending = [s for s in states if s.status != "done"]
         futures: dict[str, Future] = {}
-        lock = threading.Lock()
 
         def launch(s: TaskState):
-            with lock:
-                s.status = "running"
+            s.status = "running"
             worker(run, s)
 
         with display.progress, ThreadPoolExecutor(max_workers=res.parallel_runs) as pool:
