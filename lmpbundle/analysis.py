@@ -79,42 +79,77 @@ def centreline_curvature(xy: np.ndarray, l0: float) -> np.ndarray:
     return np.linalg.norm(np.cross(v1, v2), axis=1) / np.linalg.norm(v1, axis=1) ** 3
 
 
-def layer_keff(points: np.ndarray, tangents3d: np.ndarray) -> tuple[np.ndarray, float]:
-    """K_eff of one layer (SPEC section 5) and the layer total.
-
-    Delaunay triangulation of the layer's points; each edge (a, b) gets the closest-contact
-    length |Delta_perp| = |Delta - t (Delta . t)| (Delta the in-plane separation as a 3D vector,
-    t a unit tangent), made symmetric as the mean of the values with t_a and with t_b. Triangle
-    angles psi from the corrected lengths (law of cosines), areas by Heron's formula;
-    K = 3 (2 pi - sum psi) / A at interior vertices, A the summed area of the vertex's faces.
-    Boundary vertices (on the convex hull) get NaN. The total is the summed angle deficit of
-    the interior vertices (the integral of K_eff over the layer).
-    """
+def layer_triangulation(points: np.ndarray):
+    """Delaunay triangulation of a layer's points (scipy) and the mask of its hull vertices."""
     from scipy.spatial import Delaunay
 
-    n = len(points)
     tri = Delaunay(points)
-    simp = tri.simplices
-    boundary = np.zeros(n, bool)
+    boundary = np.zeros(len(points), bool)
     boundary[np.unique(tri.convex_hull)] = True
+    return tri, boundary
 
-    def length(a, b):
-        delta = np.concatenate([points[b] - points[a], np.zeros((len(a), 1))], axis=1)
-        perp = lambda t: np.linalg.norm(delta - t * np.einsum("ek,ek->e", delta, t)[:, None], axis=1)  # noqa: E731
-        return 0.5 * (perp(tangents3d[a]) + perp(tangents3d[b]))
 
-    i, j, k = simp.T
-    a, b, c = length(j, k), length(k, i), length(i, j)          # opposite vertices i, j, k
+def contact_lengths(points: np.ndarray, tangents3d: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Closest-contact length of the edges (a, b) of a layer: |Delta_perp| = |Delta - t (Delta . t)|
+    with Delta the in-plane separation as a 3D vector and t a unit tangent, made symmetric as the
+    mean of the values with t_a and with t_b."""
+    delta = np.concatenate([points[b] - points[a], np.zeros((len(a), 1))], axis=1)
+
+    def perp(t):
+        return np.linalg.norm(delta - t * np.einsum("ek,ek->e", delta, t)[:, None], axis=1)
+
+    return 0.5 * (perp(tangents3d[a]) + perp(tangents3d[b]))
+
+
+def angle_deficit_curvature(simplices: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray,
+                            n: int, boundary: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """K = 3 (2 pi - sum psi) / A per vertex of a triangle mesh given only its side lengths
+    (a, b, c opposite the vertices of each simplex; law of cosines, Heron's areas), NaN on the
+    boundary; also the angle deficits (2 pi - sum psi)."""
     ang_i = np.arccos(np.clip((b**2 + c**2 - a**2) / (2 * b * c), -1, 1))
     ang_j = np.arccos(np.clip((c**2 + a**2 - b**2) / (2 * c * a), -1, 1))
     ang_k = np.pi - ang_i - ang_j
     s = 0.5 * (a + b + c)
     area = np.sqrt(np.maximum(s * (s - a) * (s - b) * (s - c), 0.0))
-    angle_sum = np.bincount(simp.ravel(), np.stack([ang_i, ang_j, ang_k], axis=1).ravel(), n)
-    area_sum = np.bincount(simp.ravel(), np.repeat(area, 3), n)
+    angle_sum = np.bincount(simplices.ravel(), np.stack([ang_i, ang_j, ang_k], axis=1).ravel(), n)
+    area_sum = np.bincount(simplices.ravel(), np.repeat(area, 3), n)
     deficit = 2 * np.pi - angle_sum
     K = np.where(boundary, np.nan, 3 * deficit / np.where(area_sum > 0, area_sum, np.nan))
+    return K, deficit
+
+
+def layer_keff(points: np.ndarray, tangents3d: np.ndarray) -> tuple[np.ndarray, float]:
+    """K_eff of one layer (SPEC section 5) and the layer total.
+
+    Delaunay triangulation of the layer's points; each edge gets its closest-contact length
+    (:func:`contact_lengths`: the mean of |Delta_perp| with the tangents of both ends). Triangle
+    angles psi from the corrected lengths, K = 3 (2 pi - sum psi) / A at interior vertices, A
+    the summed area of the vertex's faces. Boundary vertices (on the convex hull) get NaN. The
+    total is the summed angle deficit of the interior vertices (the integral of K_eff / 3 over
+    the layer, i.e. the integrated Gaussian curvature).
+    """
+    tri, boundary = layer_triangulation(points)
+    simp = tri.simplices
+    i, j, k = simp.T
+    a, b, c = (contact_lengths(points, tangents3d, *e) for e in ((j, k), (k, i), (i, j)))
+    K, deficit = angle_deficit_curvature(simp, a, b, c, len(points), boundary)
     return K, float(deficit[~boundary].sum())
+
+
+def layer_twist_splay(points: np.ndarray, t_perp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Double-twist density d_x t_y - d_y t_x and splay density d_x t_x + d_y t_y at the points
+    of one layer, from the in-plane tangent components ``t_perp`` (N, 2): a C1 cubic interpolant
+    on the layer's Delaunay triangulation (matplotlib.tri, ``kind="geom"`` vertex gradients,
+    exact for linear fields). Uniform double twist t = Omega r phi_hat gives 2 Omega."""
+    import matplotlib.tri as mtri
+
+    tri, _ = layer_triangulation(points)
+    triang = mtri.Triangulation(points[:, 0], points[:, 1], tri.simplices)
+    gx = mtri.CubicTriInterpolator(triang, t_perp[:, 0], kind="geom").gradient(points[:, 0], points[:, 1])
+    gy = mtri.CubicTriInterpolator(triang, t_perp[:, 1], kind="geom").gradient(points[:, 0], points[:, 1])
+    dxtx, dytx = (np.asarray(v, float) for v in gx)
+    dxty, dyty = (np.asarray(v, float) for v in gy)
+    return dxty - dytx, dxtx + dyty
 
 
 def keff(xy: np.ndarray, l0: float) -> tuple[np.ndarray, np.ndarray]:
@@ -126,6 +161,38 @@ def keff(xy: np.ndarray, l0: float) -> tuple[np.ndarray, np.ndarray]:
     for n in range(xy.shape[1]):
         out[:, n], totals[n] = layer_keff(xy[:, n], T[:, n])
     return out, totals
+
+
+def twist_splay(xy: np.ndarray, l0: float, layers) -> tuple[np.ndarray, np.ndarray]:
+    """Double-twist and splay densities (N_f, len(layers)) at the given layers."""
+    T = vertex_tangents(xy, l0)
+    out = [layer_twist_splay(xy[:, n], T[:, n, :2]) for n in layers]
+    return np.stack([o[0] for o in out], axis=1), np.stack([o[1] for o in out], axis=1)
+
+
+def map_layers(n_layers: int, count: int = 3) -> np.ndarray:
+    """Layer indices of the cross-section maps: ``count`` evenly spaced interior heights
+    (quarter, middle, three quarters for 3); the middle layer N_v // 2 is always one."""
+    q = np.rint(np.arange(1, count + 1) * (n_layers - 1) / (count + 1)).astype(int)
+    q[count // 2] = n_layers // 2
+    return np.unique(q)
+
+
+def observables(xy: np.ndarray, l0: float, layers=None) -> dict:
+    """Every per-configuration observable as arrays (radians, units of Delta0): the record one
+    minimum gets under ``/analysis`` in results.h5. ``layers``: map heights (default
+    :func:`map_layers`)."""
+    layers = map_layers(xy.shape[1]) if layers is None else np.asarray(layers, int)
+    K, totals = keff(xy, l0)
+    r, theta = tilt_profile(xy, l0)
+    dtw, spl = twist_splay(xy, l0, layers)
+    kappa = centreline_curvature(xy, l0)
+    return {"mean_tilt": mean_tilt(xy, l0), "mean_dtheta": mean_dtheta(xy, l0),
+            "reversals": twist_reversals(xy, l0), "twist_rate": twist_rate(xy, l0),
+            "radius": r, "theta_r": theta, "kappa_c": kappa,
+            "kappa_c_mean": float(kappa.mean()), "kappa_c_max": float(kappa.max()),
+            "keff_layer_total": totals, "keff_mid": K[:, xy.shape[1] // 2],
+            "keff_maps": K[:, layers], "double_twist_maps": dtw, "splay_maps": spl, "map_layers": layers}
 
 
 def summary(xy: np.ndarray, l0: float) -> dict:

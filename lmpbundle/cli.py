@@ -1,4 +1,4 @@
-"""Command-line interface: ``lmpbundle build | energy | minimize | run | demo | stability | filvk``."""
+"""Command-line interface: ``lmpbundle build | energy | minimize | run | demo | analyze | plot | stability | filvk``."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ import tempfile
 from pathlib import Path
 
 import click
+import numpy as np
 
 from . import __version__
 from .bundle import apply_seed, extrude
@@ -169,8 +170,9 @@ def run(config, out, force, quiet):
               help="Directory for the two demo runs and their figures.")
 @click.option("--quiet", is_flag=True, help="No progress bar or summary table.")
 def demo(out, quiet):
-    """The built-in demo: a small 5-fold sweep and a tiny 7-fold one, with figures.
-    Running it again on the same directory resumes or does nothing."""
+    """The built-in demo, with every figure: a small 5-fold sweep (two seeds), a tiny 7-fold
+    sweep, a rigid-filament L/R scan and an off-centre r_d scan. Running it again on the same
+    directory resumes or does nothing."""
     from importlib import resources
 
     from .config import parse_config
@@ -179,28 +181,43 @@ def demo(out, quiet):
     import tomllib
 
     try:
-        for name in ("demo-5fold", "demo-7fold"):
+        for name in ("demo-5fold", "demo-7fold", "demo-rigid", "demo-offcentre"):
             text = resources.files("lmpbundle").joinpath("configs", f"{name}.toml").read_text()
             cfg = parse_config(tomllib.loads(text), source_text=text)
             _execute(cfg, out / name, False, quiet)
-            figures = plot_run(out / name, out / name / "figures")
-            click.echo(f"{name}: results in {out / name / 'results.h5'}, figures: "
-                       + ", ".join(str(p) for p in figures))
+            figures = plot_run(out / name, out / name / "figures", quiet=quiet)
+            click.echo(f"{name}: results and analysis in {out / name / 'results.h5'}, "
+                       f"{len(figures)} figures in {out / name / 'figures'}")
     except InputError as exc:
         _fail(exc)
 
 
 @main.command()
-@click.argument("data", type=click.Path(path_type=Path))
+@click.argument("path", type=click.Path(path_type=Path))
 @click.option("--topology", type=click.Path(path_type=Path), default=None,
-              help="Topology file (default: the data file's stem + .topology).")
-@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
-def analyze(data, topology, as_json):
-    """Observables of one configuration: tilt, reversals, centreline curvature, K_eff."""
-    from .analysis import summary
-
+              help="Topology file of PATH.data (default: the data file's stem + .topology).")
+@click.option("--json", "as_json", is_flag=True, help="PATH.data: print one JSON object.")
+@click.option("--quiet", is_flag=True, help="RUN_DIR: no progress bar.")
+def analyze(path, topology, as_json, quiet):
+    """Observables of PATH.data (tilt, reversals, centreline curvature, K_eff), or of every
+    minimum of RUN_DIR into its results.h5 under /analysis (resumable)."""
     try:
-        bundle = read_bundle(data, topology)
+        if path.is_dir():
+            from .run_analysis import analyze_run
+
+            s = analyze_run(path, quiet=quiet)
+            click.echo(f"{path}: analysed {s.analysed_steps} new minima into {path / 'results.h5'} /analysis")
+            for name, fit in s.fits.items():
+                if fit["ok"]:
+                    click.echo(f"  {name}: theta0 = {np.degrees(fit['theta0']):.4g} +- {np.degrees(fit['theta0_err']):.2g} deg, "
+                               f"zeta = {fit['zeta']:.4g} +- {fit['zeta_err']:.2g}, "
+                               f"gamma_c = {fit['gamma_c']:.4g} +- {fit['gamma_c_err']:.2g}")
+                else:
+                    click.echo(f"  {name}: no tilt fit ({fit['reason']})")
+            return
+        from .analysis import summary
+
+        bundle = read_bundle(path, topology)
     except InputError as exc:
         _fail(exc)
     out = summary(bundle.xy, bundle.l0)
@@ -209,6 +226,28 @@ def analyze(data, topology, as_json):
     else:
         for k in ("mean_tilt_deg", "mean_dtheta_deg", "reversals", "centreline_curvature"):
             click.echo(f"{k} = {out[k]}")
+
+
+@main.command()
+@click.argument("run_dir", type=click.Path(path_type=Path, file_okay=False))
+@click.option("--out", type=click.Path(path_type=Path), default=None, help="Figure directory (default RUN_DIR/figures).")
+@click.option("--step", type=int, default=-1, show_default=True,
+              help="Stored minimum of each task shown in maps, renderings, surfaces (-1: the last).")
+@click.option("--trim", type=float, default=0.0, show_default=True, help="Fraction of L cut off each end in 3D renderings.")
+@click.option("--highlight", type=int, default=6, show_default=True, help="Outer filaments drawn thick in renderings.")
+@click.option("--quiet", is_flag=True, help="No progress bar while analysing.")
+def plot(run_dir, out, step, trim, highlight, quiet):
+    """Every figure of RUN_DIR (PNG and PDF): tilt vs gamma with fits, energies, theta(r),
+    K_eff/double-twist/splay maps, 3D renderings, equivalent surfaces, L/R and r_d scans."""
+    from .plots import plot_run
+
+    try:
+        require(0.0 <= trim < 0.5, "--trim", trim, "0 <= trim < 0.5")
+        require(highlight >= 0, "--highlight", highlight, ">= 0")
+        paths = plot_run(run_dir, out, step=step, trim=trim, highlight=highlight, quiet=quiet)
+    except InputError as exc:
+        _fail(exc)
+    click.echo(f"{len(paths)} figures in {paths[0].parent if paths else out}")
 
 
 @main.command()

@@ -14,6 +14,9 @@ Layout::
         stop_criterion, stage_criteria                                             (S,) str
         positions      (S, N_f, N_v, 2) float64   x, y of each minimum (z_n = n l0)
 
+    /analysis/<task>/  written by ``lmpbundle analyze RUN_DIR`` (:mod:`lmpbundle.run_analysis`);
+                       row k analyses stored step ``step[k]``; fields in the README
+
 Step k of a task is row k. The durable record of a step is its files in the task directory
 (dump, log, done marker); ``results.h5`` is appended one step at a time (open, write, flush,
 close) and rebuilt from those files if an interruption left it unreadable.
@@ -123,3 +126,49 @@ def read_results(path: str | Path, positions: bool = False) -> dict:
         tasks = {name: _read_group(g, positions) for name, g in f["tasks"].items()}
     attrs["versions"] = json.loads(attrs.get("versions", "{}"))
     return {"attrs": attrs, "tasks": tasks}
+
+
+def analysed_steps(path: Path, task: str) -> int:
+    """Rows stored under /analysis/<task> (0 if none)."""
+    with h5py.File(path, "r") as f:
+        g = f.get(f"analysis/{task}")
+        return 0 if g is None or "step" not in g else int(g["step"].shape[0])
+
+
+def append_analysis(path: Path, task: str, index: int, record: dict, attrs: dict) -> None:
+    """Append row ``index`` (must be the next) to /analysis/<task>; datasets are created on the
+    first row from the record's shapes and dtypes, resizable along the first axis."""
+    with h5py.File(path, "a") as f:
+        g = f.require_group(f"analysis/{task}")
+        for k, v in attrs.items():
+            g.attrs[k] = v
+        n = g["step"].shape[0] if "step" in g else 0
+        if index != n:
+            raise ValueError(f"analysis of task {task}: row {index} appended after {n} rows")
+        for k, v in record.items():
+            v = np.asarray(v)
+            if k not in g:
+                g.create_dataset(k, (0,) + v.shape, v.dtype, maxshape=(None,) + v.shape,
+                                 chunks=(1,) + v.shape if v.shape else (64,))
+            g[k].resize((n + 1,) + v.shape)
+            g[k][n] = v
+        f.flush()
+
+
+def set_analysis_attrs(path: Path, task: str, attrs: dict) -> None:
+    with h5py.File(path, "a") as f:
+        g = f.require_group(f"analysis/{task}")
+        for k, v in attrs.items():
+            g.attrs[k] = v
+
+
+def read_analysis(path: str | Path) -> dict:
+    """``{task: {field: array, "attrs": {...}}}`` of /analysis (empty if not analysed)."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "results.h5"
+    with h5py.File(path, "r") as f:
+        g = f.get("analysis")
+        if g is None:
+            return {}
+        return {name: {**{k: t[k][()] for k in t}, "attrs": dict(t.attrs)} for name, t in g.items()}

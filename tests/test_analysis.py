@@ -106,3 +106,86 @@ def test_analyze_cli_json(tmp_path):
     assert len(out["keff_layer_total"]) == b.n_layers and len(out["keff_mid"]) == b.n_filaments
     boundary = disclination(3, "5").boundary_mask()
     assert all(out["keff_mid"][i] is None for i in np.flatnonzero(boundary))
+
+
+def test_twist_and_splay_of_linear_fields_are_exact():
+    p = disclination(6, "5").positions
+    omega, a = 0.03, 0.1
+    t = np.stack([-omega * p[:, 1] + a * p[:, 0], omega * p[:, 0] + a * p[:, 1]], axis=1)
+    dtw, spl = an.layer_twist_splay(p, t)
+    np.testing.assert_allclose(dtw, 2 * omega, atol=1e-12)
+    np.testing.assert_allclose(spl, 2 * a, atol=1e-12)
+
+
+def test_double_twist_bundle_has_twist_density_two_omega_and_no_splay():
+    R, omega = 8, 0.01
+    cs = hexagonal_disk(R)
+    b = _rotated(cs, R, omega)
+    mid = b.n_layers // 2
+    dtw, spl = an.twist_splay(b.xy, b.l0, [mid])
+    inner = np.linalg.norm(cs.positions, axis=1) < R / 2
+    # t_perp = Omega r phi_hat / sqrt(1 + Omega^2 r^2): 2 Omega up to O((Omega R)^2)
+    np.testing.assert_allclose(dtw[inner, 0], 2 * omega, rtol=2e-3)
+    np.testing.assert_allclose(spl[inner, 0], 0.0, atol=1e-9)
+
+
+def test_equivalent_surface_of_double_twist_is_a_dome_with_the_layer_keff(tmp_path):
+    import meshio
+
+    from lmpbundle.surface import equivalent_surface, write_mesh
+
+    R, omega = 10, 0.04
+    b = _rotated(hexagonal_disk(R), R, omega, length_ratio=0.2)
+    mid = b.n_layers // 2
+    T = an.vertex_tangents(b.xy, b.l0)[:, mid]
+    s = equivalent_surface(b.xy[:, mid], T)
+    assert s.converged and s.strain < 1e-8
+    K, _ = an.layer_keff(b.xy[:, mid], T)
+    # angles from the 3D mesh equal the angles from the rest lengths
+    np.testing.assert_allclose(s.K, K, rtol=1e-6, atol=1e-9)
+    X = s.vertices                                           # least-squares sphere through the mesh
+    A = np.column_stack([2 * X, np.ones(len(X))])
+    c = np.linalg.lstsq(A, (X**2).sum(axis=1), rcond=None)[0]
+    curvature = 1 / (c[3] + c[:3] @ c[:3])
+    assert curvature == pytest.approx(np.nanmedian(K), rel=0.1)
+    assert np.ptp(X[:, 2]) > 0.2 * R                         # it domes rather than staying flat
+    mesh = meshio.read(write_mesh(s, tmp_path / "surface.ply"))
+    np.testing.assert_allclose(mesh.points, X, atol=1e-12)
+    assert mesh.cells_dict["triangle"].shape == s.faces.shape
+    np.testing.assert_allclose(mesh.point_data["K_eff"], np.nan_to_num(s.K))
+    assert len(meshio.read(write_mesh(s, tmp_path / "surface.obj")).points) == len(X)
+
+
+def test_tilt_fit_recovers_known_parameters_with_honest_errors():
+    from lmpbundle.fits import fit_tilt, tilt_model
+
+    rng = np.random.default_rng(7)
+    gamma = np.geomspace(50, 5e4, 30)
+    true = np.array([0.35, 800.0, 300.0])
+    sigma = 2e-3
+    pulls = []
+    for _ in range(25):
+        theta = tilt_model(gamma, *true) + rng.normal(0, sigma, len(gamma))
+        f = fit_tilt(gamma, theta, sigma=np.full(len(gamma), sigma))
+        est = np.array([f.theta0, f.zeta, f.gamma_c])
+        err = np.array([f.theta0_err, f.zeta_err, f.gamma_c_err])
+        assert np.all(np.abs(est - true) < 5 * err)
+        pulls.append((est - true) / err)
+    pulls = np.array(pulls)
+    assert np.all(np.abs(pulls.mean(axis=0)) < 0.6)          # unbiased
+    assert np.all((pulls.std(axis=0) > 0.6) & (pulls.std(axis=0) < 1.5))   # errors are 1-sigma
+
+
+def test_power_law_fit_recovers_the_exponent():
+    from lmpbundle.fits import fit_power_law
+
+    x = np.array([1.0, 2.0, 4.0, 8.0])
+    law = fit_power_law(x, 3.0 * x**-1.5)
+    assert law.exponent == pytest.approx(-1.5, rel=1e-12)
+    assert law.prefactor == pytest.approx(3.0, rel=1e-12)
+    assert law.exponent_err < 1e-10
+
+
+def test_map_layers_include_the_middle_layer():
+    assert list(an.map_layers(41)) == [10, 20, 30]
+    assert an.map_layers(4).tolist() == [1, 2]

@@ -1,0 +1,96 @@
+"""Equivalent-surface reconstruction of a layer (SPEC section 5).
+
+A 3D bead-spring copy of the layer's Delaunay mesh whose rest lengths are the closest-contact
+distances |Delta_perp| (:func:`lmpbundle.analysis.contact_lengths`) is relaxed from a cone,
+z = h (1 - r / r_max) about the layer's centroid: scipy ``least_squares`` (trust region, sparse
+analytic Jacobian) on the stretches |X_a - X_b| - d_ab, i.e. the minimum of the spring energy
+(1/2) sum_edges (|X_a - X_b| - d_ab)^2. Where the rest
+lengths ask for positive Gaussian curvature the mesh domes, where negative it saddles: the
+surface shows where K_eff sits. Lengths in Delta0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.sparse import csr_matrix
+
+from .analysis import angle_deficit_curvature, contact_lengths, layer_triangulation
+
+
+@dataclass(frozen=True)
+class Surface:
+    """A relaxed mesh: ``vertices`` (N, 3), ``faces`` (F, 3), ``edges`` (E, 2) with their
+    ``rest_lengths``; ``strain`` the rms of |X_a - X_b| / d_ab - 1 after relaxation; ``K`` the
+    angle-deficit Gaussian curvature of the 3D mesh per vertex (NaN on the boundary)."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    edges: np.ndarray
+    rest_lengths: np.ndarray
+    strain: float
+    K: np.ndarray
+    converged: bool
+
+
+def _edges(simplices: np.ndarray) -> np.ndarray:
+    e = np.concatenate([simplices[:, [0, 1]], simplices[:, [1, 2]], simplices[:, [2, 0]]])
+    return np.unique(np.sort(e, axis=1), axis=0)
+
+
+def _stretch(x: np.ndarray, edges: np.ndarray, d: np.ndarray) -> np.ndarray:
+    X = x.reshape(-1, 3)
+    return np.linalg.norm(X[edges[:, 1]] - X[edges[:, 0]], axis=1) - d
+
+
+def _stretch_jacobian(x: np.ndarray, edges: np.ndarray, d: np.ndarray) -> csr_matrix:
+    X = x.reshape(-1, 3)
+    v = X[edges[:, 1]] - X[edges[:, 0]]
+    u = v / np.linalg.norm(v, axis=1, keepdims=True)
+    rows = np.repeat(np.arange(len(edges)), 6)
+    cols = (3 * edges[:, [0, 0, 0, 1, 1, 1]] + np.array([0, 1, 2, 0, 1, 2])).ravel()
+    vals = np.concatenate([-u, u], axis=1).ravel()
+    return csr_matrix((vals, (rows, cols)), shape=(len(edges), X.size))
+
+
+def mesh_curvature(vertices: np.ndarray, faces: np.ndarray, boundary: np.ndarray) -> np.ndarray:
+    """Angle-deficit Gaussian curvature K = 3 (2 pi - sum psi) / A of a 3D triangle mesh."""
+    i, j, k = faces.T
+    side = lambda p, q: np.linalg.norm(vertices[p] - vertices[q], axis=1)  # noqa: E731
+    K, _ = angle_deficit_curvature(faces, side(j, k), side(k, i), side(i, j), len(vertices), boundary)
+    return K
+
+
+def equivalent_surface(points: np.ndarray, tangents3d: np.ndarray, cone_height: float = 0.25,
+                       xtol: float = 1e-12, max_nfev: int = 500) -> Surface:
+    """Relax the layer's mesh (``points`` (N, 2), unit ``tangents3d`` (N, 3)) from a cone of
+    height ``cone_height`` times the layer's radius."""
+    tri, boundary = layer_triangulation(points)
+    faces = tri.simplices
+    edges = _edges(faces)
+    d = contact_lengths(points, tangents3d, edges[:, 0], edges[:, 1])
+    rel = points - points.mean(axis=0)
+    r = np.linalg.norm(rel, axis=1)
+    x0 = np.column_stack([rel, cone_height * (r.max() - r)])
+    n = len(points)
+    res = least_squares(_stretch, x0.ravel(), jac=_stretch_jacobian, args=(edges, d), method="trf",
+                        tr_solver="lsmr", xtol=xtol, ftol=xtol, gtol=xtol, max_nfev=max_nfev)
+    X = res.x.reshape(n, 3)
+    X -= X.mean(axis=0)
+    length = np.linalg.norm(X[edges[:, 1]] - X[edges[:, 0]], axis=1)
+    strain = float(np.sqrt(np.mean((length / d - 1) ** 2)))
+    return Surface(X, faces, edges, d, strain, mesh_curvature(X, faces, boundary), bool(res.status > 0))
+
+
+def write_mesh(surface: Surface, path: str | Path) -> Path:
+    """Write the surface as PLY or OBJ (by suffix, via meshio) with K_eff as vertex data (PLY;
+    NaN on the boundary)."""
+    import meshio
+
+    path = Path(path)
+    point_data = {"K_eff": np.nan_to_num(surface.K, nan=0.0)} if path.suffix == ".ply" else {}
+    meshio.write(path, meshio.Mesh(surface.vertices, [("triangle", surface.faces)], point_data=point_data))
+    return path
