@@ -1,4 +1,4 @@
-"""Command-line interface: ``lmpbundle build | energy | minimize | run | demo | analyze | plot | stability | filvk``."""
+"""Command-line interface: ``lmpbundle build | energy | minimize | run | demo | analyze | plot | bench | stability | filvk``."""
 
 from __future__ import annotations
 
@@ -248,6 +248,26 @@ def plot(run_dir, out, step, trim, highlight, quiet):
     except InputError as exc:
         _fail(exc)
     click.echo(f"{len(paths)} figures in {paths[0].parent if paths else out}")
+
+
+@main.command()
+@click.option("--size", type=click.Choice(["small", "medium", "paper"]), default="small", show_default=True,
+              help="5-fold bundle, L/R = 8, l0 = 0.2, R = 5 / 7 / 10.")
+@click.option("--minimize", "with_minimize", is_flag=True,
+              help="Also time cg, fire, hftn and scipy L-BFGS to a minimum (5-fold gamma = 100, 7-fold gamma = 3000).")
+@click.option("--scaling", is_flag=True, help="Also measure cost against vertex count (R = 3 ... 10).")
+@click.option("--workdir", type=click.Path(path_type=Path), default=None, help="Keep the benchmark's files here.")
+@click.option("--markdown", "md_path", type=click.Path(path_type=Path), default=None, help="Also write the table here.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def bench(size, with_minimize, scaling, workdir, md_path, as_json):
+    """Force evaluation (plugin, fix external + numpy, numpy reference), MPI 1 vs 2 ranks, peak
+    memory; optionally time to a minimum and scaling. All measured in this one call."""
+    from .bench import markdown, run
+
+    result = run(size, workdir, minimize=with_minimize, scale=scaling)
+    if md_path is not None:
+        md_path.write_text(markdown(result))
+    click.echo(json.dumps(result, indent=None if as_json else 2) if as_json else markdown(result))
 
 
 @main.command()

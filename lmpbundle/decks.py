@@ -99,3 +99,12 @@ def render_sweep_deck(*, data_file: str, topology_file: str, model: Model, comm_
     return _environment().get_template("sweep.in.j2").render(
         **_system_vars(data_file, topology_file, model, comm_cutoff, title),
         **_minimizer_vars(minimizer or Minimizer()), steps=steps, main_log=main_log)
+
+
+def render_external_deck(*, data_file: str, comm_cutoff: float, thermo_every: int = 1000,
+                         title: str = "fix external") -> str:
+    """Text of a deck whose only forces come from ``fix ext`` (``external pf/callback``): the
+    caller registers a Python callback (used by the benchmarks to run the numpy reference
+    inside LAMMPS)."""
+    return _environment().get_template("external.in.j2").render(
+        title=title, version=__version__, data_file=data_file, comm_cutoff=comm_cutoff, thermo_every=thermo_every)

@@ -1,0 +1,335 @@
+"""Benchmarks: force evaluation, MPI, time to a minimum, scaling (``lmpbundle bench``).
+
+Everything a report compares is measured in one call, so the ratios hold on a noisy machine.
+
+* Force evaluation: LAMMPS ``run N`` with no integrator (positions fixed, every step is one
+  evaluation of bending + cohesion, no re-neighbouring), time from LAMMPS's "Loop time", for
+  (a) the plugin (``angle_style bundle/bend`` + ``fix bundle/contact``), (b) LAMMPS with
+  ``fix external pf/callback`` and a numpy callback computing the same energy and forces
+  (:func:`lmpbundle.reference.energy`), (c) the numpy reference alone (best of several calls).
+  Each engine runs in its own child process; its peak resident memory comes from ``wait4``.
+* MPI: the plugin on 1 and 2 ranks, speed-up and efficiency.
+* Time to a minimum from the same seed: LAMMPS min styles (one stage each, thermo every
+  iteration with the ``cpu`` clock) and scipy L-BFGS-B on the reference; the target is the
+  lowest final energy of all methods, reached when within ``rel_energy`` of it. Evaluations to
+  the target for LAMMPS are iterations-to-target x (evaluations / iterations) of that run.
+* Scaling: plugin ms per evaluation against vertex count, fitted exponent.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import reference
+from .analysis import mean_tilt
+from .bundle import Bundle, apply_seed, extrude
+from .crosssection import disclination
+from .decks import Minimizer, communication_cutoff, render_deck, render_external_deck
+from .fits import fit_power_law
+from .lammps_io import read_bundle, read_dump_positions, write_bundle
+from .model import Model
+from .plugin import lammps_environment
+from .runner import LammpsError, lammps_command, parse_minimization
+
+SIZES = {"small": 5.0, "medium": 7.0, "paper": 10.0}          # R; 5-fold, L/R = 8, l0 = 0.2
+
+
+@dataclass(frozen=True)
+class Case:
+    """A benchmark bundle: defect, R, L/R, l0, gamma, twist seed n and amplitude."""
+
+    defect: str = "5"
+    R: float = 10.0
+    length_ratio: float = 8.0
+    l0: float = 0.2
+    gamma: float = 100.0
+    seed: int = 1
+    amplitude: float = 0.2
+
+    def build(self) -> tuple[Bundle, Model]:
+        b = extrude(disclination(self.R, self.defect), self.R, self.length_ratio, self.l0)
+        return apply_seed(b, self.R, self.seed, self.amplitude), Model.from_gamma(self.gamma, self.R, l0=self.l0)
+
+
+def contacts(b: Bundle) -> int:
+    """Vertex-neighbour contacts: each vertex with each neighbour filament (both directions)."""
+    return 2 * len(b.pairs) * b.n_layers
+
+
+def machine() -> str:
+    cpu = platform.processor() or ""
+    try:
+        cpu = next(ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return f"{cpu} ({len(os.sched_getaffinity(0))} cores), {platform.system()} {platform.machine()}"
+
+
+def _run_measured(cmd: list[str], cwd: Path, env: dict) -> tuple[str, float]:
+    """Run a child to completion; its stdout and peak resident memory in MB (``wait4``)."""
+    with open(cwd / "child.out", "w") as out, open(cwd / "child.err", "w") as err:
+        p = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=out, stderr=err)
+        _, status, usage = os.wait4(p.pid, 0)
+        p.returncode = os.waitstatus_to_exitcode(status)
+    text = (cwd / "child.out").read_text()
+    if p.returncode != 0:
+        raise LammpsError(f"benchmark child {' '.join(cmd[:3])} failed ({p.returncode}):\n"
+                          f"{(cwd / 'child.err').read_text()[-2000:]}")
+    return text, usage.ru_maxrss / 1024.0
+
+
+def _loop_ms(log: str, steps: int) -> float:
+    return 1e3 * float(re.findall(r"Loop time of ([0-9.eE+-]+) on", log)[-1]) / steps
+
+
+def plugin_eval(b: Bundle, m: Model, workdir: Path, np_ranks: int = 1, steps: int = 200) -> dict:
+    """ms per evaluation of the plugin path (and peak memory for one rank)."""
+    workdir.mkdir(parents=True, exist_ok=True)
+    data, topo = write_bundle(b, workdir / "bench.data")
+    deck = render_deck(data_file=data.name, topology_file=topo.name, model=m, comm_cutoff=communication_cutoff(b),
+                       mode="energy", title="benchmark: force evaluation")
+    (workdir / "bench.in").write_text(deck + f"thermo {steps}\nrun {steps}\n")
+    cmd = lammps_command(np_ranks) + ["-in", "bench.in", "-log", "bench.log", "-screen", "none", "-nocite"]
+    _, rss = _run_measured(cmd, workdir, lammps_environment())
+    out = {"ms_per_eval": _loop_ms((workdir / "bench.log").read_text(), steps)}
+    if np_ranks == 1:
+        out["peak_memory_MB"] = rss
+    return out
+
+
+def _child(engine: str, data: str, B: float, eps: float, l0: float, bending: str, steps: int) -> dict:
+    """Inside a child process: time the reference alone or LAMMPS + fix external + reference."""
+    b = read_bundle(data)
+    m = Model(B=B, eps=eps, l0=l0, bending=bending)
+    if engine == "reference":
+        reference.energy(b.xy, b.pairs, m)
+        times = []
+        for _ in range(steps):
+            t = time.perf_counter()
+            reference.energy(b.xy, b.pairs, m)
+            times.append(time.perf_counter() - t)
+        return {"ms_per_eval": 1e3 * min(times)}
+    lmp = external_lammps(b, m, Path(data).name, thermo_every=steps)
+    lmp.command(f"run {steps}")
+    lmp.close()
+    return {"ms_per_eval": _loop_ms(Path("external.log").read_text(), steps)}
+
+
+def external_lammps(b: Bundle, m: Model, data_file: str, thermo_every: int = 1000, log: str = "external.log"):
+    """An in-process LAMMPS (the wheel's Python module) on ``data_file`` whose forces and energy
+    come from :func:`lmpbundle.reference.energy` through ``fix external``; after ``run 0``."""
+    from .plugin import preload_mpi
+
+    preload_mpi()
+    from lammps import lammps
+
+    lmp = lammps(cmdargs=["-screen", "none", "-log", log, "-nocite"])
+    for line in render_external_deck(data_file=data_file, comm_cutoff=communication_cutoff(b),
+                                     thermo_every=thermo_every).splitlines():
+        lmp.command(line)
+    shape = b.xy.shape
+
+    def forces(_, ntimestep, nlocal, tag, x, f):
+        order = np.argsort(tag)
+        e = reference.energy(x[order, :2].reshape(shape), b.pairs, m)
+        f[order, :2] = -e.gradient.reshape(-1, 2)
+        f[:, 2] = 0.0
+        lmp.fix_external_set_energy_global("ext", e.E_total)
+
+    lmp.set_fix_external_callback("ext", forces, None)
+    lmp.command("run 0")
+    return lmp
+
+
+def child_eval(engine: str, b: Bundle, m: Model, workdir: Path, steps: int) -> dict:
+    """ms per evaluation and peak memory of the ``reference`` or ``external`` engine."""
+    workdir.mkdir(parents=True, exist_ok=True)
+    data, _ = write_bundle(b, workdir / "bench.data")
+    cmd = [sys.executable, "-m", "lmpbundle.bench", engine, data.name, repr(m.B), repr(m.eps), repr(m.l0),
+           m.bending, str(steps)]
+    text, rss = _run_measured(cmd, workdir, lammps_environment())
+    return {**json.loads(text.strip().splitlines()[-1]), "peak_memory_MB": rss}
+
+
+def force_benchmark(size: str, workdir: Path, steps: int = 100) -> dict:
+    """Engines, ratios, MPI and memory for one size (module docstring)."""
+    case = Case(R=SIZES[size])
+    b, m = case.build()
+    nc = contacts(b)
+    lam = plugin_eval(b, m, workdir / "plugin_np1", 1, steps)
+    lam2 = plugin_eval(b, m, workdir / "plugin_np2", 2, steps)
+    ext = child_eval("external", b, m, workdir / "external", max(steps // 10, 5))
+    ref = child_eval("reference", b, m, workdir / "reference", 5)
+    engines = {"lammps": lam, "external": ext, "reference": ref}
+    for v in engines.values():
+        v["ns_per_contact"] = 1e6 * v["ms_per_eval"] / nc
+    return {"size": size, "case": case.__dict__, "N_f": b.n_filaments, "N_v": b.n_layers,
+            "vertices": b.n_filaments * b.n_layers, "contacts": nc, "machine": machine(),
+            "engines": engines, "mpi": {"1": lam["ms_per_eval"], "2": lam2["ms_per_eval"]},
+            "ratios": {"reference/lammps": ref["ms_per_eval"] / lam["ms_per_eval"],
+                       "external/lammps": ext["ms_per_eval"] / lam["ms_per_eval"],
+                       "mpi_speedup_2": lam["ms_per_eval"] / lam2["ms_per_eval"],
+                       "mpi_efficiency_2": lam["ms_per_eval"] / lam2["ms_per_eval"] / 2}}
+
+
+def scaling(workdir: Path, radii=(3.0, 4.0, 5.0, 7.0, 10.0), steps: int = 100) -> dict:
+    """Plugin ms per evaluation against vertex count (5-fold, L/R = 8) and the fitted exponent."""
+    points = []
+    for R in radii:
+        b, m = Case(R=R).build()
+        ms = plugin_eval(b, m, workdir / f"scaling_R{R:g}", 1, steps)["ms_per_eval"]
+        points.append({"R": R, "vertices": b.n_filaments * b.n_layers, "contacts": contacts(b), "ms_per_eval": ms})
+    law = fit_power_law([p["vertices"] for p in points], [p["ms_per_eval"] for p in points])
+    return {"points": points, "exponent": law.exponent, "exponent_err": law.exponent_err}
+
+
+_THERMO = re.compile(r"^\s*(\d+)\s+([-+0-9.eE]+)\s+([-+0-9.eE]+)\s+([-+0-9.eE]+)\s*$")
+
+
+def _lammps_minimum(b: Bundle, m: Model, style: str, workdir: Path, minimizer: Minimizer,
+                    timestep: float = 0.005) -> dict:
+    workdir.mkdir(parents=True, exist_ok=True)
+    data, topo = write_bundle(b, workdir / "start.data")
+    deck = render_deck(data_file=data.name, topology_file=topo.name, model=m, comm_cutoff=communication_cutoff(b),
+                       mode="energy", title=f"benchmark: time to minimum, {style}")
+    deck += ("thermo_style custom step pe fnorm cpu\nthermo_modify norm no format float %.17g\nthermo 1\n"
+             f"reset_timestep 0\ntimestep {timestep!r}\nmin_style {style}\nminimize {minimizer.etol!r} {minimizer.ftol!r} {minimizer.maxiter} {minimizer.maxeval}\n"
+             "write_dump all custom minimum.dump id mol type x y z modify sort id format float %.17g\n")
+    (workdir / "min.in").write_text(deck)
+    cmd = lammps_command(1) + ["-in", "min.in", "-log", "min.log", "-screen", "none", "-nocite"]
+    t = time.perf_counter()
+    _run_measured(cmd, workdir, lammps_environment())
+    wall = time.perf_counter() - t
+    log = (workdir / "min.log").read_text()
+    body = log[log.rindex("Step") if "Step" in log else 0:]
+    rows = np.array([[float(v) for v in mt.groups()] for mt in map(_THERMO.match, body.splitlines()) if mt])
+    stats = parse_minimization(log)
+    _, pos = read_dump_positions(workdir / "minimum.dump")
+    xy = pos[:, :2].reshape(b.xy.shape)
+    return {"method": f"lammps {style}", "E": float(rows[-1, 1]), "iterations": stats["iterations"],
+            "evaluations": stats["evaluations"], "wall_s": wall, "loop_s": float(rows[-1, 3]),
+            "stop_criterion": stats["stop_criterion"], "mean_tilt": mean_tilt(xy, b.l0),
+            "trace": {"iteration": rows[:, 0], "E": rows[:, 1], "time": rows[:, 3],
+                      "evals": rows[:, 0] * stats["evaluations"] / max(stats["iterations"], 1)}}
+
+
+def _scipy_minimum(b: Bundle, m: Model, minimizer: Minimizer) -> dict:
+    from scipy.optimize import minimize
+
+    count = [0]
+    trace = {"iteration": [], "E": [], "time": [], "evals": []}
+    t0 = time.perf_counter()
+
+    def fun(x):
+        count[0] += 1
+        e = reference.energy(x.reshape(b.xy.shape), b.pairs, m)
+        return e.E_total, e.gradient.ravel()
+
+    def callback(intermediate_result):
+        trace["iteration"].append(len(trace["E"]) + 1)
+        trace["E"].append(float(intermediate_result.fun))
+        trace["time"].append(time.perf_counter() - t0)
+        trace["evals"].append(count[0])
+
+    res = minimize(fun, b.xy.ravel(), jac=True, method="L-BFGS-B", callback=callback,
+                   options=dict(ftol=max(minimizer.etol, 1e-15), gtol=minimizer.ftol, maxiter=minimizer.maxiter,
+                                maxfun=minimizer.maxeval, maxcor=20))
+    wall = time.perf_counter() - t0
+    return {"method": "scipy L-BFGS-B (reference)", "E": float(res.fun), "iterations": int(res.nit),
+            "evaluations": int(res.nfev), "wall_s": wall, "loop_s": wall, "stop_criterion": str(res.message),
+            "mean_tilt": mean_tilt(res.x.reshape(b.xy.shape), b.l0), "trace": {k: np.array(v) for k, v in trace.items()}}
+
+
+def time_to_minimum(case: Case, workdir: Path, styles=("cg", "fire", "hftn"), scipy: bool = True,
+                    minimizer: Minimizer | None = None, rel_energy: float = 1e-6) -> dict:
+    """Each method from the same seed; evaluations and time to within ``rel_energy`` of the
+    lowest energy any of them found (module docstring)."""
+    minimizer = minimizer or Minimizer(etol=1e-14, ftol=1e-10, maxiter=100000, maxeval=200000, polish=None)
+    b, m = case.build()
+    runs = [_lammps_minimum(b, m, s, workdir / f"min_{s}", minimizer) for s in styles]
+    if scipy:
+        runs.append(_scipy_minimum(b, m, minimizer))
+    best = min(r["E"] for r in runs)
+    best_tilt = min(runs, key=lambda r: r["E"])["mean_tilt"]
+    for r in runs:
+        tr = r.pop("trace")
+        hit = np.flatnonzero(np.abs(tr["E"] - best) <= rel_energy * abs(best)) if len(tr["E"]) else []
+        r["reached"] = bool(len(hit))
+        r["evals_to_target"] = float(tr["evals"][hit[0]]) if len(hit) else None
+        r["time_to_target_s"] = float(tr["time"][hit[0]]) if len(hit) else None
+        r["tilt_difference_deg"] = float(np.degrees(abs(r["mean_tilt"] - best_tilt)))
+    reached = [r for r in runs if r["reached"]]
+    fastest = min(reached, key=lambda r: r["time_to_target_s"])["method"] if reached else None
+    return {"case": case.__dict__, "vertices": b.n_filaments * b.n_layers, "E_best": best,
+            "rel_energy": rel_energy, "minimizer": minimizer.__dict__, "runs": runs, "fastest": fastest}
+
+
+def run(size: str, workdir: Path | None = None, minimize: bool = False, scale: bool = False) -> dict:
+    """The benchmarks of ``lmpbundle bench``: force evaluation at ``size``, optionally the
+    time-to-minimum cases (5-fold at gamma = 100 of that size, a 7-fold R = size, L/R = 2 at
+    gamma = 3000) and the scaling series."""
+    with tempfile.TemporaryDirectory(prefix="lmpbundle-bench-") as tmp:
+        w = Path(workdir) if workdir is not None else Path(tmp)
+        out = force_benchmark(size, w / f"force_{size}")
+        if scale:
+            out["scaling"] = scaling(w / "scaling")
+        if minimize:
+            R = SIZES[size]
+            out["time_to_minimum"] = [time_to_minimum(Case(R=R, gamma=100.0), w / f"ttm5_{size}"),
+                                      time_to_minimum(Case(defect="7", R=R, length_ratio=2.0, gamma=3000.0, seed=0),
+                                                      w / f"ttm7_{size}")]
+    return out
+
+
+def markdown(result: dict) -> str:
+    """The README table of one :func:`run` result."""
+    e = result["engines"]
+    lines = [f"Machine: {result['machine']}. Bundle: {result['case']['defect']}-fold R = {result['case']['R']:g}, "
+             f"L/R = {result['case']['length_ratio']:g}, l0 = {result['case']['l0']:g}: {result['N_f']} filaments x "
+             f"{result['N_v']} layers = {result['vertices']:,} vertices, {result['contacts']:,} contacts.", "",
+             "| engine | ms per evaluation | ns per contact | peak memory (MB) |", "|---|---|---|---|"]
+    names = {"lammps": "LAMMPS + plugin, 1 rank", "external": "LAMMPS + fix external (numpy callback)",
+             "reference": "numpy reference alone"}
+    for k in ("lammps", "external", "reference"):
+        lines.append(f"| {names[k]} | {e[k]['ms_per_eval']:.2f} | {e[k]['ns_per_contact']:.1f} | "
+                     f"{e[k].get('peak_memory_MB', float('nan')):.0f} |")
+    r = result["ratios"]
+    lines.append(f"| LAMMPS + plugin, 2 ranks | {result['mpi']['2']:.2f} | "
+                 f"{1e6 * result['mpi']['2'] / result['contacts']:.1f} | |")
+    lines += ["", f"Plugin vs reference {r['reference/lammps']:.1f}x, vs fix external {r['external/lammps']:.1f}x; "
+              f"2 ranks vs 1: {r['mpi_speedup_2']:.2f}x (efficiency {r['mpi_efficiency_2']:.0%})."]
+    if "scaling" in result:
+        s = result["scaling"]
+        lines += ["", "| R | vertices | ms per evaluation |", "|---|---|---|"]
+        lines += [f"| {p['R']:g} | {p['vertices']:,} | {p['ms_per_eval']:.2f} |" for p in s["points"]]
+        lines += ["", f"Cost ~ vertices^{s['exponent']:.3f} +- {s['exponent_err']:.3f}."]
+    for t in result.get("time_to_minimum", []):
+        c = t["case"]
+        lines += ["", f"Time to a minimum, {c['defect']}-fold R = {c['R']:g}, L/R = {c['length_ratio']:g}, "
+                  f"gamma = {c['gamma']:g}, seed n = {c['seed']} ({t['vertices']:,} vertices); target: within "
+                  f"{t['rel_energy']:g} of E = {t['E_best']:.10g}:", "",
+                  "| method | final E | evaluations | wall (s) | evals to target | time to target (s) | "
+                  "tilt vs best (deg) | stop |", "|---|---|---|---|---|---|---|---|"]
+        for r in t["runs"]:
+            tt = "not reached" if not r["reached"] else f"{r['evals_to_target']:.0f}"
+            ts = "-" if not r["reached"] else f"{r['time_to_target_s']:.1f}"
+            lines.append(f"| {r['method']} | {r['E']:.10g} | {r['evaluations']} | {r['wall_s']:.1f} | {tt} | {ts} | "
+                         f"{r['tilt_difference_deg']:.2g} | {r['stop_criterion']} |")
+        lines += ["", f"Fastest to the target: {t['fastest']}."]
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":       # child process of child_eval
+    engine, data, B, eps, l0, bending, steps = sys.argv[1:8]
+    print(json.dumps(_child(engine, data, float(B), float(eps), float(l0), bending, int(steps))))

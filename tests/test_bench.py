@@ -1,0 +1,63 @@
+"""The benchmark machinery computes what it claims (no timing is asserted here)."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from lmpbundle import reference
+from lmpbundle.bench import Case, external_lammps, time_to_minimum
+from lmpbundle.lammps_io import write_bundle
+
+
+def test_fix_external_path_gives_the_reference_energy_and_forces(tmp_path, monkeypatch):
+    b, m = Case(R=3.0, length_ratio=2.0).build()
+    write_bundle(b, tmp_path / "b.data")
+    monkeypatch.chdir(tmp_path)
+    lmp = external_lammps(b, m, "b.data")
+    pe = lmp.get_thermo("pe")
+    ids = np.ctypeslib.as_array(lmp.extract_atom("id"), shape=(lmp.get_natoms(),))
+    f = np.ctypeslib.as_array(lmp.extract_atom("f")[0], shape=(lmp.get_natoms() * 3,)).reshape(-1, 3)
+    f = f[np.argsort(ids)].copy()
+    lmp.close()
+    e = reference.energy(b.xy, b.pairs, m)
+    assert pe == pytest.approx(e.E_total, rel=1e-12)          # thermo_modify norm no
+    np.testing.assert_allclose(f[:, :2], -e.gradient.reshape(-1, 2), atol=1e-12 * np.abs(e.gradient).max())
+    np.testing.assert_array_equal(f[:, 2], 0.0)
+
+
+def test_time_to_minimum_methods_agree_on_the_minimum(tmp_path):
+    r = time_to_minimum(Case(R=2.0, length_ratio=2.0), tmp_path, styles=("cg", "hftn"))
+    by = {x["method"]: x for x in r["runs"]}
+    e_scipy = by["scipy L-BFGS-B (reference)"]["E"]
+    # LAMMPS energies are the reference's (not normalised by atom count): hftn and L-BFGS find
+    # the same minimum; cg may stop early on the kinks of E_coh (it is judged, not assumed)
+    assert by["lammps hftn"]["E"] == pytest.approx(e_scipy, rel=1e-6)
+    assert r["E_best"] == min(x["E"] for x in r["runs"])
+    for x in r["runs"]:
+        assert x["E"] >= r["E_best"]
+        if abs(x["E"] - r["E_best"]) <= 1e-6 * r["E_best"]:
+            assert x["reached"]
+    assert r["fastest"] in by and by[r["fastest"]]["reached"]
+    for x in r["runs"]:
+        if x["reached"]:
+            assert 0 < x["evals_to_target"] <= x["evaluations"] * 1.0001
+            assert x["tilt_difference_deg"] < 0.1
+
+
+def test_bench_cli_json_has_every_engine(tmp_path):
+    proc = subprocess.run([sys.executable, "-c", "from lmpbundle.cli import main; main()", "bench", "--size", "small",
+                           "--json", "--markdown", str(tmp_path / "t.md")], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    for engine in ("lammps", "external", "reference"):
+        assert out["engines"][engine]["ms_per_eval"] > 0
+        assert out["engines"][engine]["ns_per_contact"] == pytest.approx(
+            1e6 * out["engines"][engine]["ms_per_eval"] / out["contacts"])
+        assert out["engines"][engine]["peak_memory_MB"] > 10
+    assert set(out["mpi"]) == {"1", "2"} and out["mpi"]["2"] > 0
+    assert out["vertices"] == out["N_f"] * out["N_v"] == 76 * 201
+    assert "| numpy reference alone |" in (tmp_path / "t.md").read_text()
