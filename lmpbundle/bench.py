@@ -255,7 +255,7 @@ def time_to_minimum(case: Case, workdir: Path, styles=("cg", "fire", "hftn"), sc
                     minimizer: Minimizer | None = None, rel_energy: float = 1e-6) -> dict:
     """Each method from the same seed; evaluations and time to within ``rel_energy`` of the
     lowest energy any of them found (module docstring)."""
-    minimizer = minimizer or Minimizer(etol=1e-14, ftol=1e-10, maxiter=100000, maxeval=200000, polish=None)
+    minimizer = minimizer or Minimizer(etol=1e-12, ftol=1e-10, maxiter=30000, maxeval=60000, polish=None)
     b, m = case.build()
     runs = [_lammps_minimum(b, m, s, workdir / f"min_{s}", minimizer) for s in styles]
     if scipy:

@@ -235,8 +235,12 @@ def analyze(path, topology, as_json, quiet):
               help="Stored minimum of each task shown in maps, renderings, surfaces (-1: the last).")
 @click.option("--trim", type=float, default=0.0, show_default=True, help="Fraction of L cut off each end in 3D renderings.")
 @click.option("--highlight", type=int, default=6, show_default=True, help="Outer filaments drawn thick in renderings.")
+@click.option("--colour", type=click.Choice(["tilt", "keff"]), default="tilt", show_default=True,
+              help="Colour of the filaments in 3D renderings.")
+@click.option("--heights", default=None,
+              help="Map heights z in Delta0, comma-separated (default: the analysis's quarter, middle, three quarters).")
 @click.option("--quiet", is_flag=True, help="No progress bar while analysing.")
-def plot(run_dir, out, step, trim, highlight, quiet):
+def plot(run_dir, out, step, trim, highlight, colour, heights, quiet):
     """Every figure of RUN_DIR (PNG and PDF): tilt vs gamma with fits, energies, theta(r),
     K_eff/double-twist/splay maps, 3D renderings, equivalent surfaces, L/R and r_d scans."""
     from .plots import plot_run
@@ -244,7 +248,12 @@ def plot(run_dir, out, step, trim, highlight, quiet):
     try:
         require(0.0 <= trim < 0.5, "--trim", trim, "0 <= trim < 0.5")
         require(highlight >= 0, "--highlight", highlight, ">= 0")
-        paths = plot_run(run_dir, out, step=step, trim=trim, highlight=highlight, quiet=quiet)
+        try:
+            z = None if heights is None else [float(v) for v in heights.split(",")]
+        except ValueError:
+            raise InputError(f"--heights {heights!r} is not a comma-separated list of numbers") from None
+        paths = plot_run(run_dir, out, step=step, trim=trim, highlight=highlight, colour=colour, heights=z,
+                         quiet=quiet)
     except InputError as exc:
         _fail(exc)
     click.echo(f"{len(paths)} figures in {paths[0].parent if paths else out}")

@@ -125,19 +125,44 @@ def _symmetric_norm(values: np.ndarray):
     return matplotlib.colors.Normalize(-m or -1.0, m or 1.0)
 
 
-def plot_maps(results: dict, analysis: dict, name: str, step: int, out_dir: Path) -> list[Path]:
-    """Cross-section maps of one minimum at the analysis heights: K_eff, double twist, splay."""
+def _maps_at(xy: np.ndarray, l0: float, layers: np.ndarray) -> dict:
+    """K_eff, double twist and splay (N_f, len(layers)) of one configuration at ``layers``."""
+    from .analysis import layer_keff, twist_splay, vertex_tangents
+
+    T = vertex_tangents(xy, l0)
+    dtw, spl = twist_splay(xy, l0, layers)
+    keff = np.stack([layer_keff(xy[:, n], T[:, n])[0] for n in layers], axis=1)
+    return {"keff_maps": keff, "double_twist_maps": dtw, "splay_maps": spl}
+
+
+def layers_at(heights, l0: float, n_layers: int) -> np.ndarray:
+    """Layer indices nearest to heights z (Delta0), checked against the bundle's length."""
+    z = np.asarray(heights, float)
+    top = (n_layers - 1) * l0
+    if np.any((z < 0) | (z > top)):
+        raise InputError(f"--heights {list(z)} outside the bundle; allowed: 0 <= z <= L = {top:g}")
+    return np.unique(np.rint(z / l0).astype(int))
+
+
+def plot_maps(results: dict, analysis: dict, name: str, step: int, out_dir: Path, heights=None) -> list[Path]:
+    """Cross-section maps of one minimum: K_eff, double twist, splay at the analysis heights, or
+    at ``heights`` (z in Delta0, nearest layers; computed here from the stored positions)."""
     t, a = results["tasks"][name], analysis[name]
     xy = t["positions"][step]
-    layers = a["attrs"]["map_layers"]
     l0 = float(t["attrs"]["l0"])
+    if heights is None:
+        layers = a["attrs"]["map_layers"]
+        maps = {k: a[k][step] for k in ("keff_maps", "double_twist_maps", "splay_maps")}
+    else:
+        layers = layers_at(heights, l0, xy.shape[1])
+        maps = _maps_at(xy, l0, layers)
     rows = [("keff_maps", r"$K_\mathrm{eff}$ ($\Delta_0^{-2}$)", "RdBu_r"),
             ("double_twist_maps", r"double twist $\partial_x t_y - \partial_y t_x$ ($\Delta_0^{-1}$)", "PuOr_r"),
             ("splay_maps", r"splay $\nabla\cdot t$ ($\Delta_0^{-1}$)", "BrBG")]
     fig, axes = plt.subplots(len(rows), len(layers), figsize=(3.6 * len(layers) + 1, 3.2 * len(rows)), squeeze=False,
                              layout="constrained")
     for r, (key, label, cmap) in enumerate(rows):
-        values = a[key][step]
+        values = maps[key]
         norm = _symmetric_norm(values)
         for c, n in enumerate(layers):
             ax = axes[r, c]
@@ -156,8 +181,9 @@ def plot_maps(results: dict, analysis: dict, name: str, step: int, out_dir: Path
 
 
 def plot_bundle_3d(results: dict, name: str, step: int, out_dir: Path, trim: float = 0.0,
-                   highlight: int = 6) -> list[Path]:
-    """3D rendering of one minimum: filaments as lines coloured by segment tilt, ``highlight``
+                   highlight: int = 6, colour: str = "tilt") -> list[Path]:
+    """3D rendering of one minimum: filaments as lines coloured by segment tilt or by K_eff
+    (``colour``; the mean of the segment's two vertices, grey where undefined), ``highlight``
     outer filaments drawn thick in black, ``trim`` (fraction of L) cut off each end."""
     from mpl_toolkits.mplot3d.art3d import Line3DCollection
 
@@ -171,11 +197,22 @@ def plot_bundle_3d(results: dict, name: str, step: int, out_dir: Path, trim: flo
     z = np.arange(nv)[keep] * l0
     pts = np.concatenate([xy[:, keep], np.broadcast_to(z[None, :, None], xy[:, keep].shape[:2] + (1,))], axis=-1)
     segs = np.stack([pts[:, :-1], pts[:, 1:]], axis=2).reshape(-1, 2, 3)
-    tilt = np.degrees(np.arctan2(np.linalg.norm(np.diff(xy[:, keep], axis=1), axis=-1), l0)).ravel()
+    if colour == "keff":
+        from .analysis import keff
+
+        K = keff(xy, l0)[0][:, keep]
+        values = (0.5 * (K[:, 1:] + K[:, :-1])).ravel()
+        lc = Line3DCollection(segs, cmap="RdBu_r", norm=_symmetric_norm(values), linewidths=0.6)
+        lc.cmap.set_bad("0.7")
+        lc.set_array(np.ma.masked_invalid(values))
+        label = r"$K_\mathrm{eff}$ ($\Delta_0^{-2}$)"
+    else:
+        values = np.degrees(np.arctan2(np.linalg.norm(np.diff(xy[:, keep], axis=1), axis=-1), l0)).ravel()
+        lc = Line3DCollection(segs, cmap="viridis", linewidths=0.6)
+        lc.set_array(values)
+        label = r"segment tilt $\theta$ (degrees)"
     fig = plt.figure(figsize=(6, 7))
     ax = fig.add_subplot(projection="3d")
-    lc = Line3DCollection(segs, cmap="viridis", linewidths=0.6)
-    lc.set_array(tilt)
     ax.add_collection(lc)
     _, boundary = layer_triangulation(xy[:, nv // 2])
     outer = np.flatnonzero(boundary)
@@ -189,7 +226,7 @@ def plot_bundle_3d(results: dict, name: str, step: int, out_dir: Path, trim: flo
     ax.set_xlabel(r"$x$ ($\Delta_0$)")
     ax.set_ylabel(r"$y$ ($\Delta_0$)")
     ax.set_zlabel(r"$z$ ($\Delta_0$)")
-    fig.colorbar(lc, ax=ax, shrink=0.6, label=r"segment tilt $\theta$ (degrees)")
+    fig.colorbar(lc, ax=ax, shrink=0.6, label=label)
     ax.set_title(f"{_label(name, t['attrs'])}, $\\gamma$ = {t['gamma'][step]:.4g}" + (f", ends trimmed {trim:.0%}" if cut else ""),
                  fontsize=9)
     return _save(fig, out_dir, f"bundle3d_{name}")
@@ -275,10 +312,11 @@ def plot_offcentre_scan(results: dict, analysis: dict, out_dir: Path) -> list[Pa
 
 
 def plot_run(run_dir: str | Path, out_dir: str | Path | None = None, step: int = -1, trim: float = 0.0,
-             highlight: int = 6, quiet: bool = True) -> list[Path]:
+             highlight: int = 6, colour: str = "tilt", heights=None, quiet: bool = True) -> list[Path]:
     """Every figure of a run directory (analysing what is not analysed yet); returns the files.
     ``step``: which stored minimum of each task the maps, renderings and surfaces show (default
-    the last)."""
+    the last); ``heights``: map heights z (Delta0) instead of the analysis's; ``colour`` of
+    the renderings: "tilt" or "keff"."""
     from .run_analysis import analyze_run
 
     run_dir = Path(run_dir)
@@ -295,8 +333,8 @@ def plot_run(run_dir: str | Path, out_dir: str | Path | None = None, step: int =
             continue
         k = step if -n <= step < n else n - 1
         k %= n
-        paths += plot_maps(results, analysis, name, k, out_dir)
-        paths += plot_bundle_3d(results, name, k, out_dir, trim=trim, highlight=highlight)
+        paths += plot_maps(results, analysis, name, k, out_dir, heights=heights)
+        paths += plot_bundle_3d(results, name, k, out_dir, trim=trim, highlight=highlight, colour=colour)
         paths += plot_surface(results, analysis, name, k, out_dir)
     return paths
 

@@ -54,8 +54,8 @@ FixBundleContact::FixBundleContact(LAMMPS *lmp, int narg, char **arg) :
   dynamic_group_allow = 0;
   tau_local.assign(nfil, 0.0);
   tau.assign(nfil, 0.0);
-  const size_t nv = (size_t) nfil * nlayer;
-  for (auto *v : {&px, &py, &ex, &ey, &einv, &fx, &fy}) v->assign(nv, NAN);
+  tau_hyp.assign(nfil, 1.0);
+  vt.assign((size_t) nfil * nlayer, Vertex{NAN, NAN, NAN, NAN, NAN, 0.0, 0.0, 0.0});
   stats_local[0] = stats_local[1] = stats_all[0] = stats_all[1] = 0.0;
 }
 
@@ -214,24 +214,25 @@ void FixBundleContact::compute_contacts()
 
   // gather local and ghost vertices into tables ordered by atom ID (filament-major), so the
   // searches below walk contiguous memory; entries of vertices absent on this rank are NaN
-  for (tagint t : touched) px[t] = py[t] = ex[t] = ey[t] = einv[t] = NAN;    // last call's
+  for (tagint t : touched) vt[t].x = vt[t].y = vt[t].ex = vt[t].ey = vt[t].einv = NAN;    // last call's
   touched.resize(nall);
+  Vertex *V = vt.data();
   for (int a = 0; a < nall; ++a) {
     const tagint t = tag[a] - 1;
     touched[a] = t;
-    px[t] = x[a][0];
-    py[t] = x[a][1];
-    fx[t] = fy[t] = 0.0;
+    V[t].x = x[a][0];
+    V[t].y = x[a][1];
+    V[t].fx = V[t].fy = 0.0;
   }
   // per-segment edge vectors and inverse squared lengths, shared by every query; tau_j
   std::fill(tau_local.begin(), tau_local.end(), 0.0);
   for (int a = 0; a < nall; ++a) {
     const tagint t = tag[a] - 1;
     if ((int) (t % nlayer) == nlayer - 1) continue;
-    const double dx = px[t + 1] - px[t], dy = py[t + 1] - py[t];
-    ex[t] = dx;
-    ey[t] = dy;
-    einv[t] = 1.0 / (dx * dx + dy * dy + l02);    // NaN when vertex t+1 is absent
+    const double dx = V[t + 1].x - V[t].x, dy = V[t + 1].y - V[t].y;
+    V[t].ex = dx;
+    V[t].ey = dy;
+    V[t].einv = 1.0 / (dx * dx + dy * dy + l02);    // NaN when vertex t+1 is absent
     if (a < nlocal) {
       const int i = (int) (t / nlayer);
       const double run = sqrt(dx * dx + dy * dy) / l0;
@@ -240,36 +241,42 @@ void FixBundleContact::compute_contacts()
     }
   }
   MPI_Allreduce(tau_local.data(), tau.data(), nfil, MPI_DOUBLE, MPI_MAX, world);
+  for (int j = 0; j < nfil; ++j) tau_hyp[j] = sqrt(1.0 + tau[j] * tau[j]);
 
   double e = 0.0, tested = 0.0, widened = 0.0;
-  const double *PX = px.data(), *PY = py.data(), *EX = ex.data(), *EY = ey.data(), *EI = einv.data();
-  double *FX = fx.data(), *FY = fy.data();
   for (int a = 0; a < nlocal; ++a) {
     const tagint ta = tag[a] - 1;
     const int i = (int) (ta / nlayer), n = (int) (ta % nlayer);
-    const double xa = PX[ta], ya = PY[ta];
+    const double xa = V[ta].x, ya = V[ta].y;
     for (int q = nbr_start[i]; q < nbr_start[i + 1]; ++q) {
       const int j = nbr_list[q];
       const tagint base = (tagint) j * nlayer;
-      const double rx0 = xa - PX[base + n], ry0 = ya - PY[base + n];
-      const double rho = sqrt(rx0 * rx0 + ry0 * ry0);
-      if (std::isnan(rho)) missing(j, n, ta + 1);
-      const double tj = tau[j];
-      const double ustar = rho * tj / (1.0 + tj * tj);
-      double best = INFINITY, bt = 0.0, bdx = 0.0, bdy = 0.0;
+      const double tj = tau[j], sj = tau_hyp[j];
+      double best = INFINITY, dist = INFINITY, bt = 0.0, bdx = 0.0, bdy = 0.0;
       tagint bs = -1;
-      // segments m in [n-k, n+k-1]: start with k = 1, add one on each side until certified
-      for (int k = 1;; ++k) {
+      // segments m in [n-k, n+k-1]: start with k = 1 and widen each side until it is certified.
+      // Side certificate (above; below is the mirror image): every point of filament j beyond
+      // the window edge vertex e = n+k, at height zeta + u (zeta = k l0, u >= 0), lies within
+      // tau_j u of X_j(e) in the plane, so its squared distance is at least
+      // min_u (rho_e - tau_j u)^2 + (zeta + u)^2 = rho_e^2 + zeta^2 (u* <= 0) or
+      // (rho_e + tau_j zeta)^2 / (1 + tau_j^2), with rho_e = |P - X_j(e)|. Compared without a
+      // square root of rho_e: the second case is rho_e >= |best|^(1/2) (1 + tau_j^2)^(1/2) - tau_j zeta.
+      bool up = false, down = false;
+      for (int k = 1; !(up && down); ++k) {
         for (int side = 0; side < 2; ++side) {
+          if (side ? up : down) continue;
           const int m = side ? n + k - 1 : n - k;
-          if (m < 0 || m > nlayer - 2) continue;
+          if (m < 0 || m > nlayer - 2) {
+            (side ? up : down) = true;    // no segment left on this side
+            continue;
+          }
           const tagint s = base + m;
-          const double inv = EI[s];
-          if (std::isnan(inv)) missing(j, std::isnan(PX[s]) ? m : m + 1, ta + 1);
-          const double rx = xa - PX[s], ry = ya - PY[s], rz = (n - m) * l0;
-          double t = (rx * EX[s] + ry * EY[s] + rz * l0) * inv;
+          const Vertex &v = V[s];
+          if (std::isnan(v.einv)) missing(j, std::isnan(v.x) ? m : m + 1, ta + 1);
+          const double rx = xa - v.x, ry = ya - v.y, rz = (n - m) * l0;
+          double t = (rx * v.ex + ry * v.ey + rz * l0) * v.einv;
           t = t < 0.0 ? 0.0 : (t > 1.0 ? 1.0 : t);
-          const double dx = rx - t * EX[s], dy = ry - t * EY[s], dz = rz - t * l0;
+          const double dx = rx - t * v.ex, dy = ry - t * v.ey, dz = rz - t * l0;
           const double d2 = dx * dx + dy * dy + dz * dz;
           tested += 1.0;
           if (d2 < best) {
@@ -280,31 +287,36 @@ void FixBundleContact::compute_contacts()
             bs = s;
           }
         }
-        if (n - k <= 0 && n + k - 1 >= nlayer - 2) break;    // every segment tested
         const double zeta = k * l0;
-        if (zeta >= ustar) {
-          const double g = rho - tj * zeta > 0.0 ? rho - tj * zeta : 0.0;
-          if (g * g + zeta * zeta >= best) break;    // certificate: no farther segment is closer
+        dist = sqrt(best);
+        const double reach = dist * sj - tj * zeta;
+        for (int side = 0; side < 2; ++side) {
+          if (side ? up : down) continue;
+          const tagint e = base + (side ? n + k : n - k);
+          const double ex_ = xa - V[e].x, ey_ = ya - V[e].y;
+          const double r2 = ex_ * ex_ + ey_ * ey_;
+          const bool certified = tj * tj * r2 <= zeta * zeta ? r2 + zeta * zeta >= best
+                                                             : (reach <= 0.0 || r2 >= reach * reach);
+          if (certified) (side ? up : down) = true;
         }
-        if (k == 2) widened += 1.0;
+        if (k == 2 && !(up && down)) widened += 1.0;
       }
-      const double dist = sqrt(best);
       const double stretch = dist - delta0;
       e += 0.25 * eps * stretch * stretch;
       const double coef = 0.5 * eps * stretch / dist;    // dE/dDelta / Delta
       const double gx = coef * bdx, gy = coef * bdy;
-      FX[ta] -= gx;
-      FY[ta] -= gy;
-      FX[bs] += (1.0 - bt) * gx;
-      FY[bs] += (1.0 - bt) * gy;
-      FX[bs + 1] += bt * gx;
-      FY[bs + 1] += bt * gy;
+      V[ta].fx -= gx;
+      V[ta].fy -= gy;
+      V[bs].fx += (1.0 - bt) * gx;
+      V[bs].fy += (1.0 - bt) * gy;
+      V[bs + 1].fx += bt * gx;
+      V[bs + 1].fy += bt * gy;
     }
   }
   for (int a = 0; a < nall; ++a) {
     const tagint t = tag[a] - 1;
-    fc[a][0] = FX[t];
-    fc[a][1] = FY[t];
+    fc[a][0] = V[t].fx;
+    fc[a][1] = V[t].fy;
   }
   // forces on ghost segment ends go back to their owners
   comm->reverse_comm(this);
@@ -355,5 +367,5 @@ void FixBundleContact::unpack_reverse_comm(int n, int *list, double *buf)
 double FixBundleContact::memory_usage()
 {
   return (double) maxfc * 2 * sizeof(double) + (double) (nbr_list.size() + nbr_start.size()) * sizeof(int) +
-      2.0 * nfil * sizeof(double) + 7.0 * px.size() * sizeof(double);
+      2.0 * nfil * sizeof(double) + (double) vt.size() * sizeof(Vertex);
 }

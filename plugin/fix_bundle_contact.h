@@ -39,9 +39,14 @@ class FixBundleContact : public Fix {
   int nfil, nlayer;
   std::vector<int> nbr_start, nbr_list;    // CSR adjacency over filaments (0-based)
   std::vector<double> tau_local, tau;      // largest tilt slope of each filament
-  // tables indexed by atom ID - 1 (global size N_f N_v; only this rank's local and ghost
-  // vertices are filled each evaluation): positions, segment edges and 1/|edge|^2, forces
-  std::vector<double> px, py, ex, ey, einv, fx, fy;
+  std::vector<double> tau_hyp;             // (1 + tau^2)^(1/2)
+  // one cache line per vertex, indexed by atom ID - 1 (global size N_f N_v; only this rank's
+  // local and ghost vertices are filled each evaluation, the others are NaN): position, the
+  // segment to the next vertex and 1/|segment|^2, accumulated cohesion force
+  struct Vertex {
+    double x, y, ex, ey, einv, fx, fy, pad;
+  };
+  std::vector<Vertex> vt;
   std::vector<tagint> touched;             // IDs - 1 filled in the last evaluation
   double **fc;                             // cohesion forces (x, y) incl. ghosts
   int maxfc;

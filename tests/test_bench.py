@@ -1,7 +1,6 @@
 """The benchmark machinery computes what it claims (no timing is asserted here)."""
 
 import json
-import os
 import subprocess
 import sys
 

@@ -31,6 +31,18 @@ def test_energy_and_forces_match_reference(tmp_path, defect, bending):
     assert np.all(f[..., 2] == 0.0)  # fixed z-layers
 
 
+@pytest.mark.parametrize("A, wrinkle", [(1.0, 0.0), (0.6, 0.3), (1.5, 0.2)])
+def test_windowed_search_is_exact_at_strong_tilt(tmp_path, A, wrinkle):
+    # tilts up to 56 degrees: the plugin's certified window must find the segment that the
+    # exhaustive reference (every segment of every neighbour) finds
+    b = wrinkled_bundle("5", R=3, length_ratio=2, seed_n=1, A=A, wrinkle=wrinkle)
+    m = Model.from_gamma(100, 3, l0=b.l0)
+    ref = reference.energy(b.xy, b.pairs, m, exhaustive=True)
+    out = lammps_energy(b, m, tmp_path)
+    assert out["E_coh"] == pytest.approx(ref.E_coh, rel=1e-10)
+    assert np.abs(out["forces"][..., :2] + ref.gradient).max() < 1e-8 * np.abs(ref.gradient).max()
+
+
 def test_one_and_two_ranks_agree(tmp_path):
     b = wrinkled_bundle("7", R=3, length_ratio=10, seed_n=3, A=0.3, wrinkle=0.1)
     m = Model.from_gamma(100, 3, l0=b.l0)

@@ -149,7 +149,7 @@ def test_analyze_run_is_complete_and_resumes_where_it_stopped(sweep_run, tmp_pat
     assert analyze_run(sweep_run, quiet=True).analysed_steps == 0
 
 
-def test_plot_run_draws_every_figure(sweep_run, rigid_run):
+def test_plot_run_draws_every_figure(sweep_run, rigid_run, tmp_path):
     for run, expected in ((sweep_run, ["energy_tilt_vs_gamma", "tilt_fit", "tilt_profile", "maps_n0", "bundle3d_n1",
                                        "surface_n1"]),
                           (rigid_run, ["tilt_vs_length_ratio", "tilt_profile", "maps_LR1-n0", "surface_LR3-n0"])):
@@ -159,6 +159,12 @@ def test_plot_run_draws_every_figure(sweep_run, rigid_run):
         for stem in expected:
             for suffix in (".png", ".pdf"):
                 assert (run / "figures" / f"{stem}{suffix}").stat().st_size > 1000
-    bad = subprocess.run([sys.executable, "-c", "from lmpbundle.cli import main; main()", "plot", str(sweep_run),
-                          "--trim", "0.7"], capture_output=True, text=True)
-    assert bad.returncode == 2 and "--trim" in bad.stderr and "0.5" in bad.stderr
+    chosen = subprocess.run([sys.executable, "-c", "from lmpbundle.cli import main; main()", "plot", str(sweep_run),
+                             "--quiet", "--heights", "0.5,2.5", "--colour", "keff", "--out", str(tmp_path / "f")],
+                            capture_output=True, text=True)
+    assert chosen.returncode == 0, chosen.stderr
+    assert (tmp_path / "f" / "maps_n0.png").stat().st_size > 1000
+    for args, words in ((["--trim", "0.7"], ["--trim", "0.5"]), (["--heights", "1,99"], ["--heights", "L = 5"])):
+        bad = subprocess.run([sys.executable, "-c", "from lmpbundle.cli import main; main()", "plot", str(sweep_run),
+                              *args], capture_output=True, text=True)
+        assert bad.returncode == 2 and all(w in bad.stderr for w in words), bad.stderr
