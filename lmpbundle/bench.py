@@ -275,6 +275,23 @@ def time_to_minimum(case: Case, workdir: Path, styles=("cg", "fire", "hftn"), sc
             "rel_energy": rel_energy, "minimizer": minimizer.__dict__, "runs": runs, "fastest": fastest}
 
 
+def analysis_benchmark(size: str) -> dict:
+    """Seconds for the analysis of one configuration of this size (the twist seed): every
+    observable (:func:`lmpbundle.analysis.observables`) and the whole /analysis row with the
+    middle layer's equivalent surface (:func:`lmpbundle.run_analysis.step_record`)."""
+    from .analysis import map_layers, observables
+    from .run_analysis import step_record
+
+    b, _ = Case(R=SIZES[size]).build()
+    layers = map_layers(b.n_layers)
+    t = time.perf_counter()
+    observables(b.xy, b.l0, layers)
+    t_obs = time.perf_counter() - t
+    t = time.perf_counter()
+    step_record(b.xy, b.l0, layers)
+    return {"observables_s": t_obs, "row_with_surface_s": time.perf_counter() - t}
+
+
 def run(size: str, workdir: Path | None = None, minimize: bool = False, scale: bool = False) -> dict:
     """The benchmarks of ``lmpbundle bench``: force evaluation at ``size``, optionally the
     time-to-minimum cases (5-fold at gamma = 100 of that size, a 7-fold R = size, L/R = 2 at
@@ -282,6 +299,7 @@ def run(size: str, workdir: Path | None = None, minimize: bool = False, scale: b
     with tempfile.TemporaryDirectory(prefix="lmpbundle-bench-") as tmp:
         w = Path(workdir) if workdir is not None else Path(tmp)
         out = force_benchmark(size, w / f"force_{size}")
+        out["analysis"] = analysis_benchmark(size)
         if scale:
             out["scaling"] = scaling(w / "scaling")
         if minimize:
@@ -309,6 +327,10 @@ def markdown(result: dict) -> str:
                  f"{1e6 * result['mpi']['2'] / result['contacts']:.1f} | |")
     lines += ["", f"Plugin vs reference {r['reference/lammps']:.1f}x, vs fix external {r['external/lammps']:.1f}x; "
               f"2 ranks vs 1: {r['mpi_speedup_2']:.2f}x (efficiency {r['mpi_efficiency_2']:.0%})."]
+    if "analysis" in result:
+        a = result["analysis"]
+        lines += ["", f"Analysis of one configuration: every observable {a['observables_s']:.2f} s; the whole "
+                  f"/analysis row with the equivalent surface {a['row_with_surface_s']:.2f} s."]
     if "scaling" in result:
         s = result["scaling"]
         lines += ["", "| R | vertices | ms per evaluation |", "|---|---|---|"]

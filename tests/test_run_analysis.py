@@ -73,8 +73,10 @@ def rigid_run(tmp_path_factory):
 
 
 def test_load_run_gives_one_frame_per_minimum_with_metadata(sweep_run):
+    import lmpbundle
+
     res = read_results(sweep_run, positions=True)
-    u = load(sweep_run)
+    u = lmpbundle.load(sweep_run)
     assert len(u.trajectory) == sum(len(t["gamma"]) for t in res["tasks"].values()) == 10
     assert u.lmpbundle.n_filaments == len(u.residues)
     assert len(u.bonds) == u.lmpbundle.n_filaments * (u.lmpbundle.n_layers - 1)
