@@ -210,7 +210,12 @@ def _lammps_minimum(b: Bundle, m: Model, style: str, workdir: Path, minimizer: M
     cmd = lammps_command(1) + ["-in", "min.in", "-log", "min.log", "-screen", "none", "-nocite"]
     t = time.perf_counter()
     _run_measured(cmd, workdir, lammps_environment())
-    wall = time.perf_counter() - t
+    return {**read_lammps_minimum(workdir, b, style), "wall_s": time.perf_counter() - t}
+
+
+def read_lammps_minimum(workdir: Path, b: Bundle, style: str) -> dict:
+    """The record of a finished time-to-minimum run in ``workdir`` (its ``min.log`` and
+    ``minimum.dump``); ``wall_s`` is LAMMPS's own loop time here."""
     log = (workdir / "min.log").read_text()
     body = log[log.rindex("Step") if "Step" in log else 0:]
     rows = np.array([[float(v) for v in mt.groups()] for mt in map(_THERMO.match, body.splitlines()) if mt])
@@ -218,7 +223,7 @@ def _lammps_minimum(b: Bundle, m: Model, style: str, workdir: Path, minimizer: M
     _, pos = read_dump_positions(workdir / "minimum.dump")
     xy = pos[:, :2].reshape(b.xy.shape)
     return {"method": f"lammps {style}", "E": float(rows[-1, 1]), "iterations": stats["iterations"],
-            "evaluations": stats["evaluations"], "wall_s": wall, "loop_s": float(rows[-1, 3]),
+            "evaluations": stats["evaluations"], "wall_s": float(rows[-1, 3]), "loop_s": float(rows[-1, 3]),
             "stop_criterion": stats["stop_criterion"], "mean_tilt": mean_tilt(xy, b.l0),
             "trace": {"iteration": rows[:, 0], "E": rows[:, 1], "time": rows[:, 3],
                       "evals": rows[:, 0] * stats["evaluations"] / max(stats["iterations"], 1)}}
@@ -260,6 +265,13 @@ def time_to_minimum(case: Case, workdir: Path, styles=("cg", "fire", "hftn"), sc
     runs = [_lammps_minimum(b, m, s, workdir / f"min_{s}", minimizer) for s in styles]
     if scipy:
         runs.append(_scipy_minimum(b, m, minimizer))
+    return {"case": case.__dict__, "vertices": b.n_filaments * b.n_layers, "minimizer": minimizer.__dict__,
+            **compare_runs(runs, rel_energy)}
+
+
+def compare_runs(runs: list[dict], rel_energy: float = 1e-6) -> dict:
+    """Target = lowest final energy of ``runs``; per run: reached, evaluations and time to the
+    target, tilt difference to the best run; the fastest method that reached it."""
     best = min(r["E"] for r in runs)
     best_tilt = min(runs, key=lambda r: r["E"])["mean_tilt"]
     for r in runs:
@@ -271,8 +283,7 @@ def time_to_minimum(case: Case, workdir: Path, styles=("cg", "fire", "hftn"), sc
         r["tilt_difference_deg"] = float(np.degrees(abs(r["mean_tilt"] - best_tilt)))
     reached = [r for r in runs if r["reached"]]
     fastest = min(reached, key=lambda r: r["time_to_target_s"])["method"] if reached else None
-    return {"case": case.__dict__, "vertices": b.n_filaments * b.n_layers, "E_best": best,
-            "rel_energy": rel_energy, "minimizer": minimizer.__dict__, "runs": runs, "fastest": fastest}
+    return {"E_best": best, "rel_energy": rel_energy, "runs": runs, "fastest": fastest}
 
 
 def analysis_benchmark(size: str) -> dict:
