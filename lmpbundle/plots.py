@@ -64,6 +64,11 @@ def _sweep_tasks(results: dict) -> dict:
             and t["attrs"].get("protocol", results["attrs"].get("protocol")) == "sweep"}
 
 
+def _round_off(value: float, scale: float) -> float:
+    """0 for values that are zero to round-off against ``scale`` (a fit parameter at its bound)."""
+    return 0.0 if abs(value) < 1e-9 * abs(scale) else value
+
+
 def plot_tilt_fit(results: dict, analysis: dict, out_dir: Path) -> list[Path]:
     """<theta> vs gamma per seed mode n with the fit theta0 / sqrt(1 + zeta / (gamma - gamma_c))."""
     tasks = _sweep_tasks(results)
@@ -81,7 +86,7 @@ def plot_tilt_fit(results: dict, analysis: dict, out_dir: Path) -> list[Path]:
                     color=pts.get_color(), lw=1,
                     label=(f"fit: $\\theta_0$ = {np.degrees(fit['theta0']):.3g}$\\pm${np.degrees(fit['theta0_err']):.2g}$^\\circ$, "
                            f"$\\zeta$ = {fit['zeta']:.3g}$\\pm${fit['zeta_err']:.2g}, "
-                           f"$\\gamma_c$ = {fit['gamma_c']:.3g}$\\pm${fit['gamma_c_err']:.2g}"))
+                           f"$\\gamma_c$ = {_round_off(fit['gamma_c'], g.max()):.3g}$\\pm${fit['gamma_c_err']:.2g}"))
     ax.set_xscale("log")
     ax.set_xlabel(r"fil-vK number $\gamma$")
     ax.set_ylabel(r"mean tilt $\langle\theta\rangle$ (degrees)")

@@ -124,7 +124,6 @@ def closest_contacts(xy: np.ndarray, pairs: np.ndarray, l0: float, window: int =
     xy = np.asarray(xy, float)
     nf, nv, _ = xy.shape
     pi, pj = ordered_pairs(pairs)
-    P = len(pi)
     k = nv if exhaustive else max(1, int(window))
     seg, t, dx, dy, dz, d2 = _dense_window(xy, l0, pi, pj, min(k, nv))
     d = np.stack([dx, dy, dz], axis=-1)

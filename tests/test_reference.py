@@ -3,7 +3,7 @@ import pytest
 
 from lmpbundle import reference
 from lmpbundle.bundle import extrude
-from lmpbundle.crosssection import disclination, hexagonal_disk
+from lmpbundle.crosssection import hexagonal_disk
 from lmpbundle.model import Model
 
 from conftest import wrinkled_bundle
