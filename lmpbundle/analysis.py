@@ -170,6 +170,15 @@ def twist_splay(xy: np.ndarray, l0: float, layers) -> tuple[np.ndarray, np.ndarr
     return np.stack([o[0] for o in out], axis=1), np.stack([o[1] for o in out], axis=1)
 
 
+def layer_maps(xy: np.ndarray, l0: float, layers) -> dict:
+    """K_eff, double-twist and splay maps (N_f, len(layers)) at ``layers`` only (the keys of
+    :func:`observables`), for maps at heights other than the analysis's."""
+    T = vertex_tangents(xy, l0)
+    dtw, spl = twist_splay(xy, l0, layers)
+    keff_maps = np.stack([layer_keff(xy[:, n], T[:, n])[0] for n in layers], axis=1)
+    return {"keff_maps": keff_maps, "double_twist_maps": dtw, "splay_maps": spl}
+
+
 def map_layers(n_layers: int, count: int = 3) -> np.ndarray:
     """Layer indices of the cross-section maps: ``count`` evenly spaced interior heights
     (quarter, middle, three quarters for 3); the middle layer N_v // 2 is always one."""

@@ -13,6 +13,7 @@ import matplotlib.tri as mtri  # noqa: E402
 import numpy as np  # noqa: E402
 
 from .errors import InputError  # noqa: E402
+from .analysis import layer_maps  # noqa: E402
 from .fits import fit_power_law, tilt_model  # noqa: E402
 from .storage import read_analysis, read_results  # noqa: E402
 
@@ -130,16 +131,6 @@ def _symmetric_norm(values: np.ndarray):
     return matplotlib.colors.Normalize(-m or -1.0, m or 1.0)
 
 
-def _maps_at(xy: np.ndarray, l0: float, layers: np.ndarray) -> dict:
-    """K_eff, double twist and splay (N_f, len(layers)) of one configuration at ``layers``."""
-    from .analysis import layer_keff, twist_splay, vertex_tangents
-
-    T = vertex_tangents(xy, l0)
-    dtw, spl = twist_splay(xy, l0, layers)
-    keff = np.stack([layer_keff(xy[:, n], T[:, n])[0] for n in layers], axis=1)
-    return {"keff_maps": keff, "double_twist_maps": dtw, "splay_maps": spl}
-
-
 def layers_at(heights, l0: float, n_layers: int) -> np.ndarray:
     """Layer indices nearest to heights z (Delta0), checked against the bundle's length."""
     z = np.asarray(heights, float)
@@ -160,7 +151,7 @@ def plot_maps(results: dict, analysis: dict, name: str, step: int, out_dir: Path
         maps = {k: a[k][step] for k in ("keff_maps", "double_twist_maps", "splay_maps")}
     else:
         layers = layers_at(heights, l0, xy.shape[1])
-        maps = _maps_at(xy, l0, layers)
+        maps = layer_maps(xy, l0, layers)
     rows = [("keff_maps", r"$K_\mathrm{eff}$ ($\Delta_0^{-2}$)", "RdBu_r"),
             ("double_twist_maps", r"double twist $\partial_x t_y - \partial_y t_x$ ($\Delta_0^{-1}$)", "PuOr_r"),
             ("splay_maps", r"splay $\nabla\cdot t$ ($\Delta_0^{-1}$)", "BrBG")]

@@ -85,14 +85,14 @@ def analyze_run(root: str | Path, quiet: bool = False) -> AnalysisSummary:
                 layers = an.map_layers(nv)
                 out_dir = root / "analysis" / name
                 out_dir.mkdir(parents=True, exist_ok=True)
+                storage.set_analysis_attrs(results, name, {"analysis_version": ANALYSIS_VERSION, "map_layers": layers,
+                                                           "surface_layer": nv // 2, "l0": l0})
                 for k in range(done, n):
                     xy, meta = _positions(results, name, k)
                     rec, surf = step_record(xy, l0, layers)
                     write_mesh(surf, out_dir / f"surface_{k:04d}.ply")
                     rec = {"step": k, "gamma": meta["gamma"], "converged": meta["converged"], **rec}
-                    storage.append_analysis(results, name, k, rec,
-                                            {"analysis_version": ANALYSIS_VERSION, "map_layers": layers,
-                                             "surface_layer": nv // 2, "l0": l0})
+                    storage.append_analysis(results, name, k, rec)
                     count += 1
                     progress.update(bar, advance=1, description=f"analysing {name} step {k}")
         fits = {}

@@ -135,13 +135,11 @@ def analysed_steps(path: Path, task: str) -> int:
         return 0 if g is None or "step" not in g else int(g["step"].shape[0])
 
 
-def append_analysis(path: Path, task: str, index: int, record: dict, attrs: dict) -> None:
+def append_analysis(path: Path, task: str, index: int, record: dict) -> None:
     """Append row ``index`` (must be the next) to /analysis/<task>; datasets are created on the
     first row from the record's shapes and dtypes, resizable along the first axis."""
     with h5py.File(path, "a") as f:
         g = f.require_group(f"analysis/{task}")
-        for k, v in attrs.items():
-            g.attrs[k] = v
         n = g["step"].shape[0] if "step" in g else 0
         if index != n:
             raise ValueError(f"analysis of task {task}: row {index} appended after {n} rows")

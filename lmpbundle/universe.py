@@ -29,6 +29,7 @@ from .lammps_io import read_bundle, read_topology
 from .storage import read_results
 
 ATOM_STYLE = "id resid type x y z"          # LAMMPS atom_style molecular
+FRAME_FIELDS = ("task", "step", "seed", "gamma", "B", "E_total", "converged")
 
 
 @dataclass(frozen=True)
@@ -59,7 +60,7 @@ class _FrameMetadata:
     def __call__(self, ts):
         k = ts.frame
         ts.positions += self.origins[k]
-        for name in ("task", "step", "seed", "gamma", "B", "E_total", "converged"):
+        for name in FRAME_FIELDS:
             ts.data[name] = getattr(self.info, name)[k].item()
         return ts
 
@@ -93,7 +94,7 @@ def load(path: str | Path, task: str | None = None):
     if len(shapes) > 1:
         raise InputError(f"the tasks of {path} have different bundles; load one with task=, allowed: "
                          + ", ".join(res["tasks"]))
-    frames, meta = [], {k: [] for k in ("task", "step", "seed", "gamma", "B", "E_total", "converged")}
+    frames, meta = [], {k: [] for k in FRAME_FIELDS}
     for n in names:
         t = res["tasks"][n]
         for k in range(len(t["gamma"])):
@@ -111,7 +112,7 @@ def load(path: str | Path, task: str | None = None):
                          atom_style=ATOM_STYLE, format="LAMMPSDUMP", lammps_coordinate_convention="unscaled",
                          dt=1.0)
     info = RunInfo(nf, nv, float(res["tasks"][names[0]]["attrs"]["l0"]), pairs,
-                   *(np.array(meta[k]) for k in ("task", "step", "seed", "gamma", "B", "E_total", "converged")),
+                   *(np.array(meta[k]) for k in FRAME_FIELDS),
                    res["attrs"])
     u.lmpbundle = info
     u.trajectory.add_transformations(_FrameMetadata(info, np.array([_box_origin(f) for f in frames])))
