@@ -35,7 +35,10 @@ set_target_properties(lmpbundleplugin PROPERTIES PREFIX "" SUFFIX ".so")
 target_include_directories(lmpbundleplugin PRIVATE "${LAMMPS_INCLUDE_DIR}" plugin)
 target_compile_definitions(lmpbundleplugin PRIVATE LAMMPS_SMALLBIG
   LMPBUNDLE_LAMMPS_VERSION="${LAMMPS_VERSION_STRING}")
-target_compile_options(lmpbundleplugin PRIVATE -O3 -Wall -Wextra)
+# -fno-math-errno (sqrt sets no errno) and -fno-trapping-math (no floating-point traps) let the
+# branch-free contact stream vectorise; -ffp-contract=off keeps every instruction-set clone of it
+# bit-identical. None of them changes a result.
+target_compile_options(lmpbundleplugin PRIVATE -O3 -fno-math-errno -fno-trapping-math -ffp-contract=off -Wall -Wextra)
 target_link_libraries(lmpbundleplugin PRIVATE "${LAMMPS_PKG_DIR}/liblammps.so" MPI::MPI_CXX)
 
 install(TARGETS lmpbundleplugin LIBRARY DESTINATION lmpbundle/_plugin)

@@ -39,14 +39,16 @@ void AngleBundleBend::compute(int eflag, int vflag)
     // a = x1 - x2 = -e_{n-1}, b = x3 - x2 = e_n
     const double ax = x[i1][0] - x[i2][0], ay = x[i1][1] - x[i2][1], az = x[i1][2] - x[i2][2];
     const double bx = x[i3][0] - x[i2][0], by = x[i3][1] - x[i2][1], bz = x[i3][2] - x[i2][2];
-    const double r1 = sqrt(ax * ax + ay * ay + az * az);
-    const double r2 = sqrt(bx * bx + by * by + bz * bz);
-    const double c = (ax * bx + ay * by + az * bz) / (r1 * r2);
+    // two divisions per angle (1/r1, 1/r2); everything else multiplies
+    const double i1r = 1.0 / sqrt(ax * ax + ay * ay + az * az);
+    const double i2r = 1.0 / sqrt(bx * bx + by * by + bz * bz);
+    const double c = (ax * bx + ay * by + az * bz) * i1r * i2r;
     const double K = k[type];
-    const double eangle = K * (1.0 + c) / r1;
+    const double eangle = K * (1.0 + c) * i1r;
     // dE/da = K [ (b/(r1 r2) - c a/r1^2) / r1 - (1 + c) a / r1^3 ],  dE/db = K/r1 (a/(r1 r2) - c b/r2^2)
-    const double s1 = K / (r1 * r1 * r2), s2 = -K * (2.0 * c + 1.0) / (r1 * r1 * r1);
-    const double s3 = K / (r1 * r1 * r2), s4 = -K * c / (r1 * r2 * r2);
+    const double Ki1 = K * i1r, Ki12 = Ki1 * i1r * i2r;
+    const double s1 = Ki12, s2 = -Ki1 * (2.0 * c + 1.0) * i1r * i1r;
+    const double s3 = Ki12, s4 = -Ki1 * c * i2r * i2r;
     f1[0] = -(s1 * bx + s2 * ax);
     f1[1] = -(s1 * by + s2 * ay);
     f1[2] = -(s1 * bz + s2 * az);

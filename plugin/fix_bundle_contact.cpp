@@ -6,8 +6,10 @@
 #include "error.h"
 #include "force.h"
 #include "memory.h"
+#include "neighbor.h"
 #include "update.h"
 
+#include <algorithm>
 #include <cmath>
 #include <cstdio>
 #include <cstring>
@@ -20,8 +22,8 @@ using namespace LAMMPS_NS;
 using namespace FixConst;
 
 FixBundleContact::FixBundleContact(LAMMPS *lmp, int narg, char **arg) :
-    Fix(lmp, narg, arg), eps(1.0), delta0(1.0), l0(-1.0), nfil(0), nlayer(0), fc(nullptr),
-    maxfc(0), energy_local(0.0), energy_all(0.0), energy_valid(false)
+    Fix(lmp, narg, arg), eps(1.0), delta0(1.0), l0(-1.0), nfil(0), nlayer(0), built_at(-1), built_nlocal(-1),
+    energy_local(0.0), energy_all(0.0), energy_valid(false)
 {
   if (narg < 4) error->all(FLERR, "Illegal fix bundle/contact command: need a topology file");
   int iarg = 4;
@@ -55,14 +57,16 @@ FixBundleContact::FixBundleContact(LAMMPS *lmp, int narg, char **arg) :
   tau_local.assign(nfil, 0.0);
   tau.assign(nfil, 0.0);
   tau_hyp.assign(nfil, 1.0);
-  vt.assign((size_t) nfil * nlayer, Vertex{NAN, NAN, NAN, NAN, NAN, 0.0, 0.0, 0.0});
+  const size_t nv = (size_t) nfil * nlayer;
+  for (auto *table : {&X, &Y, &EX, &EY, &EINV}) table->assign(nv, NAN);
+  for (auto *table : {&OWN, &FX, &FY}) table->assign(nv, 0.0);
+  for (auto *table : {&hx, &hy, &lx, &ly, &flagged, &en, &of}) table->assign(nlayer, 0.0);
+  for (auto *range : {&lo, &hi, &plo, &phi}) range->assign(nfil, 0);
+  centre.assign(nbr_list.size(), 0);
   stats_local[0] = stats_local[1] = stats_all[0] = stats_all[1] = 0.0;
 }
 
-FixBundleContact::~FixBundleContact()
-{
-  memory->destroy(fc);
-}
+FixBundleContact::~FixBundleContact() = default;
 
 void FixBundleContact::read_topology(const char *path)
 {
@@ -187,8 +191,8 @@ void FixBundleContact::post_force(int /*vflag*/)
   double **f = atom->f;
   const int nlocal = atom->nlocal;
   for (int a = 0; a < nlocal; ++a) {
-    f[a][0] += fc[a][0];
-    f[a][1] += fc[a][1];
+    f[a][0] += FX[touched[a]];
+    f[a][1] += FY[touched[a]];
   }
 }
 
@@ -199,124 +203,308 @@ void FixBundleContact::missing(int filament, int layer, tagint needed_by)
              layer, filament + 1, (tagint) filament * nlayer + layer + 1, needed_by, comm->me);
 }
 
-void FixBundleContact::compute_contacts()
+namespace {
+
+// One ordered pair i -> j over layers [n0, n1): the distance from vertex (i, n) to the two
+// segments of j that meet at vertex q = n + c (c in {-1, 0, 1}, the pair's window centre),
+// certified as in window_contact (edge vertices q + 1 and q - 1, at heights zu above and zd
+// below the vertex). Branch-free so that the compiler vectorises it. Certified contacts add
+// their energy, their force on (i, n) and on j's vertex q; the shares of q + 1 and q - 1 go to
+// h and l (added after the loop, since they overlap between layers). Owned contacts that the
+// window does not certify (or that touch a missing vertex) are marked in `flagged` and left to
+// window_contact. Returns the energy; `offset` sums the closest point's height above vertex q
+// (in segments), `nflag` counts the flagged contacts and `nowned` the owned ones.
+struct Stream {
+  const double *xi, *yi, *own;                      // vertex (i, n)
+  const double *xj, *yj, *ex, *ey, *einv;           // filament j
+  double *fxi, *fyi, *fxj, *fyj;
+  double *hx, *hy, *lx, *ly, *flagged, *en, *of;
+};
+
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
+// compiled for AVX-512, AVX2 and the baseline, chosen at load time (same results: no FMA contraction)
+__attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "default")))
+#endif
+double contact_stream(const Stream &st, int n0, int n1, int c, double l0, double tj, double sj,
+                      double eps, double delta0, double &offset, int &nflag, int &nowned)
+{
+  const double *__restrict xi = st.xi, *__restrict yi = st.yi, *__restrict own = st.own;
+  const double *__restrict xj = st.xj + c, *__restrict yj = st.yj + c;
+  const double *__restrict ex = st.ex + c, *__restrict ey = st.ey + c, *__restrict einv = st.einv + c;
+  double *__restrict fxi = st.fxi, *__restrict fyi = st.fyi;
+  double *__restrict fxj = st.fxj + c, *__restrict fyj = st.fyj + c;
+  double *__restrict hx = st.hx, *__restrict hy = st.hy, *__restrict lx = st.lx, *__restrict ly = st.ly;
+  double *__restrict fl = st.flagged, *__restrict en = st.en, *__restrict of = st.of;
+  const double zc = -c * l0;                               // height of (i, n) above vertex q
+  const double zu = (1 + c) * l0, zd = (1 - c) * l0;       // heights of q + 1 above, q - 1 below
+#pragma GCC ivdep
+  for (int n = n0; n < n1; ++n) {
+    const double dx = xi[n] - xj[n], dy = yi[n] - yj[n];
+    // segment q: q + t (ex, ey, l0)
+    const double ux = ex[n], uy = ey[n];
+    double t = (dx * ux + dy * uy + zc * l0) * einv[n];
+    t = t < 0.0 ? 0.0 : (t > 1.0 ? 1.0 : t);
+    const double ax = dx - t * ux, ay = dy - t * uy, az = zc - t * l0;
+    const double du = ax * ax + ay * ay + az * az;
+    // segment q - 1: q - 1 + t' (ex, ey, l0), with the arithmetic of window_contact and of the
+    // reference, so that ties between the two segments break the same way
+    const double vx = ex[n - 1], vy = ey[n - 1];
+    const double rx = xi[n] - xj[n - 1], ry = yi[n] - yj[n - 1];
+    double s = (rx * vx + ry * vy + zd * l0) * einv[n - 1];
+    s = s < 0.0 ? 0.0 : (s > 1.0 ? 1.0 : s);
+    const double bx = rx - s * vx, by = ry - s * vy, bz = zd - s * l0;
+    const double dl = bx * bx + by * by + bz * bz;
+    const bool upper = du < dl;
+    const double best = upper ? du : dl;
+    const double dist = sqrt(best);
+    // certificates at the edge vertices q + 1 and q - 1
+    const double px = xi[n] - xj[n + 1], py = yi[n] - yj[n + 1], r2u = px * px + py * py;
+    const double mx = rx, my = ry, r2d = mx * mx + my * my;
+    const double reach_u = dist * sj - tj * zu, reach_d = dist * sj - tj * zd;
+    // (bitwise logic, no short-circuit control flow, so that the loop vectorises)
+    const bool nu = tj * tj * r2u <= zu * zu, nd = tj * tj * r2d <= zd * zd;
+    const bool cu = (nu & (r2u + zu * zu >= best)) | (!nu & ((reach_u <= 0.0) | (r2u >= reach_u * reach_u)));
+    const bool cd = (nd & (r2d + zd * zd >= best)) | (!nd & ((reach_d <= 0.0) | (r2d >= reach_d * reach_d)));
+    const bool owned = own[n] != 0.0;
+    const bool take = owned & cu & cd;
+    fl[n] = own[n] - (take ? 1.0 : 0.0);    // 1 for owned contacts left to window_contact
+    const double stretch = dist - delta0;
+    en[n] = take ? 0.25 * eps * stretch * stretch : 0.0;
+    const double coef = 0.5 * eps * stretch / dist;    // dE/dDelta / Delta
+    const double gx = take ? coef * (upper ? ax : bx) : 0.0;
+    const double gy = take ? coef * (upper ? ay : by) : 0.0;
+    const double wu = (take & upper) ? t : 0.0, wl = (take & !upper) ? 1.0 - s : 0.0;
+    of[n] = take ? (upper ? t : s - 1.0) : 0.0;
+    fxi[n] -= gx;
+    fyi[n] -= gy;
+    fxj[n] += (1.0 - wu - wl) * gx;
+    fyj[n] += (1.0 - wu - wl) * gy;
+    hx[n] = wu * gx;
+    hy[n] = wu * gy;
+    lx[n] = wl * gx;
+    ly[n] = wl * gy;
+  }
+#pragma GCC ivdep
+  for (int n = n0; n < n1; ++n) {
+    fxj[n + 1] += hx[n];
+    fyj[n + 1] += hy[n];
+  }
+#pragma GCC ivdep
+  for (int n = n0; n < n1; ++n) {
+    fxj[n - 1] += lx[n];
+    fyj[n - 1] += ly[n];
+  }
+  // sums with independent partial accumulators (a plain floating-point sum does not vectorise)
+  double e[2] = {0.0, 0.0}, off[2] = {0.0, 0.0}, nf[2] = {0.0, 0.0}, no[2] = {0.0, 0.0};
+  int n = n0;
+  for (; n + 1 < n1; n += 2)
+    for (int k = 0; k < 2; ++k) {
+      e[k] += en[n + k];
+      off[k] += of[n + k];
+      nf[k] += fl[n + k];
+      no[k] += own[n + k];
+    }
+  for (; n < n1; ++n) {
+    e[0] += en[n];
+    off[0] += of[n];
+    nf[0] += fl[n];
+    no[0] += own[n];
+  }
+  offset = off[0] + off[1];
+  nflag = (int) (nf[0] + nf[1]);
+  nowned = (int) (no[0] + no[1]);
+  return e[0] + e[1];
+}
+
+}    // namespace
+
+void FixBundleContact::gather()
 {
   const int nlocal = atom->nlocal;
   const int nall = nlocal + atom->nghost;
-  if (atom->nmax > maxfc) {
-    maxfc = atom->nmax;
-    memory->destroy(fc);
-    memory->create(fc, maxfc, 2, "bundle/contact:fc");
-  }
   double **x = atom->x;
-  tagint *tag = atom->tag;
   const double l02 = l0 * l0;
 
-  // gather local and ghost vertices into tables ordered by atom ID (filament-major), so the
-  // searches below walk contiguous memory; entries of vertices absent on this rank are NaN
-  for (tagint t : touched) vt[t].x = vt[t].y = vt[t].ex = vt[t].ey = vt[t].einv = NAN;    // last call's
-  touched.resize(nall);
-  Vertex *V = vt.data();
-  for (int a = 0; a < nall; ++a) {
-    const tagint t = tag[a] - 1;
-    touched[a] = t;
-    V[t].x = x[a][0];
-    V[t].y = x[a][1];
-    V[t].fx = V[t].fy = 0.0;
-  }
-  // per-segment edge vectors and inverse squared lengths, shared by every query; tau_j
-  std::fill(tau_local.begin(), tau_local.end(), 0.0);
-  for (int a = 0; a < nall; ++a) {
-    const tagint t = tag[a] - 1;
-    if ((int) (t % nlayer) == nlayer - 1) continue;
-    const double dx = V[t + 1].x - V[t].x, dy = V[t + 1].y - V[t].y;
-    V[t].ex = dx;
-    V[t].ey = dy;
-    V[t].einv = 1.0 / (dx * dx + dy * dy + l02);    // NaN when vertex t+1 is absent
-    if (a < nlocal) {
-      const int i = (int) (t / nlayer);
-      const double run = sqrt(dx * dx + dy * dy) / l0;
-      if (std::isnan(run)) missing(i, (int) (t % nlayer) + 1, t + 1);
-      if (run > tau_local[i]) tau_local[i] = run;
+  // which vertex each local and ghost atom is, which layers of each filament are owned (lo, hi)
+  // and present (plo, phi): only after LAMMPS rebuilt its lists (atoms migrate, ghosts change,
+  // atoms are sorted only then); entries of vertices absent on this rank are NaN, not owned
+  if (neighbor->ncalls != built_at || nall != (int) touched.size() || nlocal != built_nlocal) {
+    for (tagint t : touched) {
+      X[t] = Y[t] = EX[t] = EY[t] = EINV[t] = NAN;
+      OWN[t] = 0.0;
     }
+    touched.resize(nall);
+    std::fill(lo.begin(), lo.end(), nlayer);
+    std::fill(hi.begin(), hi.end(), 0);
+    std::fill(plo.begin(), plo.end(), nlayer);
+    std::fill(phi.begin(), phi.end(), 0);
+    for (int a = 0; a < nall; ++a) {
+      const tagint t = atom->tag[a] - 1;
+      touched[a] = t;
+      const int i = (int) (t / nlayer), n = (int) (t % nlayer);
+      plo[i] = std::min(plo[i], n);
+      phi[i] = std::max(phi[i], n + 1);
+      if (a < nlocal) {
+        OWN[t] = 1.0;
+        lo[i] = std::min(lo[i], n);
+        hi[i] = std::max(hi[i], n + 1);
+      }
+    }
+    built_at = neighbor->ncalls;
+    built_nlocal = nlocal;
+  }
+  for (int a = 0; a < nall; ++a) {
+    const tagint t = touched[a];
+    X[t] = x[a][0];
+    Y[t] = x[a][1];
+  }
+  // per filament over its present layers: forces zeroed, segments (NaN where an end is absent)
+  for (int i = 0; i < nfil; ++i) {
+    if (plo[i] >= phi[i]) continue;
+    const size_t base = (size_t) i * nlayer;
+    double *__restrict xs = &X[base], *__restrict ys = &Y[base], *__restrict exs = &EX[base],
+                       *__restrict eys = &EY[base], *__restrict einvs = &EINV[base];
+    std::fill(&FX[base + plo[i]], &FX[base + phi[i]], 0.0);
+    std::fill(&FY[base + plo[i]], &FY[base + phi[i]], 0.0);
+    const int m1 = std::min(phi[i], nlayer - 1);
+    for (int m = plo[i]; m < m1; ++m) {
+      const double dx = xs[m + 1] - xs[m], dy = ys[m + 1] - ys[m];
+      exs[m] = dx;
+      eys[m] = dy;
+      einvs[m] = 1.0 / (dx * dx + dy * dy + l02);
+    }
+  }
+  // tau_j: the largest in-plane run per unit height of the owned segments, over all ranks
+  for (int i = 0; i < nfil; ++i) {
+    const size_t base = (size_t) i * nlayer;
+    const int m1 = std::min(hi[i], nlayer - 1);
+    double run2 = 0.0;
+    for (int m = lo[i]; m < m1; ++m) {
+      if (OWN[base + m] == 0.0) continue;
+      const double r2 = EX[base + m] * EX[base + m] + EY[base + m] * EY[base + m];
+      if (!(r2 >= 0.0)) missing(i, m + 1, base + m + 1);
+      run2 = std::max(run2, r2);
+    }
+    tau_local[i] = sqrt(run2) / l0;
   }
   MPI_Allreduce(tau_local.data(), tau.data(), nfil, MPI_DOUBLE, MPI_MAX, world);
   for (int j = 0; j < nfil; ++j) tau_hyp[j] = sqrt(1.0 + tau[j] * tau[j]);
+}
 
+// The closest point of filament j to vertex (i, n) by the general window search; adds the
+// energy and forces, returns the closest point's height above layer n in layer spacings.
+double FixBundleContact::window_contact(int i, int n, int j, double &e, double &tested, double &widened)
+{
+  const tagint ta = (tagint) i * nlayer + n, base = (tagint) j * nlayer;
+  const double xa = X[ta], ya = Y[ta];
+  const double tj = tau[j], sj = tau_hyp[j];
+  double best = INFINITY, dist = INFINITY, bt = 0.0, bdx = 0.0, bdy = 0.0;
+  tagint bs = -1;
+  // segments m in [n-k, n+k-1]: start with k = 1 and widen each side until it is certified.
+  // Side certificate (above; below is the mirror image): every point of filament j beyond
+  // the window edge vertex e = n+k, at height zeta + u (zeta = k l0, u >= 0), lies within
+  // tau_j u of X_j(e) in the plane, so its squared distance is at least
+  // min_u (rho_e - tau_j u)^2 + (zeta + u)^2 = rho_e^2 + zeta^2 (u* <= 0) or
+  // (rho_e + tau_j zeta)^2 / (1 + tau_j^2), with rho_e = |P - X_j(e)|. Compared without a
+  // square root of rho_e: the second case is rho_e >= |best|^(1/2) (1 + tau_j^2)^(1/2) - tau_j zeta.
+  bool up = false, down = false;
+  for (int k = 1; !(up && down); ++k) {
+    for (int side = 0; side < 2; ++side) {
+      if (side ? up : down) continue;
+      const int m = side ? n + k - 1 : n - k;
+      if (m < 0 || m > nlayer - 2) {
+        (side ? up : down) = true;    // no segment left on this side
+        continue;
+      }
+      const tagint sgm = base + m;
+      if (std::isnan(EINV[sgm])) missing(j, std::isnan(X[sgm]) ? m : m + 1, ta + 1);
+      const double rx = xa - X[sgm], ry = ya - Y[sgm], rz = (n - m) * l0;
+      double t = (rx * EX[sgm] + ry * EY[sgm] + rz * l0) * EINV[sgm];
+      t = t < 0.0 ? 0.0 : (t > 1.0 ? 1.0 : t);
+      const double dx = rx - t * EX[sgm], dy = ry - t * EY[sgm], dz = rz - t * l0;
+      const double d2 = dx * dx + dy * dy + dz * dz;
+      tested += 1.0;
+      if (d2 < best) {
+        best = d2;
+        bt = t;
+        bdx = dx;
+        bdy = dy;
+        bs = sgm;
+      }
+    }
+    const double zeta = k * l0;
+    dist = sqrt(best);
+    const double reach = dist * sj - tj * zeta;
+    for (int side = 0; side < 2; ++side) {
+      if (side ? up : down) continue;
+      const tagint edge = base + (side ? n + k : n - k);
+      const double ex_ = xa - X[edge], ey_ = ya - Y[edge];
+      const double r2 = ex_ * ex_ + ey_ * ey_;
+      const bool certified = tj * tj * r2 <= zeta * zeta ? r2 + zeta * zeta >= best
+                                                         : (reach <= 0.0 || r2 >= reach * reach);
+      if (certified) (side ? up : down) = true;
+    }
+    if (k == 2 && !(up && down)) widened += 1.0;
+  }
+  const double stretch = dist - delta0;
+  e += 0.25 * eps * stretch * stretch;
+  const double coef = 0.5 * eps * stretch / dist;    // dE/dDelta / Delta
+  const double gx = coef * bdx, gy = coef * bdy;
+  FX[ta] -= gx;
+  FY[ta] -= gy;
+  FX[bs] += (1.0 - bt) * gx;
+  FY[bs] += (1.0 - bt) * gy;
+  FX[bs + 1] += bt * gx;
+  FY[bs + 1] += bt * gy;
+  return (double) (bs - base - n) + bt;
+}
+
+void FixBundleContact::compute_contacts()
+{
+  gather();
+
+  // every ordered neighbour pair (i, j): the owned layers of i in one vectorised stream with the
+  // window centred where most closest points were last time; the rest by window_contact
   double e = 0.0, tested = 0.0, widened = 0.0;
-  for (int a = 0; a < nlocal; ++a) {
-    const tagint ta = tag[a] - 1;
-    const int i = (int) (ta / nlayer), n = (int) (ta % nlayer);
-    const double xa = V[ta].x, ya = V[ta].y;
+  for (int i = 0; i < nfil; ++i) {
+    if (lo[i] >= hi[i]) continue;
+    const size_t bi = (size_t) i * nlayer;
     for (int q = nbr_start[i]; q < nbr_start[i + 1]; ++q) {
       const int j = nbr_list[q];
-      const tagint base = (tagint) j * nlayer;
-      const double tj = tau[j], sj = tau_hyp[j];
-      double best = INFINITY, dist = INFINITY, bt = 0.0, bdx = 0.0, bdy = 0.0;
-      tagint bs = -1;
-      // segments m in [n-k, n+k-1]: start with k = 1 and widen each side until it is certified.
-      // Side certificate (above; below is the mirror image): every point of filament j beyond
-      // the window edge vertex e = n+k, at height zeta + u (zeta = k l0, u >= 0), lies within
-      // tau_j u of X_j(e) in the plane, so its squared distance is at least
-      // min_u (rho_e - tau_j u)^2 + (zeta + u)^2 = rho_e^2 + zeta^2 (u* <= 0) or
-      // (rho_e + tau_j zeta)^2 / (1 + tau_j^2), with rho_e = |P - X_j(e)|. Compared without a
-      // square root of rho_e: the second case is rho_e >= |best|^(1/2) (1 + tau_j^2)^(1/2) - tau_j zeta.
-      bool up = false, down = false;
-      for (int k = 1; !(up && down); ++k) {
-        for (int side = 0; side < 2; ++side) {
-          if (side ? up : down) continue;
-          const int m = side ? n + k - 1 : n - k;
-          if (m < 0 || m > nlayer - 2) {
-            (side ? up : down) = true;    // no segment left on this side
-            continue;
-          }
-          const tagint s = base + m;
-          const Vertex &v = V[s];
-          if (std::isnan(v.einv)) missing(j, std::isnan(v.x) ? m : m + 1, ta + 1);
-          const double rx = xa - v.x, ry = ya - v.y, rz = (n - m) * l0;
-          double t = (rx * v.ex + ry * v.ey + rz * l0) * v.einv;
-          t = t < 0.0 ? 0.0 : (t > 1.0 ? 1.0 : t);
-          const double dx = rx - t * v.ex, dy = ry - t * v.ey, dz = rz - t * l0;
-          const double d2 = dx * dx + dy * dy + dz * dz;
-          tested += 1.0;
-          if (d2 < best) {
-            best = d2;
-            bt = t;
-            bdx = dx;
-            bdy = dy;
-            bs = s;
-          }
-        }
-        const double zeta = k * l0;
-        dist = sqrt(best);
-        const double reach = dist * sj - tj * zeta;
-        for (int side = 0; side < 2; ++side) {
-          if (side ? up : down) continue;
-          const tagint e = base + (side ? n + k : n - k);
-          const double ex_ = xa - V[e].x, ey_ = ya - V[e].y;
-          const double r2 = ex_ * ex_ + ey_ * ey_;
-          const bool certified = tj * tj * r2 <= zeta * zeta ? r2 + zeta * zeta >= best
-                                                             : (reach <= 0.0 || r2 >= reach * reach);
-          if (certified) (side ? up : down) = true;
-        }
-        if (k == 2 && !(up && down)) widened += 1.0;
+      const size_t bj = (size_t) j * nlayer;
+      const int c = centre[q];
+      const int n0 = std::max(lo[i], 1 - c), n1 = std::min(hi[i], nlayer - 1 - c);
+      double offset = 0.0, rest = 0.0;
+      int nflag = 0, counted = 0;
+      if (n0 < n1) {
+        const Stream st{&X[bi], &Y[bi], &OWN[bi], &X[bj], &Y[bj], &EX[bj], &EY[bj], &EINV[bj],
+                        &FX[bi], &FY[bi], &FX[bj], &FY[bj], hx.data(), hy.data(), lx.data(), ly.data(),
+                        flagged.data(), en.data(), of.data()};
+        int owned = 0;
+        e += contact_stream(st, n0, n1, c, l0, tau[j], tau_hyp[j], eps, delta0, offset, nflag, owned);
+        tested += 2.0 * (owned - nflag);
+        counted = owned - nflag;
+        offset += c * counted;
+        if (nflag)
+          for (int n = n0; n < n1; ++n)
+            if (flagged[n] != 0.0) {
+              rest += window_contact(i, n, j, e, tested, widened);
+              ++counted;
+            }
       }
-      const double stretch = dist - delta0;
-      e += 0.25 * eps * stretch * stretch;
-      const double coef = 0.5 * eps * stretch / dist;    // dE/dDelta / Delta
-      const double gx = coef * bdx, gy = coef * bdy;
-      V[ta].fx -= gx;
-      V[ta].fy -= gy;
-      V[bs].fx += (1.0 - bt) * gx;
-      V[bs].fy += (1.0 - bt) * gy;
-      V[bs + 1].fx += bt * gx;
-      V[bs + 1].fy += bt * gy;
+      // owned layers outside the stream (the ends of the filament)
+      for (int n = lo[i]; n < hi[i]; ++n) {
+        if (n == n0 && n0 < n1) n = n1;
+        if (n >= hi[i]) break;
+        if (OWN[bi + n] == 0.0) continue;
+        rest += window_contact(i, n, j, e, tested, widened);
+        ++counted;
+      }
+      if (counted) {
+        const double mean = (offset + rest) / counted;
+        centre[q] = (signed char) (mean > 0.5 ? 1 : (mean < -0.5 ? -1 : 0));
+      }
     }
-  }
-  for (int a = 0; a < nall; ++a) {
-    const tagint t = tag[a] - 1;
-    fc[a][0] = V[t].fx;
-    fc[a][1] = V[t].fy;
   }
   // forces on ghost segment ends go back to their owners
   comm->reverse_comm(this);
@@ -349,8 +537,8 @@ int FixBundleContact::pack_reverse_comm(int n, int first, double *buf)
 {
   int m = 0;
   for (int k = first; k < first + n; ++k) {
-    buf[m++] = fc[k][0];
-    buf[m++] = fc[k][1];
+    buf[m++] = FX[touched[k]];
+    buf[m++] = FY[touched[k]];
   }
   return m;
 }
@@ -359,13 +547,14 @@ void FixBundleContact::unpack_reverse_comm(int n, int *list, double *buf)
 {
   int m = 0;
   for (int k = 0; k < n; ++k) {
-    fc[list[k]][0] += buf[m++];
-    fc[list[k]][1] += buf[m++];
+    FX[touched[list[k]]] += buf[m++];
+    FY[touched[list[k]]] += buf[m++];
   }
 }
 
 double FixBundleContact::memory_usage()
 {
-  return (double) maxfc * 2 * sizeof(double) + (double) (nbr_list.size() + nbr_start.size()) * sizeof(int) +
-      2.0 * nfil * sizeof(double) + (double) vt.size() * sizeof(Vertex);
+  return (double) touched.size() * sizeof(tagint) +
+      (double) (nbr_list.size() + nbr_start.size() + 4.0 * nfil) * sizeof(int) + (double) centre.size() +
+      (3.0 * nfil + 8.0 * X.size() + 9.0 * nlayer) * sizeof(double);
 }

@@ -32,24 +32,26 @@ class FixBundleContact : public Fix {
 
  private:
   void read_topology(const char *path);
+  void gather();
   void compute_contacts();
+  double window_contact(int i, int n, int j, double &e, double &tested, double &widened);
   void missing(int filament, int layer, tagint needed_by);
 
   double eps, delta0, l0;
   int nfil, nlayer;
   std::vector<int> nbr_start, nbr_list;    // CSR adjacency over filaments (0-based)
+  std::vector<signed char> centre;         // window centre offset c in {-1, 0, 1} per ordered pair
   std::vector<double> tau_local, tau;      // largest tilt slope of each filament
   std::vector<double> tau_hyp;             // (1 + tau^2)^(1/2)
-  // one cache line per vertex, indexed by atom ID - 1 (global size N_f N_v; only this rank's
+  // vertex tables indexed by atom ID - 1 (filament-major, N_f N_v entries; only this rank's
   // local and ghost vertices are filled each evaluation, the others are NaN): position, the
-  // segment to the next vertex and 1/|segment|^2, accumulated cohesion force
-  struct Vertex {
-    double x, y, ex, ey, einv, fx, fy, pad;
-  };
-  std::vector<Vertex> vt;
-  std::vector<tagint> touched;             // IDs - 1 filled in the last evaluation
-  double **fc;                             // cohesion forces (x, y) incl. ghosts
-  int maxfc;
+  // in-plane segment to the next vertex and 1/|segment|^2 (3D), 1 if owned, cohesion force
+  std::vector<double> X, Y, EX, EY, EINV, OWN, FX, FY;
+  std::vector<int> lo, hi, plo, phi;       // owned [lo, hi) and present [plo, phi) layers per filament
+  std::vector<double> hx, hy, lx, ly, flagged, en, of;    // per-layer scratch of one ordered pair
+  std::vector<tagint> touched;             // ID - 1 of each local and ghost atom
+  bigint built_at;                         // neighbor->ncalls when touched, lo, hi... were built
+  int built_nlocal;
   double energy_local, energy_all;
   bool energy_valid;
   double stats_local[2], stats_all[2];     // segments tested, window widenings
