@@ -1,12 +1,15 @@
 """Benchmark driver: every benchmark of lmpbundle in one run, JSON and a markdown table.
 
     python benchmarks/run_all.py [--out benchmarks/results] [--minimize-size small|medium|paper]
+    python benchmarks/run_all.py --time-to-minimum SIZE --case 5-fold|7-fold [--scipy-wall S]
 
 Writes ``<out>/bench_<size>.json`` for the force evaluation at the three sizes (the scaling
 series with the paper size, the time-to-minimum comparison with ``--minimize-size``, default
 small) and ``<out>/RESULTS.md`` with the tables the README shows. About 20 minutes with the
 default; the time to a minimum at paper size takes hours (fire and scipy L-BFGS on the numpy
-reference are the slow part). Run it on an idle machine.
+reference are the slow part). Run it on an idle machine. The second form runs one
+time-to-minimum case alone (``<out>/time_to_minimum_<size>_<case>.json`` and its table), so that
+the two cases can run side by side, one per core; ``--scipy-wall`` caps the scipy arm.
 """
 
 from __future__ import annotations
@@ -15,15 +18,25 @@ import argparse
 import json
 from pathlib import Path
 
-from lmpbundle.bench import markdown, run
+from lmpbundle.bench import markdown, run, time_to_minimum, ttm_cases, ttm_markdown
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     ap.add_argument("--minimize-size", choices=("small", "medium", "paper"), default="small")
+    ap.add_argument("--time-to-minimum", choices=("small", "medium", "paper"), help="one time-to-minimum case only")
+    ap.add_argument("--case", choices=("5-fold", "7-fold"), default="5-fold")
+    ap.add_argument("--scipy-wall", type=float, default=None, help="wall-time cap of the scipy arm (s)")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.time_to_minimum:
+        size = args.time_to_minimum
+        t = time_to_minimum(ttm_cases(size)[args.case], args.out / f"work_ttm_{size}_{args.case}",
+                            scipy_wall_s=args.scipy_wall)
+        (args.out / f"time_to_minimum_{size}_{args.case}.json").write_text(json.dumps(t, indent=2) + "\n")
+        print(ttm_markdown(t), flush=True)
+        return
     minimize_at = args.minimize_size
     sections = []
     for size in ("small", "medium", "paper"):

@@ -229,7 +229,7 @@ def read_lammps_minimum(workdir: Path, b: Bundle, style: str) -> dict:
                       "evals": rows[:, 0] * stats["evaluations"] / max(stats["iterations"], 1)}}
 
 
-def _scipy_minimum(b: Bundle, m: Model, minimizer: Minimizer) -> dict:
+def _scipy_minimum(b: Bundle, m: Model, minimizer: Minimizer, max_wall_s: float | None = None) -> dict:
     from scipy.optimize import minimize
 
     count = [0]
@@ -246,25 +246,32 @@ def _scipy_minimum(b: Bundle, m: Model, minimizer: Minimizer) -> dict:
         trace["E"].append(float(intermediate_result.fun))
         trace["time"].append(time.perf_counter() - t0)
         trace["evals"].append(count[0])
+        if max_wall_s is not None and trace["time"][-1] > max_wall_s:
+            raise StopIteration    # scipy >= 1.11 ends the minimisation with the current iterate
 
     res = minimize(fun, b.xy.ravel(), jac=True, method="L-BFGS-B", callback=callback,
                    options=dict(ftol=max(minimizer.etol, 1e-15), gtol=minimizer.ftol, maxiter=minimizer.maxiter,
                                 maxfun=minimizer.maxeval, maxcor=20))
     wall = time.perf_counter() - t0
+    stop = str(res.message)
+    if max_wall_s is not None and trace["time"] and trace["time"][-1] > max_wall_s:
+        stop = f"wall-time cap of {max_wall_s:g} s ({stop})"
     return {"method": "scipy L-BFGS-B (reference)", "E": float(res.fun), "iterations": int(res.nit),
-            "evaluations": int(res.nfev), "wall_s": wall, "loop_s": wall, "stop_criterion": str(res.message),
+            "evaluations": int(res.nfev), "wall_s": wall, "loop_s": wall, "stop_criterion": stop,
             "mean_tilt": mean_tilt(res.x.reshape(b.xy.shape), b.l0), "trace": {k: np.array(v) for k, v in trace.items()}}
 
 
 def time_to_minimum(case: Case, workdir: Path, styles=("cg", "fire", "hftn"), scipy: bool = True,
-                    minimizer: Minimizer | None = None, rel_energy: float = 1e-6) -> dict:
+                    minimizer: Minimizer | None = None, rel_energy: float = 1e-6,
+                    scipy_wall_s: float | None = None) -> dict:
     """Each method from the same seed; evaluations and time to within ``rel_energy`` of the
-    lowest energy any of them found (module docstring)."""
+    lowest energy any of them found (module docstring). ``scipy_wall_s`` caps the wall time of
+    the scipy arm (the numpy reference is ~8x slower per evaluation than the plugin)."""
     minimizer = minimizer or Minimizer(etol=1e-12, ftol=1e-10, maxiter=30000, maxeval=60000, polish=None)
     b, m = case.build()
     runs = [_lammps_minimum(b, m, s, workdir / f"min_{s}", minimizer) for s in styles]
     if scipy:
-        runs.append(_scipy_minimum(b, m, minimizer))
+        runs.append(_scipy_minimum(b, m, minimizer, max_wall_s=scipy_wall_s))
     return {"case": case.__dict__, "vertices": b.n_filaments * b.n_layers, "minimizer": minimizer.__dict__,
             **compare_runs(runs, rel_energy)}
 
@@ -314,11 +321,16 @@ def run(size: str, workdir: Path | None = None, minimize: bool = False, scale: b
         if scale:
             out["scaling"] = scaling(w / "scaling")
         if minimize:
-            R = SIZES[size]
-            out["time_to_minimum"] = [time_to_minimum(Case(R=R, gamma=100.0), w / f"ttm5_{size}"),
-                                      time_to_minimum(Case(defect="7", R=R, length_ratio=2.0, gamma=3000.0, seed=0),
-                                                      w / f"ttm7_{size}")]
+            out["time_to_minimum"] = [time_to_minimum(c, w / f"ttm_{name}_{size}") for name, c in ttm_cases(size).items()]
     return out
+
+
+def ttm_cases(size: str) -> dict[str, Case]:
+    """The time-to-minimum cases at ``size``: 5-fold (L/R = 8) at gamma = 100 from the n = 1 twist
+    seed, 7-fold (L/R = 2) at gamma = 3000 from the n = 0 seed."""
+    R = SIZES[size]
+    return {"5-fold": Case(R=R, gamma=100.0),
+            "7-fold": Case(defect="7", R=R, length_ratio=2.0, gamma=3000.0, seed=0)}
 
 
 def markdown(result: dict) -> str:
@@ -348,19 +360,25 @@ def markdown(result: dict) -> str:
         lines += [f"| {p['R']:g} | {p['vertices']:,} | {p['ms_per_eval']:.2f} |" for p in s["points"]]
         lines += ["", f"Cost ~ vertices^{s['exponent']:.3f} +- {s['exponent_err']:.3f}."]
     for t in result.get("time_to_minimum", []):
-        c = t["case"]
-        lines += ["", f"Time to a minimum, {c['defect']}-fold R = {c['R']:g}, L/R = {c['length_ratio']:g}, "
-                  f"gamma = {c['gamma']:g}, seed n = {c['seed']} ({t['vertices']:,} vertices); target: within "
-                  f"{t['rel_energy']:g} of E = {t['E_best']:.10g}:", "",
-                  "| method | final E | evaluations | wall (s) | evals to target | time to target (s) | "
-                  "tilt vs best (deg) | stop |", "|---|---|---|---|---|---|---|---|"]
-        for r in t["runs"]:
-            tt = "not reached" if not r["reached"] else f"{r['evals_to_target']:.0f}"
-            ts = "-" if not r["reached"] else f"{r['time_to_target_s']:.1f}"
-            lines.append(f"| {r['method']} | {r['E']:.10g} | {r['evaluations']} | {r['wall_s']:.1f} | {tt} | {ts} | "
-                         f"{r['tilt_difference_deg']:.2g} | {r['stop_criterion']} |")
-        lines += ["", f"Fastest to the target: {t['fastest']}."]
+        lines += ["", ttm_markdown(t)]
     return "\n".join(lines) + "\n"
+
+
+def ttm_markdown(t: dict) -> str:
+    """The table of one :func:`time_to_minimum` result."""
+    c = t["case"]
+    lines = [f"Time to a minimum, {c['defect']}-fold R = {c['R']:g}, L/R = {c['length_ratio']:g}, "
+             f"gamma = {c['gamma']:g}, seed n = {c['seed']} ({t['vertices']:,} vertices); target: within "
+             f"{t['rel_energy']:g} of E = {t['E_best']:.10g}:", "",
+             "| method | final E | evaluations | wall (s) | evals to target | time to target (s) | "
+             "tilt vs best (deg) | stop |", "|---|---|---|---|---|---|---|---|"]
+    for r in t["runs"]:
+        tt = "not reached" if not r["reached"] else f"{r['evals_to_target']:.0f}"
+        ts = "-" if not r["reached"] else f"{r['time_to_target_s']:.1f}"
+        lines.append(f"| {r['method']} | {r['E']:.10g} | {r['evaluations']} | {r['wall_s']:.1f} | {tt} | {ts} | "
+                     f"{r['tilt_difference_deg']:.2g} | {r['stop_criterion']} |")
+    lines += ["", f"Fastest to the target: {t['fastest']}."]
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":       # child process of child_eval
