@@ -22,6 +22,45 @@ AngleBundleBend::~AngleBundleBend()
   }
 }
 
+namespace {
+
+// Forces on atoms 1 and 3 of every angle in the list (atom 2 takes minus their sum) and the
+// energies, into the per-angle rows of `out` (f1x f1y f1z f3x f3y f3z e). Reads the angle list
+// (4 ints per angle) and positions (3 doubles per atom) as flat arrays; no stores into atoms,
+// so that the loop vectorises (gathers), one clone per instruction set.
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
+__attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "default")))
+#endif
+void bend_forces(int nangle, const int *al, const double *x, const double *k, double *out)
+{
+  double *__restrict f1x = out, *__restrict f1y = out + nangle, *__restrict f1z = out + 2 * nangle;
+  double *__restrict f3x = out + 3 * nangle, *__restrict f3y = out + 4 * nangle, *__restrict f3z = out + 5 * nangle;
+  double *__restrict en = out + 6 * nangle;
+#pragma GCC ivdep
+  for (int q = 0; q < nangle; ++q) {
+    const int i1 = 3 * al[4 * q], i2 = 3 * al[4 * q + 1], i3 = 3 * al[4 * q + 2];
+    const double K = k[al[4 * q + 3]];
+    // a = x1 - x2 = -e_{n-1}, b = x3 - x2 = e_n
+    const double ax = x[i1] - x[i2], ay = x[i1 + 1] - x[i2 + 1], az = x[i1 + 2] - x[i2 + 2];
+    const double bx = x[i3] - x[i2], by = x[i3 + 1] - x[i2 + 1], bz = x[i3 + 2] - x[i2 + 2];
+    const double r1 = sqrt(ax * ax + ay * ay + az * az), r2 = sqrt(bx * bx + by * by + bz * bz);
+    const double i12 = 1.0 / (r1 * r2), i1r = r2 * i12, i2r = r1 * i12;    // 1/(r1 r2), 1/r1, 1/r2
+    const double c = (ax * bx + ay * by + az * bz) * i12;
+    en[q] = K * (1.0 + c) * i1r;
+    // dE/da = K [ (b/(r1 r2) - c a/r1^2) / r1 - (1 + c) a / r1^3 ],  dE/db = K/r1 (a/(r1 r2) - c b/r2^2)
+    const double Ki1 = K * i1r, s1 = Ki1 * i12;
+    const double s2 = -Ki1 * (2.0 * c + 1.0) * i1r * i1r, s4 = -Ki1 * c * i2r * i2r;
+    f1x[q] = -(s1 * bx + s2 * ax);
+    f1y[q] = -(s1 * by + s2 * ay);
+    f1z[q] = -(s1 * bz + s2 * az);
+    f3x[q] = -(s1 * ax + s4 * bx);
+    f3y[q] = -(s1 * ay + s4 * by);
+    f3z[q] = -(s1 * az + s4 * bz);
+  }
+}
+
+}    // namespace
+
 void AngleBundleBend::compute(int eflag, int vflag)
 {
   ev_init(eflag, vflag);
@@ -31,46 +70,35 @@ void AngleBundleBend::compute(int eflag, int vflag)
   const int nanglelist = neighbor->nanglelist;
   const int nlocal = atom->nlocal;
   const int newton_bond = force->newton_bond;
-  double f1[3], f3[3];
+  if (nanglelist == 0) return;
+  if ((size_t) 7 * nanglelist > scratch.size()) scratch.resize((size_t) 7 * nanglelist);
+  bend_forces(nanglelist, anglelist[0], x[0], k, scratch.data());
 
+  const double *f1x = scratch.data(), *f1y = f1x + nanglelist, *f1z = f1x + 2 * nanglelist;
+  const double *f3x = f1x + 3 * nanglelist, *f3y = f1x + 4 * nanglelist, *f3z = f1x + 5 * nanglelist;
+  const double *en = f1x + 6 * nanglelist;
   for (int q = 0; q < nanglelist; ++q) {
     const int i1 = anglelist[q][0], i2 = anglelist[q][1], i3 = anglelist[q][2];
-    const int type = anglelist[q][3];
-    // a = x1 - x2 = -e_{n-1}, b = x3 - x2 = e_n
-    const double ax = x[i1][0] - x[i2][0], ay = x[i1][1] - x[i2][1], az = x[i1][2] - x[i2][2];
-    const double bx = x[i3][0] - x[i2][0], by = x[i3][1] - x[i2][1], bz = x[i3][2] - x[i2][2];
-    // two divisions per angle (1/r1, 1/r2); everything else multiplies
-    const double i1r = 1.0 / sqrt(ax * ax + ay * ay + az * az);
-    const double i2r = 1.0 / sqrt(bx * bx + by * by + bz * bz);
-    const double c = (ax * bx + ay * by + az * bz) * i1r * i2r;
-    const double K = k[type];
-    const double eangle = K * (1.0 + c) * i1r;
-    // dE/da = K [ (b/(r1 r2) - c a/r1^2) / r1 - (1 + c) a / r1^3 ],  dE/db = K/r1 (a/(r1 r2) - c b/r2^2)
-    const double Ki1 = K * i1r, Ki12 = Ki1 * i1r * i2r;
-    const double s1 = Ki12, s2 = -Ki1 * (2.0 * c + 1.0) * i1r * i1r;
-    const double s3 = Ki12, s4 = -Ki1 * c * i2r * i2r;
-    f1[0] = -(s1 * bx + s2 * ax);
-    f1[1] = -(s1 * by + s2 * ay);
-    f1[2] = -(s1 * bz + s2 * az);
-    f3[0] = -(s3 * ax + s4 * bx);
-    f3[1] = -(s3 * ay + s4 * by);
-    f3[2] = -(s3 * az + s4 * bz);
     if (newton_bond || i1 < nlocal) {
-      f[i1][0] += f1[0];
-      f[i1][1] += f1[1];
-      f[i1][2] += f1[2];
+      f[i1][0] += f1x[q];
+      f[i1][1] += f1y[q];
+      f[i1][2] += f1z[q];
     }
     if (newton_bond || i2 < nlocal) {
-      f[i2][0] -= f1[0] + f3[0];
-      f[i2][1] -= f1[1] + f3[1];
-      f[i2][2] -= f1[2] + f3[2];
+      f[i2][0] -= f1x[q] + f3x[q];
+      f[i2][1] -= f1y[q] + f3y[q];
+      f[i2][2] -= f1z[q] + f3z[q];
     }
     if (newton_bond || i3 < nlocal) {
-      f[i3][0] += f3[0];
-      f[i3][1] += f3[1];
-      f[i3][2] += f3[2];
+      f[i3][0] += f3x[q];
+      f[i3][1] += f3y[q];
+      f[i3][2] += f3z[q];
     }
-    if (evflag) ev_tally(i1, i2, i3, nlocal, newton_bond, eangle, f1, f3, ax, ay, az, bx, by, bz);
+    if (evflag) {
+      double f1[3] = {f1x[q], f1y[q], f1z[q]}, f3[3] = {f3x[q], f3y[q], f3z[q]};
+      ev_tally(i1, i2, i3, nlocal, newton_bond, en[q], f1, f3, x[i1][0] - x[i2][0], x[i1][1] - x[i2][1],
+               x[i1][2] - x[i2][2], x[i3][0] - x[i2][0], x[i3][1] - x[i2][1], x[i3][2] - x[i2][2]);
+    }
   }
 }
 

@@ -6,6 +6,8 @@
 
 #include "angle.h"
 
+#include <vector>
+
 namespace LAMMPS_NS {
 
 class AngleBundleBend : public Angle {
@@ -22,6 +24,7 @@ class AngleBundleBend : public Angle {
 
  protected:
   double *k;
+  std::vector<double> scratch;    // per-angle forces and energies of the last compute
   void allocate();
 };
 
