@@ -22,7 +22,7 @@ using namespace LAMMPS_NS;
 using namespace FixConst;
 
 FixBundleContact::FixBundleContact(LAMMPS *lmp, int narg, char **arg) :
-    Fix(lmp, narg, arg), eps(1.0), delta0(1.0), l0(-1.0), nfil(0), nlayer(0), built_at(-1), built_nlocal(-1),
+    Fix(lmp, narg, arg), eps(1.0), delta0(1.0), l0(-1.0), nfil(0), nlayer(0), built_at(-1), built_nlocal(-1), evaluations(0),
     energy_local(0.0), energy_all(0.0), energy_valid(false)
 {
   if (narg < 4) error->all(FLERR, "Illegal fix bundle/contact command: need a topology file");
@@ -47,7 +47,7 @@ FixBundleContact::FixBundleContact(LAMMPS *lmp, int narg, char **arg) :
 
   scalar_flag = 1;
   vector_flag = 1;
-  size_vector = 2;
+  size_vector = 3;
   global_freq = 1;
   extscalar = 1;
   extvector = 0;
@@ -60,10 +60,11 @@ FixBundleContact::FixBundleContact(LAMMPS *lmp, int narg, char **arg) :
   const size_t nv = (size_t) nfil * nlayer;
   for (auto *table : {&X, &Y, &EX, &EY, &EINV}) table->assign(nv, NAN);
   for (auto *table : {&OWN, &FX, &FY}) table->assign(nv, 0.0);
-  for (auto *table : {&hx, &hy, &lx, &ly, &flagged, &en, &of}) table->assign(nlayer, 0.0);
+  for (auto *table : {&gx, &gy, &so, &st, &flagged, &en}) table->assign(nlayer, 0.0);
   for (auto *range : {&lo, &hi, &plo, &phi}) range->assign(nfil, 0);
   centre.assign(nbr_list.size(), 0);
-  stats_local[0] = stats_local[1] = stats_all[0] = stats_all[1] = 0.0;
+  halfwidth.assign(nbr_list.size(), 1);
+  for (int k = 0; k < 3; ++k) stats_local[k] = stats_all[k] = 0.0;
 }
 
 FixBundleContact::~FixBundleContact() = default;
@@ -205,61 +206,61 @@ void FixBundleContact::missing(int filament, int layer, tagint needed_by)
 
 namespace {
 
-// One ordered pair i -> j over layers [n0, n1): the distance from vertex (i, n) to the two
-// segments of j that meet at vertex q = n + c (c in {-1, 0, 1}, the pair's window centre),
-// certified as in window_contact (edge vertices q + 1 and q - 1, at heights zu above and zd
-// below the vertex). Branch-free so that the compiler vectorises it. Certified contacts add
-// their energy, their force on (i, n) and on j's vertex q; the shares of q + 1 and q - 1 go to
-// h and l (added after the loop, since they overlap between layers). Owned contacts that the
-// window does not certify (or that touch a missing vertex) are marked in `flagged` and left to
-// window_contact. Returns the energy; `offset` sums the closest point's height above vertex q
-// (in segments), `nflag` counts the flagged contacts and `nowned` the owned ones.
+// One ordered pair i -> j over layers [n0, n1): the distance from vertex (i, n) to the 2K
+// segments q - K .. q + K - 1 of j around vertex q = n + c (c, K: the pair's window centre and
+// half-width), certified as in window_contact at the edge vertices q + K (height zu above the
+// vertex) and q - K (zd below). Branch-free, so that the compiler vectorises it; per-lane results
+// go to scratch rows. Certified owned contacts add their energy and their force on (i, n); the
+// force on j's closest segment (offset `so` from q, parameter `st`, force g) is added after
+// the loop. Owned contacts that the window does not certify (or that touch a missing vertex) are
+// marked in `flagged` and left to window_contact. Returns the energy; `offset` sums the closest
+// point's height above layer n (in layer spacings) over the certified contacts, `nflag` counts
+// the flagged contacts and `nowned` the owned ones.
 struct Stream {
   const double *xi, *yi, *own;                      // vertex (i, n)
   const double *xj, *yj, *ex, *ey, *einv;           // filament j
   double *fxi, *fyi, *fxj, *fyj;
-  double *hx, *hy, *lx, *ly, *flagged, *en, *of;
+  double *gx, *gy, *so, *st, *flagged, *en;         // scratch rows, one entry per layer
 };
 
+template <int K>
 #if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
 // compiled for AVX-512, AVX2 and the baseline, chosen at load time (same results: no FMA contraction)
 __attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "default")))
 #endif
-double contact_stream(const Stream &st, int n0, int n1, int c, double l0, double tj, double sj,
+double contact_stream(const Stream &sm, int n0, int n1, int c, double l0, double tj, double sj,
                       double eps, double delta0, double &offset, int &nflag, int &nowned)
 {
-  const double *__restrict xi = st.xi, *__restrict yi = st.yi, *__restrict own = st.own;
-  const double *__restrict xj = st.xj + c, *__restrict yj = st.yj + c;
-  const double *__restrict ex = st.ex + c, *__restrict ey = st.ey + c, *__restrict einv = st.einv + c;
-  double *__restrict fxi = st.fxi, *__restrict fyi = st.fyi;
-  double *__restrict fxj = st.fxj + c, *__restrict fyj = st.fyj + c;
-  double *__restrict hx = st.hx, *__restrict hy = st.hy, *__restrict lx = st.lx, *__restrict ly = st.ly;
-  double *__restrict fl = st.flagged, *__restrict en = st.en, *__restrict of = st.of;
-  const double zc = -c * l0;                               // height of (i, n) above vertex q
-  const double zu = (1 + c) * l0, zd = (1 - c) * l0;       // heights of q + 1 above, q - 1 below
+  const double *__restrict xi = sm.xi, *__restrict yi = sm.yi, *__restrict own = sm.own;
+  const double *__restrict xj = sm.xj + c, *__restrict yj = sm.yj + c;
+  const double *__restrict ex = sm.ex + c, *__restrict ey = sm.ey + c, *__restrict einv = sm.einv + c;
+  double *__restrict fxi = sm.fxi, *__restrict fyi = sm.fyi;
+  double *__restrict gxs = sm.gx, *__restrict gys = sm.gy, *__restrict sos = sm.so, *__restrict sts = sm.st;
+  double *__restrict fl = sm.flagged, *__restrict en = sm.en;
+  const double zu = (K + c) * l0, zd = (K - c) * l0;       // heights of q + K above, q - K below
 #pragma GCC ivdep
   for (int n = n0; n < n1; ++n) {
-    const double dx = xi[n] - xj[n], dy = yi[n] - yj[n];
-    // segment q: q + t (ex, ey, l0)
-    const double ux = ex[n], uy = ey[n];
-    double t = (dx * ux + dy * uy + zc * l0) * einv[n];
-    t = t < 0.0 ? 0.0 : (t > 1.0 ? 1.0 : t);
-    const double ax = dx - t * ux, ay = dy - t * uy, az = zc - t * l0;
-    const double du = ax * ax + ay * ay + az * az;
-    // segment q - 1: q - 1 + t' (ex, ey, l0), with the arithmetic of window_contact and of the
-    // reference, so that ties between the two segments break the same way
-    const double vx = ex[n - 1], vy = ey[n - 1];
-    const double rx = xi[n] - xj[n - 1], ry = yi[n] - yj[n - 1];
-    double s = (rx * vx + ry * vy + zd * l0) * einv[n - 1];
-    s = s < 0.0 ? 0.0 : (s > 1.0 ? 1.0 : s);
-    const double bx = rx - s * vx, by = ry - s * vy, bz = zd - s * l0;
-    const double dl = bx * bx + by * by + bz * bz;
-    const bool upper = du < dl;
-    const double best = upper ? du : dl;
+    double best = INFINITY, bt = 0.0, bo = 0.0, bx = 0.0, by = 0.0;
+    // segment q + o from its start vertex, with the arithmetic of window_contact and of the
+    // reference; ascending o, so that ties break towards the lower segment as there
+    for (int o = -K; o < K; ++o) {
+      const double rx = xi[n] - xj[n + o], ry = yi[n] - yj[n + o], rz = (-c - o) * l0;
+      const double ux = ex[n + o], uy = ey[n + o];
+      double t = (rx * ux + ry * uy + rz * l0) * einv[n + o];
+      t = t < 0.0 ? 0.0 : (t > 1.0 ? 1.0 : t);
+      const double dx = rx - t * ux, dy = ry - t * uy, dz = rz - t * l0;
+      const double d2 = dx * dx + dy * dy + dz * dz;
+      const bool closer = d2 < best;
+      best = closer ? d2 : best;
+      bt = closer ? t : bt;
+      bo = closer ? (double) o : bo;
+      bx = closer ? dx : bx;
+      by = closer ? dy : by;
+    }
     const double dist = sqrt(best);
-    // certificates at the edge vertices q + 1 and q - 1
-    const double px = xi[n] - xj[n + 1], py = yi[n] - yj[n + 1], r2u = px * px + py * py;
-    const double mx = rx, my = ry, r2d = mx * mx + my * my;
+    // certificates at the edge vertices q + K and q - K
+    const double px = xi[n] - xj[n + K], py = yi[n] - yj[n + K], r2u = px * px + py * py;
+    const double mx = xi[n] - xj[n - K], my = yi[n] - yj[n - K], r2d = mx * mx + my * my;
     const double reach_u = dist * sj - tj * zu, reach_d = dist * sj - tj * zd;
     // (bitwise logic, no short-circuit control flow, so that the loop vectorises)
     const bool nu = tj * tj * r2u <= zu * zu, nd = tj * tj * r2d <= zd * zd;
@@ -271,28 +272,23 @@ double contact_stream(const Stream &st, int n0, int n1, int c, double l0, double
     const double stretch = dist - delta0;
     en[n] = take ? 0.25 * eps * stretch * stretch : 0.0;
     const double coef = 0.5 * eps * stretch / dist;    // dE/dDelta / Delta
-    const double gx = take ? coef * (upper ? ax : bx) : 0.0;
-    const double gy = take ? coef * (upper ? ay : by) : 0.0;
-    const double wu = (take & upper) ? t : 0.0, wl = (take & !upper) ? 1.0 - s : 0.0;
-    of[n] = take ? (upper ? t : s - 1.0) : 0.0;
+    const double gx = take ? coef * bx : 0.0, gy = take ? coef * by : 0.0;
     fxi[n] -= gx;
     fyi[n] -= gy;
-    fxj[n] += (1.0 - wu - wl) * gx;
-    fyj[n] += (1.0 - wu - wl) * gy;
-    hx[n] = wu * gx;
-    hy[n] = wu * gy;
-    lx[n] = wl * gx;
-    ly[n] = wl * gy;
+    gxs[n] = gx;
+    gys[n] = gy;
+    sos[n] = take ? bo : 0.0;
+    sts[n] = take ? bt : 0.0;
   }
-#pragma GCC ivdep
+  // the closest segment's ends; certified contacts only (the others add zero to vertex q)
+  double *fxj = sm.fxj + c, *fyj = sm.fyj + c;
   for (int n = n0; n < n1; ++n) {
-    fxj[n + 1] += hx[n];
-    fyj[n + 1] += hy[n];
-  }
-#pragma GCC ivdep
-  for (int n = n0; n < n1; ++n) {
-    fxj[n - 1] += lx[n];
-    fyj[n - 1] += ly[n];
+    const int m = n + (int) sos[n];
+    const double t = sts[n];
+    fxj[m] += (1.0 - t) * gxs[n];
+    fyj[m] += (1.0 - t) * gys[n];
+    fxj[m + 1] += t * gxs[n];
+    fyj[m + 1] += t * gys[n];
   }
   // sums with independent partial accumulators (a plain floating-point sum does not vectorise)
   double e[2] = {0.0, 0.0}, off[2] = {0.0, 0.0}, nf[2] = {0.0, 0.0}, no[2] = {0.0, 0.0};
@@ -300,13 +296,13 @@ double contact_stream(const Stream &st, int n0, int n1, int c, double l0, double
   for (; n + 1 < n1; n += 2)
     for (int k = 0; k < 2; ++k) {
       e[k] += en[n + k];
-      off[k] += of[n + k];
+      off[k] += (own[n + k] - fl[n + k]) * (c + sos[n + k] + sts[n + k]);
       nf[k] += fl[n + k];
       no[k] += own[n + k];
     }
   for (; n < n1; ++n) {
     e[0] += en[n];
-    off[0] += of[n];
+    off[0] += (own[n] - fl[n]) * (c + sos[n] + sts[n]);
     nf[0] += fl[n];
     no[0] += own[n];
   }
@@ -463,33 +459,43 @@ void FixBundleContact::compute_contacts()
 {
   gather();
 
-  // every ordered neighbour pair (i, j): the owned layers of i in one vectorised stream with the
-  // window centred where most closest points were last time; the rest by window_contact
-  double e = 0.0, tested = 0.0, widened = 0.0;
+  // every ordered neighbour pair (i, j): the owned layers of i in one vectorised stream with a
+  // window of half-width K centred c layers away, both from the last evaluation (K grows when
+  // more than 1/16 of the pair's contacts were left uncertified, and is probed one smaller every
+  // 64 evaluations); the rest by window_contact
+  double e = 0.0, tested = 0.0, widened = 0.0, searched = 0.0;
+  const bool probe = (++evaluations % 64) == 0;
   for (int i = 0; i < nfil; ++i) {
     if (lo[i] >= hi[i]) continue;
     const size_t bi = (size_t) i * nlayer;
     for (int q = nbr_start[i]; q < nbr_start[i + 1]; ++q) {
       const int j = nbr_list[q];
       const size_t bj = (size_t) j * nlayer;
-      const int c = centre[q];
-      const int n0 = std::max(lo[i], 1 - c), n1 = std::min(hi[i], nlayer - 1 - c);
+      const int K = probe && halfwidth[q] > 1 ? halfwidth[q] - 1 : halfwidth[q];
+      const int cmax = K == 1 ? 1 : K - 1;    // both edge vertices above / below the vertex
+      const int c = std::max(-cmax, std::min(cmax, (int) centre[q]));
+      const int n0 = std::max(lo[i], K - c), n1 = std::min(hi[i], nlayer - K - c);
       double offset = 0.0, rest = 0.0;
-      int nflag = 0, counted = 0;
+      int nflag = 0, counted = 0, owned = 0;
       if (n0 < n1) {
-        const Stream st{&X[bi], &Y[bi], &OWN[bi], &X[bj], &Y[bj], &EX[bj], &EY[bj], &EINV[bj],
-                        &FX[bi], &FY[bi], &FX[bj], &FY[bj], hx.data(), hy.data(), lx.data(), ly.data(),
-                        flagged.data(), en.data(), of.data()};
-        int owned = 0;
-        e += contact_stream(st, n0, n1, c, l0, tau[j], tau_hyp[j], eps, delta0, offset, nflag, owned);
-        tested += 2.0 * (owned - nflag);
+        const Stream sm{&X[bi], &Y[bi], &OWN[bi], &X[bj], &Y[bj], &EX[bj], &EY[bj], &EINV[bj],
+                        &FX[bi], &FY[bi], &FX[bj], &FY[bj], gx.data(), gy.data(), so.data(), st.data(),
+                        flagged.data(), en.data()};
+        const double tj = tau[j], sj = tau_hyp[j];
+        if (K == 1)
+          e += contact_stream<1>(sm, n0, n1, c, l0, tj, sj, eps, delta0, offset, nflag, owned);
+        else if (K == 2)
+          e += contact_stream<2>(sm, n0, n1, c, l0, tj, sj, eps, delta0, offset, nflag, owned);
+        else
+          e += contact_stream<3>(sm, n0, n1, c, l0, tj, sj, eps, delta0, offset, nflag, owned);
+        tested += 2.0 * K * (owned - nflag);
         counted = owned - nflag;
-        offset += c * counted;
         if (nflag)
           for (int n = n0; n < n1; ++n)
             if (flagged[n] != 0.0) {
               rest += window_contact(i, n, j, e, tested, widened);
               ++counted;
+              searched += 1.0;
             }
       }
       // owned layers outside the stream (the ends of the filament)
@@ -499,11 +505,13 @@ void FixBundleContact::compute_contacts()
         if (OWN[bi + n] == 0.0) continue;
         rest += window_contact(i, n, j, e, tested, widened);
         ++counted;
+        searched += 1.0;
       }
       if (counted) {
         const double mean = (offset + rest) / counted;
-        centre[q] = (signed char) (mean > 0.5 ? 1 : (mean < -0.5 ? -1 : 0));
+        centre[q] = (signed char) std::max(-2.0, std::min(2.0, std::round(mean)));
       }
+      halfwidth[q] = (signed char) (16 * nflag > owned ? std::min(K + 1, 3) : K);
     }
   }
   // forces on ghost segment ends go back to their owners
@@ -511,6 +519,7 @@ void FixBundleContact::compute_contacts()
   energy_local = e;
   stats_local[0] = tested;
   stats_local[1] = widened;
+  stats_local[2] = searched;
   energy_valid = false;
 }
 
@@ -518,7 +527,7 @@ double FixBundleContact::compute_scalar()
 {
   if (!energy_valid) {
     MPI_Allreduce(&energy_local, &energy_all, 1, MPI_DOUBLE, MPI_SUM, world);
-    MPI_Allreduce(stats_local, stats_all, 2, MPI_DOUBLE, MPI_SUM, world);
+    MPI_Allreduce(stats_local, stats_all, 3, MPI_DOUBLE, MPI_SUM, world);
     energy_valid = true;
   }
   return energy_all;
@@ -527,10 +536,12 @@ double FixBundleContact::compute_scalar()
 double FixBundleContact::compute_vector(int index)
 {
   compute_scalar();
-  // 0: mean segments tested per contact, 1: contacts whose window went past 2 layers
+  // 0: mean segments tested per contact, 1: contacts whose scalar search went past 2 layers,
+  // 2: fraction of the contacts left to the scalar search (uncertified by the stream, filament ends)
   const double contacts = (double) nbr_list.size() * nlayer;
   if (index == 0) return contacts > 0 ? stats_all[0] / contacts : 0.0;
-  return stats_all[1];
+  if (index == 1) return stats_all[1];
+  return contacts > 0 ? stats_all[2] / contacts : 0.0;
 }
 
 int FixBundleContact::pack_reverse_comm(int n, int first, double *buf)

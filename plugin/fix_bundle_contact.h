@@ -40,7 +40,9 @@ class FixBundleContact : public Fix {
   double eps, delta0, l0;
   int nfil, nlayer;
   std::vector<int> nbr_start, nbr_list;    // CSR adjacency over filaments (0-based)
-  std::vector<signed char> centre;         // window centre offset c in {-1, 0, 1} per ordered pair
+  std::vector<signed char> centre;         // window centre offset c per ordered pair (last evaluation)
+  std::vector<signed char> halfwidth;      // window half-width K in 1..3 per ordered pair
+  bigint evaluations;                      // compute_contacts calls (for the periodic K probe)
   std::vector<double> tau_local, tau;      // largest tilt slope of each filament
   std::vector<double> tau_hyp;             // (1 + tau^2)^(1/2)
   // vertex tables indexed by atom ID - 1 (filament-major, N_f N_v entries; only this rank's
@@ -48,13 +50,13 @@ class FixBundleContact : public Fix {
   // in-plane segment to the next vertex and 1/|segment|^2 (3D), 1 if owned, cohesion force
   std::vector<double> X, Y, EX, EY, EINV, OWN, FX, FY;
   std::vector<int> lo, hi, plo, phi;       // owned [lo, hi) and present [plo, phi) layers per filament
-  std::vector<double> hx, hy, lx, ly, flagged, en, of;    // per-layer scratch of one ordered pair
+  std::vector<double> gx, gy, so, st, flagged, en;    // per-layer scratch of one ordered pair
   std::vector<tagint> touched;             // ID - 1 of each local and ghost atom
   bigint built_at;                         // neighbor->ncalls when touched, lo, hi... were built
   int built_nlocal;
   double energy_local, energy_all;
   bool energy_valid;
-  double stats_local[2], stats_all[2];     // segments tested, window widenings
+  double stats_local[3], stats_all[3];     // segments tested, window widenings, window searches
 };
 
 }    // namespace LAMMPS_NS
