@@ -1,6 +1,7 @@
 """LAMMPS with the lmpbundle plugin against the numpy reference."""
 
 import json
+import re
 import subprocess
 import sys
 
@@ -9,10 +10,10 @@ import pytest
 from scipy.optimize import minimize
 
 from lmpbundle import reference
-from lmpbundle.decks import Minimizer
+from lmpbundle.decks import Minimizer, communication_cutoff, render_deck
 from lmpbundle.lammps_io import read_bundle, write_bundle
 from lmpbundle.model import Model
-from lmpbundle.runner import LammpsError, lammps_energy, lammps_minimize, run_deck
+from lmpbundle.runner import LammpsError, lammps_energy, lammps_minimize, parse_result, read_forces, run_deck
 
 from conftest import wrinkled_bundle
 
@@ -41,6 +42,31 @@ def test_windowed_search_is_exact_at_strong_tilt(tmp_path, A, wrinkle):
     out = lammps_energy(b, m, tmp_path)
     assert out["E_coh"] == pytest.approx(ref.E_coh, rel=1e-10)
     assert np.abs(out["forces"][..., :2] + ref.gradient).max() < 1e-8 * np.abs(ref.gradient).max()
+
+
+@pytest.mark.parametrize("A, wrinkle, most_searched", [(0.5, 0.1, 0.1), (1.0, 0.1, 1.0), (1.5, 0.2, 1.0)])
+def test_adapted_windows_stay_exact(tmp_path, A, wrinkle, most_searched):
+    # after 70 evaluations at fixed positions every pair's window has adapted (half-width K up
+    # to 3, centre c off the layer, one probe of a smaller K at the 64th); the stream and the
+    # general search must still find the segments of the exhaustive reference
+    b = wrinkled_bundle("5", R=3, length_ratio=8, seed_n=1, A=A, wrinkle=wrinkle)
+    m = Model.from_gamma(100, 3, l0=b.l0)
+    ref = reference.energy(b.xy, b.pairs, m, exhaustive=True)
+    data, topo = write_bundle(b, tmp_path / "bundle.data")
+    deck = render_deck(data_file=data.name, topology_file=topo.name, model=m, comm_cutoff=communication_cutoff(b),
+                       mode="energy", forces_file="forces.dump", title="adapted windows")
+    deck = deck.replace("run             0\n", "run             70\nrun             0\n", 1)
+    deck += 'print "WINDOWS $(f_coh[1]:%.6f) $(f_coh[3]:%.6f)"\n'
+    (tmp_path / "energy.in").write_text(deck)
+    log = run_deck(tmp_path / "energy.in", tmp_path)
+    tested, searched = map(float, re.search(r"^WINDOWS (\S+) (\S+)", log, re.M).groups())
+    ids, f = read_forces(tmp_path / "forces.dump")
+    f = f[np.argsort(ids)].reshape(b.n_filaments, b.n_layers, 3)
+    assert parse_result(log)["E_coh"] == pytest.approx(ref.E_coh, rel=1e-10)
+    assert np.abs(f[..., :2] + ref.gradient).max() < 1e-8 * np.abs(ref.gradient).max()
+    print("segments tested per contact", tested, "fraction left to the general search", searched)
+    assert tested > 2.5                 # wider windows were used
+    assert searched < most_searched     # at moderate tilt most contacts stay in the stream
 
 
 def test_one_and_two_ranks_agree(tmp_path):
