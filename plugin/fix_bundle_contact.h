@@ -4,7 +4,12 @@
 
    E_coh = (eps/4) sum_{ordered neighbour pairs (i,j)} sum_n (Delta_{n,ij} - D0)^2 with
    Delta_{n,ij} the 3D distance from vertex (i,n) to the polyline of filament j. Atom IDs
-   follow the lmpbundle layout: tag = (i-1) N_v + n + 1. Forces act in x and y only. */
+   follow the lmpbundle layout: tag = (i-1) N_v + n + 1. Forces act in x and y only.
+
+   Search: per ordered neighbour pair, the owned layers of i run as one vectorised stream over
+   the 2K segments of j around layer n + c, certified at both window edges (SPEC section 2);
+   K and c adapt per pair from the previous evaluation. Contacts the stream leaves uncertified,
+   and the filament ends, get the general outward window search (window_contact). */
 #ifndef LMPBUNDLE_FIX_BUNDLE_CONTACT_H
 #define LMPBUNDLE_FIX_BUNDLE_CONTACT_H
 
