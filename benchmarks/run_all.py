@@ -1,6 +1,6 @@
 """Benchmark driver: every benchmark of lmpbundle in one run, JSON and a markdown table.
 
-    python benchmarks/run_all.py [--out benchmarks/results] [--minimize-size small|medium|paper]
+    python benchmarks/run_all.py [--out benchmarks/results] [--minimize-size small|medium|paper|none]
     python benchmarks/run_all.py --time-to-minimum SIZE --case 5-fold|7-fold [--scipy-wall S]
 
 Writes ``<out>/bench_<size>.json`` for the force evaluation at the three sizes (the scaling
@@ -24,7 +24,8 @@ from lmpbundle.bench import markdown, run, time_to_minimum, ttm_cases, ttm_markd
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results"))
-    ap.add_argument("--minimize-size", choices=("small", "medium", "paper"), default="small")
+    ap.add_argument("--minimize-size", choices=("small", "medium", "paper", "none"), default="small",
+                    help="size of the time-to-minimum comparison (none: skip it)")
     ap.add_argument("--time-to-minimum", choices=("small", "medium", "paper"), help="one time-to-minimum case only")
     ap.add_argument("--case", choices=("5-fold", "7-fold"), default="5-fold")
     ap.add_argument("--scipy-wall", type=float, default=None, help="wall-time cap of the scipy arm (s)")
