@@ -1,7 +1,7 @@
 """Benchmark driver: every benchmark of lmpbundle in one run, JSON and a markdown table.
 
     python benchmarks/run_all.py [--out benchmarks/results] [--minimize-size small|medium|paper|none]
-    python benchmarks/run_all.py --time-to-minimum SIZE --case 5-fold|7-fold [--scipy-wall S]
+    python benchmarks/run_all.py --time-to-minimum SIZE --case 5-fold|7-fold [--scipy-wall S] [--maxiter --maxeval]
 
 Writes ``<out>/bench_<size>.json`` for the force evaluation at the three sizes (the scaling
 series with the paper size, the time-to-minimum comparison with ``--minimize-size``, default
@@ -18,6 +18,7 @@ import argparse
 import json
 from pathlib import Path
 
+from lmpbundle.decks import Minimizer
 from lmpbundle.bench import markdown, run, time_to_minimum, ttm_cases, ttm_markdown
 
 
@@ -29,12 +30,15 @@ def main() -> None:
     ap.add_argument("--time-to-minimum", choices=("small", "medium", "paper"), help="one time-to-minimum case only")
     ap.add_argument("--case", choices=("5-fold", "7-fold"), default="5-fold")
     ap.add_argument("--scipy-wall", type=float, default=None, help="wall-time cap of the scipy arm (s)")
+    ap.add_argument("--maxiter", type=int, default=30000, help="iteration cap of every arm")
+    ap.add_argument("--maxeval", type=int, default=60000, help="force-evaluation cap of every arm")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     if args.time_to_minimum:
         size = args.time_to_minimum
+        caps = Minimizer(etol=1e-12, ftol=1e-10, maxiter=args.maxiter, maxeval=args.maxeval, polish=None)
         t = time_to_minimum(ttm_cases(size)[args.case], args.out / f"work_ttm_{size}_{args.case}",
-                            scipy_wall_s=args.scipy_wall)
+                            minimizer=caps, scipy_wall_s=args.scipy_wall)
         (args.out / f"time_to_minimum_{size}_{args.case}.json").write_text(json.dumps(t, indent=2) + "\n")
         print(ttm_markdown(t), flush=True)
         return
