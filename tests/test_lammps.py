@@ -81,6 +81,25 @@ def test_one_and_two_ranks_agree(tmp_path):
     assert np.abs(two["forces"] - one["forces"]).max() < 1e-10 * np.abs(one["forces"]).max()
 
 
+def test_two_rank_minimisation_through_reneighbouring(tmp_path):
+    # atoms move past half the skin, so LAMMPS rebuilds its lists (ghosts change, atoms migrate,
+    # the fix rebuilds its vertex map); the minimum written by 2 ranks must score its reported
+    # energy in the reference, and land where 1 rank does (the capped runs differ in round-off
+    # from the first iteration on, so only to 1e-4)
+    b = wrinkled_bundle("5", R=3, length_ratio=10, seed_n=1, A=0.4, wrinkle=0.1)
+    m = Model.from_gamma(100, 3, l0=b.l0)
+    mz = Minimizer("cg", etol=1e-12, ftol=1e-9, maxiter=1500, maxeval=3000)
+    one = lammps_minimize(b, m, tmp_path / "np1", mz, np_ranks=1)
+    two = lammps_minimize(b, m, tmp_path / "np2", mz, np_ranks=2)
+    log = (tmp_path / "np2" / "log.lammps").read_text()
+    assert "1 by 1 by 2 MPI processor grid" in log
+    builds = [int(v) for v in re.findall(r"^Neighbor list builds = (\d+)", log, re.M)]
+    assert max(builds) >= 2
+    back = read_bundle(tmp_path / "np2" / "minimum.data")
+    assert reference.energy(back.xy, back.pairs, m).E_total == pytest.approx(two.E_total, rel=1e-12)
+    assert two.E_total == pytest.approx(one.E_total, rel=1e-4)
+
+
 def test_minimum_matches_scipy_lbfgs_on_reference(tmp_path):
     b = wrinkled_bundle("5", R=2, length_ratio=2, seed_n=0, A=0.2, wrinkle=0.0)
     m = Model.from_gamma(300, 2, l0=b.l0)
