@@ -281,8 +281,11 @@ def compare_runs(runs: list[dict], rel_energy: float = 1e-6) -> dict:
     target, tilt difference to the best run; the fastest method that reached it."""
     best = min(r["E"] for r in runs)
     best_tilt = min(runs, key=lambda r: r["E"])["mean_tilt"]
+    common = min(r["evaluations"] for r in runs)    # every run's energy after as many evaluations
     for r in runs:
         tr = r.pop("trace")
+        upto = np.flatnonzero(np.asarray(tr["evals"]) <= common)
+        r["E_at_common_evals"] = float(tr["E"][upto[-1]]) if len(upto) else None
         hit = np.flatnonzero(np.abs(tr["E"] - best) <= rel_energy * abs(best)) if len(tr["E"]) else []
         r["reached"] = bool(len(hit))
         r["evals_to_target"] = float(tr["evals"][hit[0]]) if len(hit) else None
@@ -290,7 +293,7 @@ def compare_runs(runs: list[dict], rel_energy: float = 1e-6) -> dict:
         r["tilt_difference_deg"] = float(np.degrees(abs(r["mean_tilt"] - best_tilt)))
     reached = [r for r in runs if r["reached"]]
     fastest = min(reached, key=lambda r: r["time_to_target_s"])["method"] if reached else None
-    return {"E_best": best, "rel_energy": rel_energy, "runs": runs, "fastest": fastest}
+    return {"E_best": best, "rel_energy": rel_energy, "common_evals": common, "runs": runs, "fastest": fastest}
 
 
 def analysis_benchmark(size: str) -> dict:
@@ -370,12 +373,15 @@ def ttm_markdown(t: dict) -> str:
     lines = [f"Time to a minimum, {c['defect']}-fold R = {c['R']:g}, L/R = {c['length_ratio']:g}, "
              f"gamma = {c['gamma']:g}, seed n = {c['seed']} ({t['vertices']:,} vertices); target: within "
              f"{t['rel_energy']:g} of E = {t['E_best']:.10g}:", "",
-             "| method | final E | evaluations | wall (s) | evals to target | time to target (s) | "
-             "tilt vs best (deg) | stop |", "|---|---|---|---|---|---|---|---|"]
+             "| method | final E | evaluations | wall (s) | E after {:,} evals | evals to target | "
+             "time to target (s) | tilt vs best (deg) | stop |".format(t.get("common_evals", 0)),
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in t["runs"]:
         tt = "not reached" if not r["reached"] else f"{r['evals_to_target']:.0f}"
         ts = "-" if not r["reached"] else f"{r['time_to_target_s']:.1f}"
-        lines.append(f"| {r['method']} | {r['E']:.10g} | {r['evaluations']} | {r['wall_s']:.1f} | {tt} | {ts} | "
+        ec = r.get("E_at_common_evals")
+        ec = "-" if ec is None else f"{ec:.8g}"
+        lines.append(f"| {r['method']} | {r['E']:.10g} | {r['evaluations']} | {r['wall_s']:.1f} | {ec} | {tt} | {ts} | "
                      f"{r['tilt_difference_deg']:.2g} | {r['stop_criterion']} |")
     lines += ["", f"Fastest to the target: {t['fastest']}."]
     return "\n".join(lines)

@@ -45,6 +45,10 @@ def test_time_to_minimum_methods_agree_on_the_minimum(tmp_path):
         if x["reached"]:
             assert 0 < x["evals_to_target"] <= x["evaluations"] * 1.0001
             assert x["tilt_difference_deg"] < 0.1
+    # after as many evaluations as the shortest run made, every run is at or above its final energy
+    assert r["common_evals"] == min(x["evaluations"] for x in r["runs"])
+    for x in r["runs"]:
+        assert x["E_at_common_evals"] >= x["E"] * (1 - 1e-12)
 
 
 def test_bench_cli_json_has_every_engine(tmp_path):
