@@ -266,7 +266,7 @@ def time_to_minimum(case: Case, workdir: Path, styles=("cg", "fire", "hftn"), sc
                     scipy_wall_s: float | None = None) -> dict:
     """Each method from the same seed; evaluations and time to within ``rel_energy`` of the
     lowest energy any of them found (module docstring). ``scipy_wall_s`` caps the wall time of
-    the scipy arm (the numpy reference is ~8x slower per evaluation than the plugin)."""
+    the scipy arm (the numpy reference is ~20x slower per evaluation than the plugin)."""
     minimizer = minimizer or Minimizer(etol=1e-12, ftol=1e-10, maxiter=30000, maxeval=60000, polish=None)
     b, m = case.build()
     runs = [_lammps_minimum(b, m, s, workdir / f"min_{s}", minimizer) for s in styles]
