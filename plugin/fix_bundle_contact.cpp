@@ -173,12 +173,24 @@ void FixBundleContact::init()
 
 void FixBundleContact::setup(int vflag)
 {
+  reset_windows();
   post_force(vflag);
 }
 
 void FixBundleContact::min_setup(int vflag)
 {
+  reset_windows();
   post_force(vflag);
+}
+
+// Every run and minimisation starts from the same window state, so that its numbers depend on
+// its starting positions only (the windows change which contacts the stream certifies, hence
+// the order of the force sums in the last bits): a resumed sweep repeats an uninterrupted one.
+void FixBundleContact::reset_windows()
+{
+  std::fill(centre.begin(), centre.end(), (signed char) 0);
+  std::fill(halfwidth.begin(), halfwidth.end(), (signed char) 1);
+  evaluations = 0;
 }
 
 void FixBundleContact::min_post_force(int vflag)

@@ -38,6 +38,7 @@ class FixBundleContact : public Fix {
  private:
   void read_topology(const char *path);
   void gather();
+  void reset_windows();
   void compute_contacts();
   double window_contact(int i, int n, int j, double &e, double &tested, double &widened);
   void missing(int filament, int layer, tagint needed_by);

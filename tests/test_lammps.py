@@ -46,16 +46,16 @@ def test_windowed_search_is_exact_at_strong_tilt(tmp_path, A, wrinkle):
 
 @pytest.mark.parametrize("A, wrinkle, most_searched", [(0.5, 0.1, 0.1), (1.0, 0.1, 1.0), (1.5, 0.2, 1.0)])
 def test_adapted_windows_stay_exact(tmp_path, A, wrinkle, most_searched):
-    # after 70 evaluations at fixed positions every pair's window has adapted (half-width K up
-    # to 3, centre c off the layer, one probe of a smaller K at the 64th); the stream and the
-    # general search must still find the segments of the exhaustive reference
+    # after 70 evaluations at fixed positions in one run every pair's window has adapted
+    # (half-width K up to 3, centre c off the layer, one probe of a smaller K at the 64th); the
+    # stream and the general search must still find the segments of the exhaustive reference
     b = wrinkled_bundle("5", R=3, length_ratio=8, seed_n=1, A=A, wrinkle=wrinkle)
     m = Model.from_gamma(100, 3, l0=b.l0)
     ref = reference.energy(b.xy, b.pairs, m, exhaustive=True)
     data, topo = write_bundle(b, tmp_path / "bundle.data")
     deck = render_deck(data_file=data.name, topology_file=topo.name, model=m, comm_cutoff=communication_cutoff(b),
                        mode="energy", forces_file="forces.dump", title="adapted windows")
-    deck = deck.replace("run             0\n", "run             70\nrun             0\n", 1)
+    deck = deck.replace("run             0\n", "run             70\n", 1)    # results after the 71st
     deck += 'print "WINDOWS $(f_coh[1]:%.6f) $(f_coh[3]:%.6f)"\n'
     (tmp_path / "energy.in").write_text(deck)
     log = run_deck(tmp_path / "energy.in", tmp_path)
