@@ -252,7 +252,7 @@ double contact_stream(const Stream &sm, int n0, int n1, int c, double l0, double
   const double zu = (K + c) * l0, zd = (K - c) * l0;       // heights of q + K above, q - K below
 #pragma GCC ivdep
   for (int n = n0; n < n1; ++n) {
-    double best = INFINITY, bt = 0.0, bo = 0.0, bx = 0.0, by = 0.0;
+    double best = INFINITY, bt = 0.0, bo = 0.0, bx = 0.0, by = 0.0, poison = 0.0;
     // segment q + o from its start vertex, with the arithmetic of window_contact and of the
     // reference; ascending o, so that ties break towards the lower segment as there
     for (int o = -K; o < K; ++o) {
@@ -262,6 +262,7 @@ double contact_stream(const Stream &sm, int n0, int n1, int c, double l0, double
       t = t < 0.0 ? 0.0 : (t > 1.0 ? 1.0 : t);
       const double dx = rx - t * ux, dy = ry - t * uy, dz = rz - t * l0;
       const double d2 = dx * dx + dy * dy + dz * dz;
+      poison += 0.0 * d2;    // NaN if a vertex of this segment is missing on the rank
       const bool closer = d2 < best;
       best = closer ? d2 : best;
       bt = closer ? t : bt;
@@ -269,6 +270,7 @@ double contact_stream(const Stream &sm, int n0, int n1, int c, double l0, double
       bx = closer ? dx : bx;
       by = closer ? dy : by;
     }
+    best += poison;    // a missing vertex anywhere in the window leaves the contact uncertified
     const double dist = sqrt(best);
     // certificates at the edge vertices q + K and q - K
     const double px = xi[n] - xj[n + K], py = yi[n] - yj[n + K], r2u = px * px + py * py;

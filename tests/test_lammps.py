@@ -81,6 +81,19 @@ def test_one_and_two_ranks_agree(tmp_path):
     assert np.abs(two["forces"] - one["forces"]).max() < 1e-10 * np.abs(one["forces"]).max()
 
 
+def test_missing_ghost_vertex_is_a_clear_error(tmp_path):
+    # a ghost cutoff of 1.5 layers on 2 ranks: strongly tilted contacts at the slab boundary need
+    # vertices further away; the fix must stop and name the vertex, not compute without it
+    b = wrinkled_bundle("5", R=3, length_ratio=10, seed_n=1, A=1.0, wrinkle=0.1)
+    m = Model.from_gamma(100, 3, l0=b.l0)
+    data, topo = write_bundle(b, tmp_path / "bundle.data")
+    deck = render_deck(data_file=data.name, topology_file=topo.name, model=m, comm_cutoff=1.5 * b.l0,
+                       mode="energy", title="too small a ghost cutoff")
+    (tmp_path / "energy.in").write_text(deck)
+    with pytest.raises(LammpsError, match=r"is not on rank \d; increase comm_modify cutoff"):
+        run_deck(tmp_path / "energy.in", tmp_path, 2)
+
+
 def test_two_rank_minimisation_through_reneighbouring(tmp_path):
     # atoms move past half the skin, so LAMMPS rebuilds its lists (ghosts change, atoms migrate,
     # the fix rebuilds its vertex map); the minimum written by 2 ranks must score its reported
