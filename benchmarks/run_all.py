@@ -18,8 +18,7 @@ import argparse
 import json
 from pathlib import Path
 
-from lmpbundle.decks import Minimizer
-from lmpbundle.bench import markdown, run, time_to_minimum, ttm_cases, ttm_markdown
+from lmpbundle.bench import markdown, run, time_to_minimum, ttm_cases, ttm_markdown, ttm_minimizer
 
 
 def main() -> None:
@@ -36,9 +35,8 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     if args.time_to_minimum:
         size = args.time_to_minimum
-        caps = Minimizer(etol=1e-12, ftol=1e-10, maxiter=args.maxiter, maxeval=args.maxeval, polish=None)
         t = time_to_minimum(ttm_cases(size)[args.case], args.out / f"work_ttm_{size}_{args.case}",
-                            minimizer=caps, scipy_wall_s=args.scipy_wall)
+                            minimizer=ttm_minimizer(args.maxiter, args.maxeval), scipy_wall_s=args.scipy_wall)
         (args.out / f"time_to_minimum_{size}_{args.case}.json").write_text(json.dumps(t, indent=2) + "\n")
         print(ttm_markdown(t), flush=True)
         return

@@ -267,13 +267,18 @@ def time_to_minimum(case: Case, workdir: Path, styles=("cg", "fire", "hftn"), sc
     """Each method from the same seed; evaluations and time to within ``rel_energy`` of the
     lowest energy any of them found (module docstring). ``scipy_wall_s`` caps the wall time of
     the scipy arm (the numpy reference is ~20x slower per evaluation than the plugin)."""
-    minimizer = minimizer or Minimizer(etol=1e-12, ftol=1e-10, maxiter=30000, maxeval=60000, polish=None)
+    minimizer = minimizer or ttm_minimizer()
     b, m = case.build()
     runs = [_lammps_minimum(b, m, s, workdir / f"min_{s}", minimizer) for s in styles]
     if scipy:
         runs.append(_scipy_minimum(b, m, minimizer, max_wall_s=scipy_wall_s))
     return {"case": case.__dict__, "vertices": b.n_filaments * b.n_layers, "minimizer": minimizer.__dict__,
             **compare_runs(runs, rel_energy)}
+
+
+def ttm_minimizer(maxiter: int = 30000, maxeval: int = 60000) -> Minimizer:
+    """Tolerances and caps of every time-to-minimum method: one stage, etol 1e-12, ftol 1e-10."""
+    return Minimizer(etol=1e-12, ftol=1e-10, maxiter=maxiter, maxeval=maxeval, polish=None)
 
 
 def compare_runs(runs: list[dict], rel_energy: float = 1e-6) -> dict:
@@ -313,7 +318,8 @@ def analysis_benchmark(size: str) -> dict:
     return {"observables_s": t_obs, "row_with_surface_s": time.perf_counter() - t}
 
 
-def run(size: str, workdir: Path | None = None, minimize: bool = False, scale: bool = False) -> dict:
+def run(size: str, workdir: Path | None = None, minimize: bool = False, scale: bool = False,
+        minimizer: Minimizer | None = None, scipy_wall_s: float | None = None) -> dict:
     """The benchmarks of ``lmpbundle bench``: force evaluation at ``size``, optionally the
     time-to-minimum cases (5-fold at gamma = 100 of that size, a 7-fold R = size, L/R = 2 at
     gamma = 3000) and the scaling series."""
@@ -324,7 +330,8 @@ def run(size: str, workdir: Path | None = None, minimize: bool = False, scale: b
         if scale:
             out["scaling"] = scaling(w / "scaling")
         if minimize:
-            out["time_to_minimum"] = [time_to_minimum(c, w / f"ttm_{name}_{size}") for name, c in ttm_cases(size).items()]
+            out["time_to_minimum"] = [time_to_minimum(c, w / f"ttm_{name}_{size}", minimizer=minimizer,
+                                                      scipy_wall_s=scipy_wall_s) for name, c in ttm_cases(size).items()]
     return out
 
 

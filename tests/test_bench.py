@@ -64,3 +64,12 @@ def test_bench_cli_json_has_every_engine(tmp_path):
     assert set(out["mpi"]) == {"1", "2"} and out["mpi"]["2"] > 0
     assert out["vertices"] == out["N_f"] * out["N_v"] == 76 * 201
     assert "| numpy reference alone |" in (tmp_path / "t.md").read_text()
+
+
+@pytest.mark.parametrize("option, value", [("--maxeval", "0"), ("--maxiter", "-3"), ("--scipy-wall", "0")])
+def test_bench_cli_rejects_bad_caps_before_running(tmp_path, option, value):
+    proc = subprocess.run([sys.executable, "-c", "from lmpbundle.cli import main; main()", "bench", "--minimize",
+                           option, value, "--workdir", str(tmp_path / "w")], capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert option in proc.stderr and "range" in proc.stderr
+    assert not (tmp_path / "w").exists()
