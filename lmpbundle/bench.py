@@ -229,17 +229,24 @@ def read_lammps_minimum(workdir: Path, b: Bundle, style: str) -> dict:
                       "evals": rows[:, 0] * stats["evaluations"] / max(stats["iterations"], 1)}}
 
 
-def _scipy_minimum(b: Bundle, m: Model, minimizer: Minimizer, max_wall_s: float | None = None) -> dict:
+def _reference_function(b: Bundle, m: Model):
+    def fun(x):
+        e = reference.energy(x.reshape(b.xy.shape), b.pairs, m)
+        return e.E_total, e.gradient.ravel()
+    return fun
+
+
+def _scipy_minimum(b: Bundle, m: Model, minimizer: Minimizer, max_wall_s: float | None = None, fun=None) -> dict:
+    """scipy L-BFGS-B from ``b.xy`` on ``fun`` (E, gradient of flat xy; the numpy reference by default)."""
     from scipy.optimize import minimize
 
     count = [0]
     trace = {"iteration": [], "E": [], "time": [], "evals": []}
-    t0 = time.perf_counter()
+    energy = fun or _reference_function(b, m)
 
-    def fun(x):
+    def counted(x):
         count[0] += 1
-        e = reference.energy(x.reshape(b.xy.shape), b.pairs, m)
-        return e.E_total, e.gradient.ravel()
+        return energy(x)
 
     def callback(intermediate_result):
         trace["iteration"].append(len(trace["E"]) + 1)
@@ -249,7 +256,8 @@ def _scipy_minimum(b: Bundle, m: Model, minimizer: Minimizer, max_wall_s: float 
         if max_wall_s is not None and trace["time"][-1] > max_wall_s:
             raise StopIteration    # scipy >= 1.11 ends the minimisation with the current iterate
 
-    res = minimize(fun, b.xy.ravel(), jac=True, method="L-BFGS-B", callback=callback,
+    t0 = time.perf_counter()
+    res = minimize(counted, b.xy.ravel(), jac=True, method="L-BFGS-B", callback=callback,
                    options=dict(ftol=max(minimizer.etol, 1e-15), gtol=minimizer.ftol, maxiter=minimizer.maxiter,
                                 maxfun=minimizer.maxeval, maxcor=20))
     wall = time.perf_counter() - t0
@@ -261,15 +269,60 @@ def _scipy_minimum(b: Bundle, m: Model, minimizer: Minimizer, max_wall_s: float 
             "mean_tilt": mean_tilt(res.x.reshape(b.xy.shape), b.l0), "trace": {k: np.array(v) for k, v in trace.items()}}
 
 
+def plugin_energy_function(b: Bundle, m: Model, workdir: Path):
+    """E_total and its gradient (N_f N_v 2 flat, reference order) of ``b``'s layout at flat xy,
+    computed by an in-process LAMMPS with the plugin (``run 0`` per call: LAMMPS rebuilds its lists,
+    so any displacement is safe). Returns the function and the LAMMPS instance (close it)."""
+    from .plugin import plugin_directory, preload_mpi
+
+    preload_mpi()
+    os.environ["LAMMPS_PLUGIN_PATH"] = plugin_directory()
+    from lammps import lammps
+
+    workdir.mkdir(parents=True, exist_ok=True)
+    data, topo = write_bundle(b, workdir / "start.data")
+    deck = render_deck(data_file=str(data), topology_file=str(topo), model=m, comm_cutoff=communication_cutoff(b),
+                       mode="energy", title="scipy L-BFGS on the plugin")
+    lmp = lammps(cmdargs=["-screen", "none", "-log", str(workdir / "log.lammps"), "-nocite"])
+    for line in deck.splitlines():
+        lmp.command(line)
+    lmp.command("thermo 0")
+
+    def fun(flat):
+        x = lmp.numpy.extract_atom("x")
+        ids = lmp.numpy.extract_atom("id") - 1       # local order changes when LAMMPS sorts atoms
+        x[:, :2] = flat.reshape(-1, 2)[ids]
+        lmp.command("run 0 post no")
+        f = lmp.numpy.extract_atom("f")
+        ids = lmp.numpy.extract_atom("id") - 1
+        grad = np.empty_like(flat).reshape(-1, 2)
+        grad[ids] = -f[:, :2]
+        return float(lmp.get_thermo("pe")), grad.ravel()
+
+    return fun, lmp
+
+
+def _scipy_plugin_minimum(b: Bundle, m: Model, workdir: Path, minimizer: Minimizer,
+                          max_wall_s: float | None = None) -> dict:
+    fun, lmp = plugin_energy_function(b, m, workdir)
+    try:
+        out = _scipy_minimum(b, m, minimizer, max_wall_s=max_wall_s, fun=fun)
+    finally:
+        lmp.close()
+    return {**out, "method": "scipy L-BFGS-B (plugin)"}
+
+
 def time_to_minimum(case: Case, workdir: Path, styles=("cg", "fire", "hftn"), scipy: bool = True,
                     minimizer: Minimizer | None = None, rel_energy: float = 1e-6,
-                    scipy_wall_s: float | None = None) -> dict:
+                    scipy_wall_s: float | None = None, scipy_plugin: bool = True) -> dict:
     """Each method from the same seed; evaluations and time to within ``rel_energy`` of the
     lowest energy any of them found (module docstring). ``scipy_wall_s`` caps the wall time of
     the scipy arm (the numpy reference is ~20x slower per evaluation than the plugin)."""
     minimizer = minimizer or ttm_minimizer()
     b, m = case.build()
     runs = [_lammps_minimum(b, m, s, workdir / f"min_{s}", minimizer) for s in styles]
+    if scipy_plugin:
+        runs.append(_scipy_plugin_minimum(b, m, workdir / "scipy_plugin", minimizer, max_wall_s=scipy_wall_s))
     if scipy:
         runs.append(_scipy_minimum(b, m, minimizer, max_wall_s=scipy_wall_s))
     return {"case": case.__dict__, "vertices": b.n_filaments * b.n_layers, "minimizer": minimizer.__dict__,

@@ -8,8 +8,11 @@ import numpy as np
 import pytest
 
 from lmpbundle import reference
-from lmpbundle.bench import Case, external_lammps, time_to_minimum
+from lmpbundle.bench import Case, external_lammps, plugin_energy_function, time_to_minimum
 from lmpbundle.lammps_io import write_bundle
+from lmpbundle.model import Model
+
+from conftest import wrinkled_bundle
 
 
 def test_fix_external_path_gives_the_reference_energy_and_forces(tmp_path, monkeypatch):
@@ -35,6 +38,8 @@ def test_time_to_minimum_methods_agree_on_the_minimum(tmp_path):
     # LAMMPS energies are the reference's (not normalised by atom count): hftn and L-BFGS find
     # the same minimum; cg may stop early on the kinks of E_coh (it is judged, not assumed)
     assert by["lammps hftn"]["E"] == pytest.approx(e_scipy, rel=1e-6)
+    # the same L-BFGS on the plugin's energy and forces lands on the same minimum
+    assert by["scipy L-BFGS-B (plugin)"]["E"] == pytest.approx(e_scipy, rel=1e-6)
     assert r["E_best"] == min(x["E"] for x in r["runs"])
     for x in r["runs"]:
         assert x["E"] >= r["E_best"]
@@ -73,3 +78,19 @@ def test_bench_cli_rejects_bad_caps_before_running(tmp_path, option, value):
     assert proc.returncode == 2
     assert option in proc.stderr and "range" in proc.stderr
     assert not (tmp_path / "w").exists()
+
+
+def test_plugin_energy_function_is_the_reference(tmp_path):
+    # E and gradient through the in-process LAMMPS + plugin, at a tilted, wrinkled configuration
+    # and again after moving every vertex (LAMMPS re-sorts and rebuilds between calls)
+    b = wrinkled_bundle("7", R=3, length_ratio=2, seed_n=2, A=0.4, wrinkle=0.1)
+    m = Model.from_gamma(300, 3, l0=b.l0)
+    fun, lmp = plugin_energy_function(b, m, tmp_path)
+    try:
+        for xy in (b.xy, b.xy + 0.05 * np.sin(np.arange(b.xy.size)).reshape(b.xy.shape)):
+            e, g = fun(xy.ravel())
+            ref = reference.energy(xy, b.pairs, m)
+            assert e == pytest.approx(ref.E_total, rel=1e-10)
+            assert np.abs(g - ref.gradient.ravel()).max() < 1e-8 * np.abs(ref.gradient).max()
+    finally:
+        lmp.close()
