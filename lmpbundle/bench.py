@@ -271,8 +271,10 @@ def _scipy_minimum(b: Bundle, m: Model, minimizer: Minimizer, max_wall_s: float 
 
 def plugin_energy_function(b: Bundle, m: Model, workdir: Path):
     """E_total and its gradient (N_f N_v 2 flat, reference order) of ``b``'s layout at flat xy,
-    computed by an in-process LAMMPS with the plugin (``run 0`` per call: LAMMPS rebuilds its lists,
-    so any displacement is safe). Returns the function and the LAMMPS instance (close it)."""
+    computed by an in-process LAMMPS with the plugin on one rank: the new positions go into the
+    atoms and ``run 1 pre no post no`` with no integrator evaluates once (LAMMPS re-neighbours when
+    atoms moved more than half the skin; no setup per call, so the fix keeps its adapted windows).
+    Returns the function and the LAMMPS instance (close it)."""
     from .plugin import plugin_directory, preload_mpi
 
     preload_mpi()
@@ -286,13 +288,13 @@ def plugin_energy_function(b: Bundle, m: Model, workdir: Path):
     lmp = lammps(cmdargs=["-screen", "none", "-log", str(workdir / "log.lammps"), "-nocite"])
     for line in deck.splitlines():
         lmp.command(line)
-    lmp.command("thermo 0")
+    lmp.command("thermo 1")    # pe at the end of every one-step run
 
     def fun(flat):
         x = lmp.numpy.extract_atom("x")
         ids = lmp.numpy.extract_atom("id") - 1       # local order changes when LAMMPS sorts atoms
         x[:, :2] = flat.reshape(-1, 2)[ids]
-        lmp.command("run 0 post no")
+        lmp.command("run 1 pre no post no")
         f = lmp.numpy.extract_atom("f")
         ids = lmp.numpy.extract_atom("id") - 1
         grad = np.empty_like(flat).reshape(-1, 2)

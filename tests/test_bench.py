@@ -82,12 +82,14 @@ def test_bench_cli_rejects_bad_caps_before_running(tmp_path, option, value):
 
 def test_plugin_energy_function_is_the_reference(tmp_path):
     # E and gradient through the in-process LAMMPS + plugin, at a tilted, wrinkled configuration
-    # and again after moving every vertex (LAMMPS re-sorts and rebuilds between calls)
+    # and after moving the vertices by less and by more than half the skin (0.15: LAMMPS then
+    # re-neighbours and re-sorts inside the one-step run)
     b = wrinkled_bundle("7", R=3, length_ratio=2, seed_n=2, A=0.4, wrinkle=0.1)
     m = Model.from_gamma(300, 3, l0=b.l0)
     fun, lmp = plugin_energy_function(b, m, tmp_path)
     try:
-        for xy in (b.xy, b.xy + 0.05 * np.sin(np.arange(b.xy.size)).reshape(b.xy.shape)):
+        wave = np.sin(np.arange(b.xy.size)).reshape(b.xy.shape)
+        for xy in (b.xy, b.xy + 0.05 * wave, b.xy + 0.3 * wave, b.xy):
             e, g = fun(xy.ravel())
             ref = reference.energy(xy, b.pairs, m)
             assert e == pytest.approx(ref.E_total, rel=1e-10)
