@@ -236,7 +236,8 @@ def _reference_function(b: Bundle, m: Model):
     return fun
 
 
-def _scipy_minimum(b: Bundle, m: Model, minimizer: Minimizer, max_wall_s: float | None = None, fun=None) -> dict:
+def _scipy_minimum(b: Bundle, m: Model, minimizer: Minimizer, max_wall_s: float | None = None, fun=None,
+                   method: str = "scipy L-BFGS-B (reference)") -> dict:
     """scipy L-BFGS-B from ``b.xy`` on ``fun`` (E, gradient of flat xy; the numpy reference by default)."""
     from scipy.optimize import minimize
 
@@ -264,7 +265,7 @@ def _scipy_minimum(b: Bundle, m: Model, minimizer: Minimizer, max_wall_s: float 
     stop = str(res.message)
     if max_wall_s is not None and trace["time"] and trace["time"][-1] > max_wall_s:
         stop = f"wall-time cap of {max_wall_s:g} s ({stop})"
-    return {"method": "scipy L-BFGS-B (reference)", "E": float(res.fun), "iterations": int(res.nit),
+    return {"method": method, "E": float(res.fun), "iterations": int(res.nit),
             "evaluations": int(res.nfev), "wall_s": wall, "loop_s": wall, "stop_criterion": stop,
             "mean_tilt": mean_tilt(res.x.reshape(b.xy.shape), b.l0), "trace": {k: np.array(v) for k, v in trace.items()}}
 
@@ -275,10 +276,10 @@ def plugin_energy_function(b: Bundle, m: Model, workdir: Path):
     atoms and ``run 1 pre no post no`` with no integrator evaluates once (LAMMPS re-neighbours when
     atoms moved more than half the skin; no setup per call, so the fix keeps its adapted windows).
     Returns the function and the LAMMPS instance (close it)."""
-    from .plugin import plugin_directory, preload_mpi
+    from .plugin import preload_mpi
 
     preload_mpi()
-    os.environ["LAMMPS_PLUGIN_PATH"] = plugin_directory()
+    os.environ["LAMMPS_PLUGIN_PATH"] = lammps_environment()["LAMMPS_PLUGIN_PATH"]    # read by lammps()
     from lammps import lammps
 
     workdir.mkdir(parents=True, exist_ok=True)
@@ -308,10 +309,9 @@ def _scipy_plugin_minimum(b: Bundle, m: Model, workdir: Path, minimizer: Minimiz
                           max_wall_s: float | None = None) -> dict:
     fun, lmp = plugin_energy_function(b, m, workdir)
     try:
-        out = _scipy_minimum(b, m, minimizer, max_wall_s=max_wall_s, fun=fun)
+        return _scipy_minimum(b, m, minimizer, max_wall_s=max_wall_s, fun=fun, method="scipy L-BFGS-B (plugin)")
     finally:
         lmp.close()
-    return {**out, "method": "scipy L-BFGS-B (plugin)"}
 
 
 def time_to_minimum(case: Case, workdir: Path, styles=("cg", "fire", "hftn"), scipy: bool = True,

@@ -2,12 +2,8 @@
 
 #include "atom.h"
 #include "comm.h"
-#include "domain.h"
 #include "error.h"
-#include "force.h"
-#include "memory.h"
 #include "neighbor.h"
-#include "update.h"
 
 #include <algorithm>
 #include <cmath>
@@ -491,6 +487,15 @@ void FixBundleContact::compute_contacts()
       const int n0 = std::max(lo[i], K - c), n1 = std::min(hi[i], nlayer - K - c);
       double offset = 0.0, rest = 0.0;
       int nflag = 0, counted = 0, owned = 0;
+      // the general search for the owned layers of [from, to) that need it
+      auto search = [&](int from, int to, bool flagged_only = false) {
+        for (int n = from; n < to; ++n) {
+          if (OWN[bi + n] == 0.0 || (flagged_only && flagged[n] == 0.0)) continue;
+          rest += window_contact(i, n, j, e, tested, widened);
+          ++counted;
+          searched += 1.0;
+        }
+      };
       if (n0 < n1) {
         const Stream sm{&X[bi], &Y[bi], &OWN[bi], &X[bj], &Y[bj], &EX[bj], &EY[bj], &EINV[bj],
                         &FX[bi], &FY[bi], &FX[bj], &FY[bj], gx.data(), gy.data(), so.data(), st.data(),
@@ -504,22 +509,14 @@ void FixBundleContact::compute_contacts()
           e += contact_stream<3>(sm, n0, n1, c, l0, tj, sj, eps, delta0, offset, nflag, owned);
         tested += 2.0 * K * (owned - nflag);
         counted = owned - nflag;
-        if (nflag)
-          for (int n = n0; n < n1; ++n)
-            if (flagged[n] != 0.0) {
-              rest += window_contact(i, n, j, e, tested, widened);
-              ++counted;
-              searched += 1.0;
-            }
+        if (nflag) search(n0, n1, true);
       }
       // owned layers outside the stream (the ends of the filament)
-      for (int n = lo[i]; n < hi[i]; ++n) {
-        if (n == n0 && n0 < n1) n = n1;
-        if (n >= hi[i]) break;
-        if (OWN[bi + n] == 0.0) continue;
-        rest += window_contact(i, n, j, e, tested, widened);
-        ++counted;
-        searched += 1.0;
+      if (n0 < n1) {
+        search(lo[i], n0);
+        search(n1, hi[i]);
+      } else {
+        search(lo[i], hi[i]);
       }
       if (counted) {
         const double mean = (offset + rest) / counted;
