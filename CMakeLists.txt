@@ -38,7 +38,7 @@ target_compile_definitions(lmpbundleplugin PRIVATE LAMMPS_SMALLBIG
 # -fno-math-errno (sqrt sets no errno) and -fno-trapping-math (no floating-point traps) let the
 # branch-free contact stream vectorise; -ffp-contract=off keeps every instruction-set clone of it
 # bit-identical. None of them changes a result.
-target_compile_options(lmpbundleplugin PRIVATE -O3 -fno-math-errno -fno-trapping-math -ffp-contract=off -Wall -Wextra)
+target_compile_options(lmpbundleplugin PRIVATE -O3 -fopenmp-simd -fno-math-errno -fno-trapping-math -ffp-contract=off -Wall -Wextra)
 target_link_libraries(lmpbundleplugin PRIVATE "${LAMMPS_PKG_DIR}/liblammps.so" MPI::MPI_CXX)
 
 install(TARGETS lmpbundleplugin LIBRARY DESTINATION lmpbundle/_plugin)

@@ -24,7 +24,16 @@ class AngleBundleBend : public Angle {
 
  protected:
   double *k;
-  std::vector<double> scratch;    // per-angle forces and energies of the last compute
+  std::vector<double> scratch;    // per-segment and per-angle rows of the last compute
+  struct Chain {
+    int first, count;    // angle list rows [first, first + count)
+  };
+  static constexpr int kMinChain = 8;    // shorter runs go the general way
+  std::vector<Chain> chains;
+  std::vector<int> rest;                 // the other angles, 4 ints each as in the angle list
+  bigint chains_built_at;                // neighbor->ncalls when chains, rest were found
+  int chains_built_n;
+  void find_chains();
   void allocate();
 };
 

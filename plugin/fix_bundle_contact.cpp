@@ -4,6 +4,7 @@
 #include "comm.h"
 #include "error.h"
 #include "neighbor.h"
+#include "simd_clones.h"
 
 #include <algorithm>
 #include <cmath>
@@ -17,8 +18,75 @@
 using namespace LAMMPS_NS;
 using namespace FixConst;
 
+namespace {
+
+// positions of `count` consecutive atoms (rows of 3 in x) into the vertex tables
+LMPBUNDLE_SIMD_CLONES
+void copy_positions(const double *x, int count, double *X, double *Y)
+{
+#pragma GCC ivdep
+  for (int k = 0; k < count; ++k) {
+    X[k] = x[3 * k];
+    Y[k] = x[3 * k + 1];
+  }
+}
+
+// cohesion forces added to `count` consecutive atoms (rows of 3 in f)
+LMPBUNDLE_SIMD_CLONES
+void add_forces(double *f, int count, const double *FX, const double *FY)
+{
+#pragma GCC ivdep
+  for (int k = 0; k < count; ++k) {
+    f[3 * k] += FX[k];
+    f[3 * k + 1] += FY[k];
+  }
+}
+
+// Segments m in [m0, m1) of one filament (tables from its layer 0): the in-plane vector to
+// the next vertex and 1/|segment|^2 in 3D (NaN where a vertex is absent). Returns the largest
+// squared in-plane length of the segments that start at an owned vertex, NaN if one of them
+// has an absent end.
+LMPBUNDLE_SIMD_CLONES
+double segments(const double *X, const double *Y, const double *own, int m0, int m1, double l02, double *EX,
+                double *EY, double *EINV)
+{
+#pragma GCC ivdep
+  for (int m = m0; m < m1; ++m) {
+    const double dx = X[m + 1] - X[m], dy = Y[m + 1] - Y[m];
+    EX[m] = dx;
+    EY[m] = dy;
+    EINV[m] = 1.0 / (dx * dx + dy * dy + l02);
+  }
+  // the maximum in blocks of independent lanes (so that it vectorises); std::max drops a NaN,
+  // `bad` keeps it
+  constexpr int W = 8;
+  double run[W] = {}, bad[W] = {};
+  int m = m0;
+  for (; m + W <= m1; m += W)
+    for (int k = 0; k < W; ++k) {
+      const double r2 = EX[m + k] * EX[m + k] + EY[m + k] * EY[m + k];
+      const bool owned = own[m + k] != 0.0;
+      run[k] = std::max(run[k], owned ? r2 : 0.0);
+      bad[k] += owned ? 0.0 * r2 : 0.0;
+    }
+  for (int k = 0; m < m1; ++m, ++k) {
+    const double r2 = EX[m] * EX[m] + EY[m] * EY[m];
+    const bool owned = own[m] != 0.0;
+    run[k] = std::max(run[k], owned ? r2 : 0.0);
+    bad[k] += owned ? 0.0 * r2 : 0.0;
+  }
+  double largest = 0.0, poison = 0.0;
+  for (int k = 0; k < W; ++k) {
+    largest = std::max(largest, run[k]);
+    poison += bad[k];
+  }
+  return largest + poison;
+}
+
+}    // namespace
+
 FixBundleContact::FixBundleContact(LAMMPS *lmp, int narg, char **arg) :
-    Fix(lmp, narg, arg), eps(1.0), delta0(1.0), l0(-1.0), nfil(0), nlayer(0), built_at(-1), built_nlocal(-1), evaluations(0),
+    Fix(lmp, narg, arg), eps(1.0), delta0(1.0), l0(-1.0), nfil(0), nlayer(0), evaluations(0), built_at(-1), built_nlocal(-1),
     energy_local(0.0), energy_all(0.0), energy_valid(false)
 {
   if (narg < 4) error->all(FLERR, "Illegal fix bundle/contact command: need a topology file");
@@ -56,7 +124,7 @@ FixBundleContact::FixBundleContact(LAMMPS *lmp, int narg, char **arg) :
   const size_t nv = (size_t) nfil * nlayer;
   for (auto *table : {&X, &Y, &EX, &EY, &EINV}) table->assign(nv, NAN);
   for (auto *table : {&OWN, &FX, &FY}) table->assign(nv, 0.0);
-  for (auto *table : {&gx, &gy, &so, &st, &flagged, &en}) table->assign(nlayer, 0.0);
+  for (auto *table : {&gx, &gy, &so, &st, &flagged, &en}) table->assign(nlayer + 2 * kScratchPad, 0.0);
   for (auto *range : {&lo, &hi, &plo, &phi}) range->assign(nfil, 0);
   centre.assign(nbr_list.size(), 0);
   halfwidth.assign(nbr_list.size(), 1);
@@ -197,12 +265,9 @@ void FixBundleContact::min_post_force(int vflag)
 void FixBundleContact::post_force(int /*vflag*/)
 {
   compute_contacts();
-  double **f = atom->f;
-  const int nlocal = atom->nlocal;
-  for (int a = 0; a < nlocal; ++a) {
-    f[a][0] += FX[touched[a]];
-    f[a][1] += FY[touched[a]];
-  }
+  double *f = atom->f[0];
+  for (const Run &r : runs)
+    if (r.atom < atom->nlocal) add_forces(f + 3 * r.atom, r.count, &FX[r.vertex], &FY[r.vertex]);
 }
 
 void FixBundleContact::missing(int filament, int layer, tagint needed_by)
@@ -232,10 +297,8 @@ struct Stream {
 };
 
 template <int K>
-#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
 // compiled for AVX-512, AVX2 and the baseline, chosen at load time (same results: no FMA contraction)
-__attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "default")))
-#endif
+LMPBUNDLE_SIMD_CLONES
 double contact_stream(const Stream &sm, int n0, int n1, int c, double l0, double tj, double sj,
                       double eps, double delta0, double &offset, int &nflag, int &nowned)
 {
@@ -274,8 +337,8 @@ double contact_stream(const Stream &sm, int n0, int n1, int c, double l0, double
     const double reach_u = dist * sj - tj * zu, reach_d = dist * sj - tj * zd;
     // (bitwise logic, no short-circuit control flow, so that the loop vectorises)
     const bool nu = tj * tj * r2u <= zu * zu, nd = tj * tj * r2d <= zd * zd;
-    const bool cu = (nu & (r2u + zu * zu >= best)) | (!nu & ((reach_u <= 0.0) | (r2u >= reach_u * reach_u)));
-    const bool cd = (nd & (r2d + zd * zd >= best)) | (!nd & ((reach_d <= 0.0) | (r2d >= reach_d * reach_d)));
+    const bool cu = (nu & (r2u + zu * zu >= best)) | ((!nu) & ((reach_u <= 0.0) | (r2u >= reach_u * reach_u)));
+    const bool cd = (nd & (r2d + zd * zd >= best)) | ((!nd) & ((reach_d <= 0.0) | (r2d >= reach_d * reach_d)));
     const bool owned = own[n] != 0.0;
     const bool take = owned & cu & cd;
     fl[n] = own[n] - (take ? 1.0 : 0.0);    // 1 for owned contacts left to window_contact
@@ -290,36 +353,40 @@ double contact_stream(const Stream &sm, int n0, int n1, int c, double l0, double
     sos[n] = take ? bo : 0.0;
     sts[n] = take ? bt : 0.0;
   }
-  // the closest segment's ends; certified contacts only (the others add zero to vertex q)
-  double *fxj = sm.fxj + c, *fyj = sm.fyj + c;
-  for (int n = n0; n < n1; ++n) {
-    const int m = n + (int) sos[n];
-    const double t = sts[n];
-    fxj[m] += (1.0 - t) * gxs[n];
-    fyj[m] += (1.0 - t) * gys[n];
-    fxj[m + 1] += t * gxs[n];
-    fyj[m + 1] += t * gys[n];
+  // the closest segment's ends, pulled rather than pushed so that this loop vectorises too:
+  // vertex q + m of j takes (1 - t) g from the contacts n = m - o whose closest segment is
+  // q + o, and t g from n = m - o - 1 (the scratch rows are zero for a few layers beyond
+  // [n0, n1), so the edges need no test)
+  for (int k = 1; k <= K + 1; ++k) {
+    gxs[n0 - k] = gys[n0 - k] = sos[n0 - k] = sts[n0 - k] = 0.0;
+    gxs[n1 + k - 1] = gys[n1 + k - 1] = sos[n1 + k - 1] = sts[n1 + k - 1] = 0.0;
   }
-  // sums with independent partial accumulators (a plain floating-point sum does not vectorise)
-  double e[2] = {0.0, 0.0}, off[2] = {0.0, 0.0}, nf[2] = {0.0, 0.0}, no[2] = {0.0, 0.0};
-  int n = n0;
-  for (; n + 1 < n1; n += 2)
-    for (int k = 0; k < 2; ++k) {
-      e[k] += en[n + k];
-      off[k] += (own[n + k] - fl[n + k]) * (c + sos[n + k] + sts[n + k]);
-      nf[k] += fl[n + k];
-      no[k] += own[n + k];
+  double *__restrict fxj = sm.fxj + c, *__restrict fyj = sm.fyj + c;
+#pragma GCC ivdep
+  for (int m = n0 - K; m < n1 + K; ++m) {
+    double sx = 0.0, sy = 0.0;
+    for (int o = -K; o < K; ++o) {
+      const double wa = sos[m - o] == o ? 1.0 - sts[m - o] : 0.0;
+      const double wb = sos[m - o - 1] == o ? sts[m - o - 1] : 0.0;
+      sx += wa * gxs[m - o] + wb * gxs[m - o - 1];
+      sy += wa * gys[m - o] + wb * gys[m - o - 1];
     }
-  for (; n < n1; ++n) {
-    e[0] += en[n];
-    off[0] += (own[n] - fl[n]) * (c + sos[n] + sts[n]);
-    nf[0] += fl[n];
-    no[0] += own[n];
+    fxj[m] += sx;
+    fyj[m] += sy;
   }
-  offset = off[0] + off[1];
-  nflag = (int) (nf[0] + nf[1]);
-  nowned = (int) (no[0] + no[1]);
-  return e[0] + e[1];
+  // the sums, in SIMD lanes (a plain floating-point sum does not vectorise)
+  double esum = 0.0, osum = 0.0, fsum = 0.0, nsum = 0.0;
+#pragma omp simd reduction(+ : esum, osum, fsum, nsum)
+  for (int n = n0; n < n1; ++n) {
+    esum += en[n];
+    osum += (own[n] - fl[n]) * (c + sos[n] + sts[n]);
+    fsum += fl[n];
+    nsum += own[n];
+  }
+  offset = osum;
+  nflag = (int) fsum;
+  nowned = (int) nsum;
+  return esum;
 }
 
 }    // namespace
@@ -328,18 +395,19 @@ void FixBundleContact::gather()
 {
   const int nlocal = atom->nlocal;
   const int nall = nlocal + atom->nghost;
-  double **x = atom->x;
   const double l02 = l0 * l0;
 
   // which vertex each local and ghost atom is, which layers of each filament are owned (lo, hi)
-  // and present (plo, phi): only after LAMMPS rebuilt its lists (atoms migrate, ghosts change,
-  // atoms are sorted only then); entries of vertices absent on this rank are NaN, not owned
+  // and present (plo, phi), and the runs of atoms with consecutive IDs: only after LAMMPS
+  // rebuilt its lists (atoms migrate, ghosts change, atoms are sorted only then); entries of
+  // vertices absent on this rank are NaN, not owned
   if (neighbor->ncalls != built_at || nall != (int) touched.size() || nlocal != built_nlocal) {
     for (tagint t : touched) {
       X[t] = Y[t] = EX[t] = EY[t] = EINV[t] = NAN;
       OWN[t] = 0.0;
     }
     touched.resize(nall);
+    runs.clear();
     std::fill(lo.begin(), lo.end(), nlayer);
     std::fill(hi.begin(), hi.end(), 0);
     std::fill(plo.begin(), plo.end(), nlayer);
@@ -347,6 +415,10 @@ void FixBundleContact::gather()
     for (int a = 0; a < nall; ++a) {
       const tagint t = atom->tag[a] - 1;
       touched[a] = t;
+      // a run never spans local and ghost atoms (forces are added to the local ones only)
+      if (a == 0 || a == nlocal || t != touched[a - 1] + 1)
+        runs.push_back({a, t, 0});
+      runs.back().count++;
       const int i = (int) (t / nlayer), n = (int) (t % nlayer);
       plo[i] = std::min(plo[i], n);
       phi[i] = std::max(phi[i], n + 1);
@@ -359,38 +431,21 @@ void FixBundleContact::gather()
     built_at = neighbor->ncalls;
     built_nlocal = nlocal;
   }
-  for (int a = 0; a < nall; ++a) {
-    const tagint t = touched[a];
-    X[t] = x[a][0];
-    Y[t] = x[a][1];
-  }
-  // per filament over its present layers: forces zeroed, segments (NaN where an end is absent)
+  const double *x = atom->x[0];
+  for (const Run &r : runs) copy_positions(x + 3 * r.atom, r.count, &X[r.vertex], &Y[r.vertex]);
+  // per filament over its present layers: forces zeroed, segments; tau_j, the largest in-plane
+  // run per unit height of its owned segments (over all ranks below)
   for (int i = 0; i < nfil; ++i) {
+    tau_local[i] = 0.0;
     if (plo[i] >= phi[i]) continue;
     const size_t base = (size_t) i * nlayer;
-    double *__restrict xs = &X[base], *__restrict ys = &Y[base], *__restrict exs = &EX[base],
-                       *__restrict eys = &EY[base], *__restrict einvs = &EINV[base];
     std::fill(&FX[base + plo[i]], &FX[base + phi[i]], 0.0);
     std::fill(&FY[base + plo[i]], &FY[base + phi[i]], 0.0);
-    const int m1 = std::min(phi[i], nlayer - 1);
-    for (int m = plo[i]; m < m1; ++m) {
-      const double dx = xs[m + 1] - xs[m], dy = ys[m + 1] - ys[m];
-      exs[m] = dx;
-      eys[m] = dy;
-      einvs[m] = 1.0 / (dx * dx + dy * dy + l02);
-    }
-  }
-  // tau_j: the largest in-plane run per unit height of the owned segments, over all ranks
-  for (int i = 0; i < nfil; ++i) {
-    const size_t base = (size_t) i * nlayer;
-    const int m1 = std::min(hi[i], nlayer - 1);
-    double run2 = 0.0;
-    for (int m = lo[i]; m < m1; ++m) {
-      if (OWN[base + m] == 0.0) continue;
-      const double r2 = EX[base + m] * EX[base + m] + EY[base + m] * EY[base + m];
-      if (!(r2 >= 0.0)) missing(i, m + 1, base + m + 1);
-      run2 = std::max(run2, r2);
-    }
+    const double run2 = segments(&X[base], &Y[base], &OWN[base], plo[i], std::min(phi[i], nlayer - 1), l02,
+                                 &EX[base], &EY[base], &EINV[base]);
+    if (std::isnan(run2))
+      for (int m = lo[i]; m < std::min(hi[i], nlayer - 1); ++m)
+        if (OWN[base + m] != 0.0 && std::isnan(EINV[base + m])) missing(i, m + 1, base + m + 1);
     tau_local[i] = sqrt(run2) / l0;
   }
   MPI_Allreduce(tau_local.data(), tau.data(), nfil, MPI_DOUBLE, MPI_MAX, world);
@@ -490,7 +545,7 @@ void FixBundleContact::compute_contacts()
       // the general search for the owned layers of [from, to) that need it
       auto search = [&](int from, int to, bool flagged_only = false) {
         for (int n = from; n < to; ++n) {
-          if (OWN[bi + n] == 0.0 || (flagged_only && flagged[n] == 0.0)) continue;
+          if (OWN[bi + n] == 0.0 || (flagged_only && flagged[kScratchPad + n] == 0.0)) continue;
           rest += window_contact(i, n, j, e, tested, widened);
           ++counted;
           searched += 1.0;
@@ -498,8 +553,8 @@ void FixBundleContact::compute_contacts()
       };
       if (n0 < n1) {
         const Stream sm{&X[bi], &Y[bi], &OWN[bi], &X[bj], &Y[bj], &EX[bj], &EY[bj], &EINV[bj],
-                        &FX[bi], &FY[bi], &FX[bj], &FY[bj], gx.data(), gy.data(), so.data(), st.data(),
-                        flagged.data(), en.data()};
+                        &FX[bi], &FY[bi], &FX[bj], &FY[bj], &gx[kScratchPad], &gy[kScratchPad], &so[kScratchPad],
+                        &st[kScratchPad], &flagged[kScratchPad], &en[kScratchPad]};
         const double tj = tau[j], sj = tau_hyp[j];
         if (K == 1)
           e += contact_stream<1>(sm, n0, n1, c, l0, tj, sj, eps, delta0, offset, nflag, owned);

@@ -56,8 +56,17 @@ class FixBundleContact : public Fix {
   // in-plane segment to the next vertex and 1/|segment|^2 (3D), 1 if owned, cohesion force
   std::vector<double> X, Y, EX, EY, EINV, OWN, FX, FY;
   std::vector<int> lo, hi, plo, phi;       // owned [lo, hi) and present [plo, phi) layers per filament
-  std::vector<double> gx, gy, so, st, flagged, en;    // per-layer scratch of one ordered pair
+  // per-layer scratch of one ordered pair, with kScratchPad zero entries before layer 0 and after
+  // the last layer (the stream's force scatter reads up to K + 1 layers beyond its range)
+  static constexpr int kScratchPad = 4;
+  std::vector<double> gx, gy, so, st, flagged, en;
   std::vector<tagint> touched;             // ID - 1 of each local and ghost atom
+  struct Run {
+    int atom;         // first local or ghost atom index
+    tagint vertex;    // its ID - 1
+    int count;        // atoms with consecutive indices and IDs
+  };
+  std::vector<Run> runs;                   // touched as runs (one on a single rank)
   bigint built_at;                         // neighbor->ncalls when touched, lo, hi... were built
   int built_nlocal;
   double energy_local, energy_all;
