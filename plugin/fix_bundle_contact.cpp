@@ -355,9 +355,9 @@ double contact_stream(const Stream &sm, int n0, int n1, int c, double l0, double
   }
   // the closest segment's ends, pulled rather than pushed so that this loop vectorises too:
   // vertex q + m of j takes (1 - t) g from the contacts n = m - o whose closest segment is
-  // q + o, and t g from n = m - o - 1 (the scratch rows are zero for a few layers beyond
-  // [n0, n1), so the edges need no test)
-  for (int k = 1; k <= K + 1; ++k) {
+  // q + o, and t g from n = m - o - 1; those n reach 2K layers beyond [n0, n1) on each side,
+  // where the scratch rows are zeroed here (so the edges need no test)
+  for (int k = 1; k <= 2 * K; ++k) {
     gxs[n0 - k] = gys[n0 - k] = sos[n0 - k] = sts[n0 - k] = 0.0;
     gxs[n1 + k - 1] = gys[n1 + k - 1] = sos[n1 + k - 1] = sts[n1 + k - 1] = 0.0;
   }

@@ -56,9 +56,9 @@ class FixBundleContact : public Fix {
   // in-plane segment to the next vertex and 1/|segment|^2 (3D), 1 if owned, cohesion force
   std::vector<double> X, Y, EX, EY, EINV, OWN, FX, FY;
   std::vector<int> lo, hi, plo, phi;       // owned [lo, hi) and present [plo, phi) layers per filament
-  // per-layer scratch of one ordered pair, with kScratchPad zero entries before layer 0 and after
-  // the last layer (the stream's force scatter reads up to K + 1 layers beyond its range)
-  static constexpr int kScratchPad = 4;
+  // per-layer scratch of one ordered pair, with kScratchPad entries before layer 0 and after the
+  // last layer (the stream's force scatter reads up to 2K layers beyond its range, K <= 3)
+  static constexpr int kScratchPad = 6;
   std::vector<double> gx, gy, so, st, flagged, en;
   std::vector<tagint> touched;             // ID - 1 of each local and ghost atom
   struct Run {

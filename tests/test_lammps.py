@@ -94,23 +94,77 @@ def test_missing_ghost_vertex_is_a_clear_error(tmp_path):
         run_deck(tmp_path / "energy.in", tmp_path, 2)
 
 
+def _dump_frames(path):
+    """(step, xy (N, 2), forces (N, 2)) of every frame of a ``dump custom id x y z fx fy fz``
+    sorted by id, at full precision (MDAnalysis keeps float32)."""
+    for block in path.read_text().split("ITEM: TIMESTEP\n")[1:]:
+        rows = block.splitlines()
+        n = int(rows[2])
+        arr = np.array([r.split() for r in rows[8:8 + n]], float)
+        yield int(rows[0]), arr[:, 1:3], arr[:, 4:6]
+
+
 def test_two_rank_minimisation_through_reneighbouring(tmp_path):
-    # atoms move past half the skin, so LAMMPS rebuilds its lists (ghosts change, atoms migrate,
-    # the fix rebuilds its vertex map); the minimum written by 2 ranks must score its reported
-    # energy in the reference, and land where 1 rank does (the capped runs differ in round-off
-    # from the first iteration on, so only to 1e-4)
+    # atoms move past half the skin, so LAMMPS rebuilds its lists (ghosts change, the fix
+    # rebuilds its vertex map, the angle style its chains); at every dumped step of the 2-rank
+    # cg run the energy and forces must be the reference's at the dumped positions, and the
+    # minimum written must score its reported energy. (A 1-rank run is not a reference for the
+    # path: capped cg runs differ in round-off from the first iteration on and then diverge.)
     b = wrinkled_bundle("5", R=3, length_ratio=10, seed_n=1, A=0.4, wrinkle=0.1)
     m = Model.from_gamma(100, 3, l0=b.l0)
-    mz = Minimizer("cg", etol=1e-12, ftol=1e-9, maxiter=1500, maxeval=3000)
-    one = lammps_minimize(b, m, tmp_path / "np1", mz, np_ranks=1)
-    two = lammps_minimize(b, m, tmp_path / "np2", mz, np_ranks=2)
-    log = (tmp_path / "np2" / "log.lammps").read_text()
+    data, topo = write_bundle(b, tmp_path / "bundle.data")
+    mz = Minimizer("cg", etol=1e-12, ftol=1e-9, maxiter=400, maxeval=800, polish=None)
+    deck = render_deck(data_file=data.name, topology_file=topo.name, model=m, comm_cutoff=communication_cutoff(b),
+                       mode="minimize", minimizer=mz, output_data="minimum.data", title="2 ranks")
+    deck = re.sub(r"^thermo\s+\d+$", "thermo          5", deck, flags=re.M).replace(
+        "min_style", "dump d all custom 5 traj.dump id x y z fx fy fz\n"
+        "dump_modify d sort id format float %.17g\nmin_style", 1)
+    (tmp_path / "minimize.in").write_text(deck)
+    log = run_deck(tmp_path / "minimize.in", tmp_path, 2)
     assert "1 by 1 by 2 MPI processor grid" in log
     builds = [int(v) for v in re.findall(r"^Neighbor list builds = (\d+)", log, re.M)]
     assert max(builds) >= 2
-    back = read_bundle(tmp_path / "np2" / "minimum.data")
-    assert reference.energy(back.xy, back.pairs, m).E_total == pytest.approx(two.E_total, rel=1e-12)
-    assert two.E_total == pytest.approx(one.E_total, rel=1e-4)
+    pe = {int(r[0]): float(r[1]) for r in re.findall(r"^\s+(\d+)\s+(\S+)\s+\S+\s+\S+\s+\S+\s+\S+$", log, re.M)}
+    frames = 0
+    for step, xy, f in _dump_frames(tmp_path / "traj.dump"):
+        ref = reference.energy(xy.reshape(b.xy.shape), b.pairs, m)
+        assert pe[step] == pytest.approx(ref.E_total, rel=1e-11), step
+        assert np.abs(f.reshape(b.xy.shape) + ref.gradient).max() < 1e-8 * np.abs(ref.gradient).max(), step
+        frames += 1
+    assert frames > 20
+    back = read_bundle(tmp_path / "minimum.data", topology=topo)
+    assert reference.energy(back.xy, back.pairs, m).E_total == pytest.approx(parse_result(log)["E_total"], rel=1e-12)
+
+
+@pytest.mark.parametrize("np_ranks", [1, 2])
+def test_angle_virial_and_per_atom_energies(tmp_path, np_ranks):
+    # asked for the virial or per-atom energies, the angle style tallies every angle. The paper
+    # bending energy is homogeneous of degree -1 in the positions (E ~ (1 + cos)/r1), so the
+    # trace of its virial, sum_i x_i . f_i, is E_bend; each angle's energy goes 1/3 to each atom
+    b = wrinkled_bundle("7", R=2, length_ratio=10, seed_n=1, A=0.4, wrinkle=0.1)
+    m = Model.from_gamma(100, 2, l0=b.l0)
+    data, topo = write_bundle(b, tmp_path / "bundle.data")
+    deck = render_deck(data_file=data.name, topology_file=topo.name, model=m, comm_cutoff=communication_cutoff(b),
+                       mode="energy", title="angle tallies")
+    deck = deck.replace("run             0\n", "compute pang all pressure NULL angle\ncompute pa all pe/atom angle\n"
+                        "run             0\nprint \"TALLY $(3*vol*c_pang:%.17g)\"\n"
+                        "write_dump all custom peratom.dump id c_pa modify sort id format float %.17g\n", 1)
+    (tmp_path / "energy.in").write_text(deck)
+    log = run_deck(tmp_path / "energy.in", tmp_path, np_ranks)
+    virial = float(re.search(r"^TALLY (\S+)", log, re.M).group(1))
+    E_bend = parse_result(log)["E_bend"]
+    assert E_bend == pytest.approx(reference.bending(b.xy, b.l0, m.B)[0], rel=1e-12)
+    assert virial == pytest.approx(E_bend, rel=1e-10)
+    lines = (tmp_path / "peratom.dump").read_text().splitlines()
+    per_atom = np.loadtxt(lines[9:])[:, 1].reshape(b.n_filaments, b.n_layers)
+    e = np.concatenate([np.diff(b.xy, axis=1), np.full((b.n_filaments, b.n_layers - 1, 1), b.l0)], axis=-1)
+    length = np.linalg.norm(e, axis=-1)
+    T = e / length[..., None]
+    angle = m.B * (1 - np.sum(T[:, :-1] * T[:, 1:], axis=-1)) / length[:, :-1]    # at vertices 1 .. N_v - 2
+    expected = np.zeros_like(per_atom)
+    for shift in (0, 1, 2):
+        expected[:, shift:shift + b.n_layers - 2] += angle / 3
+    assert np.abs(per_atom - expected).max() < 1e-10 * np.abs(expected).max()    # (1 - cos) cancels digits
 
 
 def test_minimum_matches_scipy_lbfgs_on_reference(tmp_path):
