@@ -31,7 +31,9 @@ void copy_positions(const double *x, int count, double *X, double *Y)
   }
 }
 
-// cohesion forces added to `count` consecutive atoms (rows of 3 in f)
+// cohesion forces added to `count` consecutive atoms (rows of 3 in f), their z forces zeroed
+// if ZeroZ (the fixed layers)
+template <bool ZeroZ>
 LMPBUNDLE_SIMD_CLONES
 void add_forces(double *f, int count, const double *FX, const double *FY)
 {
@@ -39,16 +41,17 @@ void add_forces(double *f, int count, const double *FX, const double *FY)
   for (int k = 0; k < count; ++k) {
     f[3 * k] += FX[k];
     f[3 * k + 1] += FY[k];
+    if (ZeroZ) f[3 * k + 2] = 0.0;
   }
 }
 
 // Segments m in [m0, m1) of one filament (tables from its layer 0): the in-plane vector to
-// the next vertex and 1/|segment|^2 in 3D (NaN where a vertex is absent). Returns the largest
-// squared in-plane length of the segments that start at an owned vertex, NaN if one of them
-// has an absent end.
+// the next vertex and 1/|segment|^2 in 3D (NaN where a vertex is absent); the cohesion forces
+// of vertices [m0, m1] zeroed (m1 is the last present vertex or the first absent one). Returns the largest squared in-plane length of the segments
+// that start at an owned vertex, NaN if one of them has an absent end.
 LMPBUNDLE_SIMD_CLONES
 double segments(const double *X, const double *Y, const double *own, int m0, int m1, double l02, double *EX,
-                double *EY, double *EINV)
+                double *EY, double *EINV, double *FX, double *FY)
 {
 #pragma GCC ivdep
   for (int m = m0; m < m1; ++m) {
@@ -56,7 +59,9 @@ double segments(const double *X, const double *Y, const double *own, int m0, int
     EX[m] = dx;
     EY[m] = dy;
     EINV[m] = 1.0 / (dx * dx + dy * dy + l02);
+    FX[m] = FY[m] = 0.0;
   }
+  FX[m1] = FY[m1] = 0.0;
   // the maximum in blocks of independent lanes (so that it vectorises); std::max drops a NaN,
   // `bad` keeps it
   constexpr int W = 8;
@@ -86,7 +91,7 @@ double segments(const double *X, const double *Y, const double *own, int m0, int
 }    // namespace
 
 FixBundleContact::FixBundleContact(LAMMPS *lmp, int narg, char **arg) :
-    Fix(lmp, narg, arg), eps(1.0), delta0(1.0), l0(-1.0), nfil(0), nlayer(0), evaluations(0), built_at(-1), built_nlocal(-1),
+    Fix(lmp, narg, arg), eps(1.0), delta0(1.0), l0(-1.0), zero_fz(false), nfil(0), nlayer(0), evaluations(0), built_at(-1), built_nlocal(-1),
     energy_local(0.0), energy_all(0.0), energy_valid(false)
 {
   if (narg < 4) error->all(FLERR, "Illegal fix bundle/contact command: need a topology file");
@@ -99,6 +104,8 @@ FixBundleContact::FixBundleContact(LAMMPS *lmp, int narg, char **arg) :
       delta0 = utils::numeric(FLERR, arg[iarg + 1], false, lmp);
     else if (strcmp(arg[iarg], "l0") == 0)
       l0 = utils::numeric(FLERR, arg[iarg + 1], false, lmp);
+    else if (strcmp(arg[iarg], "zero_fz") == 0)
+      zero_fz = utils::logical(FLERR, arg[iarg + 1], false, lmp) != 0;
     else
       error->all(FLERR, "fix bundle/contact: unknown keyword {}", arg[iarg]);
     iarg += 2;
@@ -267,7 +274,12 @@ void FixBundleContact::post_force(int /*vflag*/)
   compute_contacts();
   double *f = atom->f[0];
   for (const Run &r : runs)
-    if (r.atom < atom->nlocal) add_forces(f + 3 * r.atom, r.count, &FX[r.vertex], &FY[r.vertex]);
+    if (r.atom < atom->nlocal) {
+      if (zero_fz)
+        add_forces<true>(f + 3 * r.atom, r.count, &FX[r.vertex], &FY[r.vertex]);
+      else
+        add_forces<false>(f + 3 * r.atom, r.count, &FX[r.vertex], &FY[r.vertex]);
+    }
 }
 
 void FixBundleContact::missing(int filament, int layer, tagint needed_by)
@@ -318,7 +330,8 @@ double contact_stream(const Stream &sm, int n0, int n1, int c, double l0, double
       const double rx = xi[n] - xj[n + o], ry = yi[n] - yj[n + o], rz = (-c - o) * l0;
       const double ux = ex[n + o], uy = ey[n + o];
       double t = (rx * ux + ry * uy + rz * l0) * einv[n + o];
-      t = t < 0.0 ? 0.0 : (t > 1.0 ? 1.0 : t);
+      t = t > 0.0 ? t : 0.0;    // (written as max and min: a NaN t becomes 0, its d2 stays NaN)
+      t = t < 1.0 ? t : 1.0;
       const double dx = rx - t * ux, dy = ry - t * uy, dz = rz - t * l0;
       const double d2 = dx * dx + dy * dy + dz * dz;
       poison += 0.0 * d2;    // NaN if a vertex of this segment is missing on the rank
@@ -439,10 +452,8 @@ void FixBundleContact::gather()
     tau_local[i] = 0.0;
     if (plo[i] >= phi[i]) continue;
     const size_t base = (size_t) i * nlayer;
-    std::fill(&FX[base + plo[i]], &FX[base + phi[i]], 0.0);
-    std::fill(&FY[base + plo[i]], &FY[base + phi[i]], 0.0);
     const double run2 = segments(&X[base], &Y[base], &OWN[base], plo[i], std::min(phi[i], nlayer - 1), l02,
-                                 &EX[base], &EY[base], &EINV[base]);
+                                 &EX[base], &EY[base], &EINV[base], &FX[base], &FY[base]);
     if (std::isnan(run2))
       for (int m = lo[i]; m < std::min(hi[i], nlayer - 1); ++m)
         if (OWN[base + m] != 0.0 && std::isnan(EINV[base + m])) missing(i, m + 1, base + m + 1);

@@ -1,10 +1,12 @@
 /* fix bundle/contact: inter-filament springs on the distance of closest contact.
 
-   fix ID group bundle/contact TOPOLOGY_FILE eps EPS [delta0 D0] [l0 L0]
+   fix ID group bundle/contact TOPOLOGY_FILE eps EPS [delta0 D0] [l0 L0] [zero_fz yes|no]
 
    E_coh = (eps/4) sum_{ordered neighbour pairs (i,j)} sum_n (Delta_{n,ij} - D0)^2 with
    Delta_{n,ij} the 3D distance from vertex (i,n) to the polyline of filament j. Atom IDs
-   follow the lmpbundle layout: tag = (i-1) N_v + n + 1. Forces act in x and y only.
+   follow the lmpbundle layout: tag = (i-1) N_v + n + 1. Forces act in x and y only;
+   zero_fz yes also zeroes the z force of every atom after adding them (the fixed z-layers, in
+   the same pass: what a fix setforce NULL NULL 0.0 after this fix would do).
 
    Search: per ordered neighbour pair, the owned layers of i run as one vectorised stream over
    the 2K segments of j around layer n + c, certified at both window edges (SPEC section 2);
@@ -44,6 +46,7 @@ class FixBundleContact : public Fix {
   void missing(int filament, int layer, tagint needed_by);
 
   double eps, delta0, l0;
+  bool zero_fz;                            // zero the z forces (fixed layers)
   int nfil, nlayer;
   std::vector<int> nbr_start, nbr_list;    // CSR adjacency over filaments (0-based)
   std::vector<signed char> centre;         // window centre offset c per ordered pair (last evaluation)
