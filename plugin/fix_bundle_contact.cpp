@@ -548,7 +548,7 @@ void FixBundleContact::compute_contacts()
       const int j = nbr_list[q];
       const size_t bj = (size_t) j * nlayer;
       const int K = probe && halfwidth[q] > 1 ? halfwidth[q] - 1 : halfwidth[q];
-      const int cmax = K == 1 ? 1 : K - 1;    // both edge vertices above / below the vertex
+      const int cmax = K - 1;    // |c| < K: the edge vertices strictly above and below the vertex
       const int c = std::max(-cmax, std::min(cmax, (int) centre[q]));
       const int n0 = std::max(lo[i], K - c), n1 = std::min(hi[i], nlayer - K - c);
       double offset = 0.0, rest = 0.0;
