@@ -452,6 +452,14 @@ void FixBundleContact::gather()
     tau_local[i] = 0.0;
     if (plo[i] >= phi[i]) continue;
     const size_t base = (size_t) i * nlayer;
+    // a rank's present layers of one filament are a short stretch of its table rows, which the
+    // hardware prefetcher only finds after a few misses: start the next filament's rows early
+    if (i + 1 < nfil && plo[i + 1] < phi[i + 1]) {
+      const size_t next = base + nlayer + plo[i + 1];
+      for (int line = 0; line < 4; ++line)
+        for (const double *row : {&X[next], &Y[next], &OWN[next], &EX[next], &EY[next], &EINV[next], &FX[next], &FY[next]})
+          __builtin_prefetch(row + 8 * line);
+    }
     const double run2 = segments(&X[base], &Y[base], &OWN[base], plo[i], std::min(phi[i], nlayer - 1), l02,
                                  &EX[base], &EY[base], &EINV[base], &FX[base], &FY[base]);
     if (std::isnan(run2))
