@@ -8,7 +8,8 @@ Everything a report compares is measured in one call, so the ratios hold on a no
   ``fix external pf/callback`` and a numpy callback computing the same energy and forces
   (:func:`lmpbundle.reference.energy`), (c) the numpy reference alone (best of several calls).
   Each engine runs in its own child process; its peak resident memory comes from ``wait4``.
-* MPI: the plugin on 1 and 2 ranks, speed-up and efficiency.
+* MPI: the plugin on 1 and 2 ranks, speed-up and efficiency. The plugin's times are the best
+  of several runs taken in turn, 1 and 2 ranks alternating (the others are kept).
 * Time to a minimum from the same seed: LAMMPS min styles (one stage each, thermo every
   iteration with the ``cpu`` clock) and scipy L-BFGS-B on the reference; the target is the
   lowest final energy of all methods, reached when within ``rel_energy`` of it. Evaluations to
@@ -162,20 +163,38 @@ def child_eval(engine: str, b: Bundle, m: Model, workdir: Path, steps: int) -> d
     return {**json.loads(text.strip().splitlines()[-1]), "peak_memory_MB": rss}
 
 
-def force_benchmark(size: str, workdir: Path, steps: int = 100) -> dict:
+def best_plugin_evals(b: Bundle, m: Model, workdir: Path, steps: int, repeats: int,
+                      ranks=(1, 2)) -> dict[int, dict]:
+    """The plugin's ms per evaluation on each rank count, best of ``repeats`` runs taken in turn
+    (1, 2, 1, 2, ...): on a machine whose speed drifts (a VM) the minimum is the code's cost, the
+    slower runs also measure the neighbours. Every run's time is kept (``ms_per_eval_runs``), the
+    peak memory is the largest of the runs."""
+    runs = {k: [] for k in ranks}
+    for _ in range(repeats):
+        for k in ranks:
+            runs[k].append(plugin_eval(b, m, workdir / f"plugin_np{k}", k, steps))
+    out = {}
+    for k, rs in runs.items():
+        out[k] = {"ms_per_eval": min(r["ms_per_eval"] for r in rs), "ms_per_eval_runs": [r["ms_per_eval"] for r in rs]}
+        if k == 1:
+            out[k]["peak_memory_MB"] = max(r["peak_memory_MB"] for r in rs)
+    return out
+
+
+def force_benchmark(size: str, workdir: Path, steps: int = 100, repeats: int = 5) -> dict:
     """Engines, ratios, MPI and memory for one size (module docstring)."""
     case = Case(R=SIZES[size])
     b, m = case.build()
     nc = contacts(b)
-    lam = plugin_eval(b, m, workdir / "plugin_np1", 1, steps)
-    lam2 = plugin_eval(b, m, workdir / "plugin_np2", 2, steps)
+    best = best_plugin_evals(b, m, workdir, steps, repeats)
+    lam, lam2 = best[1], best[2]
     ext = child_eval("external", b, m, workdir / "external", max(steps // 10, 5))
     ref = child_eval("reference", b, m, workdir / "reference", 5)
     engines = {"lammps": lam, "external": ext, "reference": ref}
     for v in engines.values():
         v["ns_per_contact"] = 1e6 * v["ms_per_eval"] / nc
     return {"size": size, "case": case.__dict__, "N_f": b.n_filaments, "N_v": b.n_layers,
-            "vertices": b.n_filaments * b.n_layers, "contacts": nc, "machine": machine(),
+            "vertices": b.n_filaments * b.n_layers, "contacts": nc, "machine": machine(), "repeats": repeats,
             "engines": engines, "mpi": {"1": lam["ms_per_eval"], "2": lam2["ms_per_eval"]},
             "ratios": {"reference/lammps": ref["ms_per_eval"] / lam["ms_per_eval"],
                        "external/lammps": ext["ms_per_eval"] / lam["ms_per_eval"],
@@ -183,12 +202,13 @@ def force_benchmark(size: str, workdir: Path, steps: int = 100) -> dict:
                        "mpi_efficiency_2": lam["ms_per_eval"] / lam2["ms_per_eval"] / 2}}
 
 
-def scaling(workdir: Path, radii=(3.0, 4.0, 5.0, 7.0, 10.0), steps: int = 100) -> dict:
-    """Plugin ms per evaluation against vertex count (5-fold, L/R = 8) and the fitted exponent."""
+def scaling(workdir: Path, radii=(3.0, 4.0, 5.0, 7.0, 10.0), steps: int = 100, repeats: int = 3) -> dict:
+    """Plugin ms per evaluation (best of ``repeats``) against vertex count (5-fold, L/R = 8) and
+    the fitted exponent."""
     points = []
     for R in radii:
         b, m = Case(R=R).build()
-        ms = plugin_eval(b, m, workdir / f"scaling_R{R:g}", 1, steps)["ms_per_eval"]
+        ms = best_plugin_evals(b, m, workdir / f"scaling_R{R:g}", steps, repeats, ranks=(1,))[1]["ms_per_eval"]
         points.append({"R": R, "vertices": b.n_filaments * b.n_layers, "contacts": contacts(b), "ms_per_eval": ms})
     law = fit_power_law([p["vertices"] for p in points], [p["ms_per_eval"] for p in points])
     return {"points": points, "exponent": law.exponent, "exponent_err": law.exponent_err}
@@ -414,7 +434,9 @@ def markdown(result: dict) -> str:
     lines.append(f"| LAMMPS + plugin, 2 ranks | {result['mpi']['2']:.2f} | "
                  f"{1e6 * result['mpi']['2'] / result['contacts']:.1f} | |")
     lines += ["", f"Plugin vs reference {r['reference/lammps']:.1f}x, vs fix external {r['external/lammps']:.1f}x; "
-              f"2 ranks vs 1: {r['mpi_speedup_2']:.2f}x (efficiency {r['mpi_efficiency_2']:.0%})."]
+              f"2 ranks vs 1: {r['mpi_speedup_2']:.2f}x (efficiency {r['mpi_efficiency_2']:.0%}). Plugin rows: "
+              f"best of {result.get('repeats', 1)} runs taken in turn (1 rank: "
+              + ", ".join(f"{v:.2f}" for v in e["lammps"].get("ms_per_eval_runs", [])) + " ms)."]
     if "analysis" in result:
         a = result["analysis"]
         lines += ["", f"Analysis of one configuration: every observable {a['observables_s']:.2f} s; the whole "

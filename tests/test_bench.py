@@ -67,6 +67,8 @@ def test_bench_cli_json_has_every_engine(tmp_path):
             1e6 * out["engines"][engine]["ms_per_eval"] / out["contacts"])
         assert out["engines"][engine]["peak_memory_MB"] > 10
     assert set(out["mpi"]) == {"1", "2"} and out["mpi"]["2"] > 0
+    runs = out["engines"]["lammps"]["ms_per_eval_runs"]    # the plugin row is the best of its runs
+    assert len(runs) == out["repeats"] >= 3 and out["engines"]["lammps"]["ms_per_eval"] == min(runs)
     assert out["vertices"] == out["N_f"] * out["N_v"] == 76 * 201
     assert "| numpy reference alone |" in (tmp_path / "t.md").read_text()
 
