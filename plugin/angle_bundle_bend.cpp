@@ -25,6 +25,27 @@ AngleBundleBend::~AngleBundleBend()
 
 namespace {
 
+// One angle q from a = x1 - x2 (length r1) and b = x3 - x2 (length r2): the forces on atoms 1
+// and 3 into rows[0..5][q] (f1x f1y f1z f3x f3y f3z; atom 2 takes minus their sum); returns the
+// energy K (1 + cos) / r1. Inlined into the vectorised loops below.
+inline __attribute__((always_inline)) double bend_angle(double ax, double ay, double az, double bx, double by,
+                                                        double bz, double r1, double r2, double K,
+                                                        double *const *rows, int q)
+{
+  const double i12 = 1.0 / (r1 * r2), i1r = r2 * i12, i2r = r1 * i12;    // 1/(r1 r2), 1/r1, 1/r2
+  const double c = (ax * bx + ay * by + az * bz) * i12;
+  // dE/da = K [ (b/(r1 r2) - c a/r1^2) / r1 - (1 + c) a / r1^3 ],  dE/db = K/r1 (a/(r1 r2) - c b/r2^2)
+  const double Ki1 = K * i1r, s1 = Ki1 * i12;
+  const double s2 = -Ki1 * (2.0 * c + 1.0) * i1r * i1r, s4 = -Ki1 * c * i2r * i2r;
+  rows[0][q] = -(s1 * bx + s2 * ax);
+  rows[1][q] = -(s1 * by + s2 * ay);
+  rows[2][q] = -(s1 * bz + s2 * az);
+  rows[3][q] = -(s1 * ax + s4 * bx);
+  rows[4][q] = -(s1 * ay + s4 * by);
+  rows[5][q] = -(s1 * az + s4 * bz);
+  return K * (1.0 + c) * i1r;
+}
+
 // Forces on atoms 1 and 3 of every angle in the list (atom 2 takes minus their sum) and the
 // energies, into the per-angle rows of `out` (f1x f1y f1z f3x f3y f3z e). Reads the angle list
 // (4 ints per angle) and positions (3 doubles per atom) as flat arrays; no stores into atoms,
@@ -35,6 +56,7 @@ void bend_forces(int nangle, const int *al, const double *x, const double *k, do
   double *__restrict f1x = out, *__restrict f1y = out + nangle, *__restrict f1z = out + 2 * nangle;
   double *__restrict f3x = out + 3 * nangle, *__restrict f3y = out + 4 * nangle, *__restrict f3z = out + 5 * nangle;
   double *__restrict en = out + 6 * nangle;
+  double *const fr[6] = {f1x, f1y, f1z, f3x, f3y, f3z};
 #pragma GCC ivdep
   for (int q = 0; q < nangle; ++q) {
     const int i1 = 3 * al[4 * q], i2 = 3 * al[4 * q + 1], i3 = 3 * al[4 * q + 2];
@@ -43,18 +65,7 @@ void bend_forces(int nangle, const int *al, const double *x, const double *k, do
     const double ax = x[i1] - x[i2], ay = x[i1 + 1] - x[i2 + 1], az = x[i1 + 2] - x[i2 + 2];
     const double bx = x[i3] - x[i2], by = x[i3 + 1] - x[i2 + 1], bz = x[i3 + 2] - x[i2 + 2];
     const double r1 = sqrt(ax * ax + ay * ay + az * az), r2 = sqrt(bx * bx + by * by + bz * bz);
-    const double i12 = 1.0 / (r1 * r2), i1r = r2 * i12, i2r = r1 * i12;    // 1/(r1 r2), 1/r1, 1/r2
-    const double c = (ax * bx + ay * by + az * bz) * i12;
-    en[q] = K * (1.0 + c) * i1r;
-    // dE/da = K [ (b/(r1 r2) - c a/r1^2) / r1 - (1 + c) a / r1^3 ],  dE/db = K/r1 (a/(r1 r2) - c b/r2^2)
-    const double Ki1 = K * i1r, s1 = Ki1 * i12;
-    const double s2 = -Ki1 * (2.0 * c + 1.0) * i1r * i1r, s4 = -Ki1 * c * i2r * i2r;
-    f1x[q] = -(s1 * bx + s2 * ax);
-    f1y[q] = -(s1 * by + s2 * ay);
-    f1z[q] = -(s1 * bz + s2 * az);
-    f3x[q] = -(s1 * ax + s4 * bx);
-    f3y[q] = -(s1 * ay + s4 * by);
-    f3z[q] = -(s1 * az + s4 * bz);
+    en[q] = bend_angle(ax, ay, az, bx, by, bz, r1, r2, K, fr, q);
   }
 }
 
@@ -82,25 +93,12 @@ double bend_chain(int n, const double *x, double K, double *f, double *seg, doub
   double *__restrict f1x = rows + 2, *__restrict f1y = rows + w + 2, *__restrict f1z = rows + 2 * w + 2;
   double *__restrict f3x = rows + 3 * w + 2, *__restrict f3y = rows + 4 * w + 2, *__restrict f3z = rows + 5 * w + 2;
   for (double *row : {f1x, f1y, f1z, f3x, f3y, f3z}) row[-2] = row[-1] = row[n] = row[n + 1] = 0.0;
+  double *const fr[6] = {f1x, f1y, f1z, f3x, f3y, f3z};
   double energy = 0.0;
-  // angle q: a = x_{q-1} - x_q = -(segment q), b = x_{q+1} - x_q = segment q + 1; the arithmetic
-  // of bend_forces
+  // angle q: a = x_{q-1} - x_q = -(segment q), b = x_{q+1} - x_q = segment q + 1
 #pragma omp simd reduction(+ : energy)
   for (int q = 0; q < n; ++q) {
-    const double ax = -sx[q], ay = -sy[q], az = -sz[q];
-    const double bx = sx[q + 1], by = sy[q + 1], bz = sz[q + 1];
-    const double r1 = sr[q], r2 = sr[q + 1];
-    const double i12 = 1.0 / (r1 * r2), i1r = r2 * i12, i2r = r1 * i12;
-    const double c = (ax * bx + ay * by + az * bz) * i12;
-    energy += K * (1.0 + c) * i1r;
-    const double Ki1 = K * i1r, s1 = Ki1 * i12;
-    const double s2 = -Ki1 * (2.0 * c + 1.0) * i1r * i1r, s4 = -Ki1 * c * i2r * i2r;
-    f1x[q] = -(s1 * bx + s2 * ax);
-    f1y[q] = -(s1 * by + s2 * ay);
-    f1z[q] = -(s1 * bz + s2 * az);
-    f3x[q] = -(s1 * ax + s4 * bx);
-    f3y[q] = -(s1 * ay + s4 * by);
-    f3z[q] = -(s1 * az + s4 * bz);
+    energy += bend_angle(-sx[q], -sy[q], -sz[q], sx[q + 1], sy[q + 1], sz[q + 1], sr[q], sr[q + 1], K, fr, q);
   }
   // atom p is atom 1 of angle p + 1, atom 2 of angle p and atom 3 of angle p - 1
 #pragma GCC ivdep

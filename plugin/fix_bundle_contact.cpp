@@ -47,44 +47,26 @@ void add_forces(double *f, int count, const double *FX, const double *FY)
 
 // Segments m in [m0, m1) of one filament (tables from its layer 0): the in-plane vector to
 // the next vertex and 1/|segment|^2 in 3D (NaN where a vertex is absent); the cohesion forces
-// of vertices [m0, m1] zeroed (m1 is the last present vertex or the first absent one). Returns the largest squared in-plane length of the segments
-// that start at an owned vertex, NaN if one of them has an absent end.
+// of vertices [m0, m1] zeroed (m1 is the last present vertex or the first absent one). Returns
+// the largest squared in-plane length of the segments that start at an owned vertex, NaN if one
+// of them has an absent end (`poison`: the maximum may drop a NaN, the sum keeps it).
 LMPBUNDLE_SIMD_CLONES
 double segments(const double *X, const double *Y, const double *own, int m0, int m1, double l02, double *EX,
                 double *EY, double *EINV, double *FX, double *FY)
 {
-#pragma GCC ivdep
+  double largest = 0.0, poison = 0.0;
+#pragma omp simd reduction(max : largest) reduction(+ : poison)
   for (int m = m0; m < m1; ++m) {
     const double dx = X[m + 1] - X[m], dy = Y[m + 1] - Y[m];
     EX[m] = dx;
     EY[m] = dy;
     EINV[m] = 1.0 / (dx * dx + dy * dy + l02);
     FX[m] = FY[m] = 0.0;
+    const double r2 = own[m] != 0.0 ? dx * dx + dy * dy : 0.0;
+    largest = largest > r2 ? largest : r2;
+    poison += 0.0 * r2;
   }
   FX[m1] = FY[m1] = 0.0;
-  // the maximum in blocks of independent lanes (so that it vectorises); std::max drops a NaN,
-  // `bad` keeps it
-  constexpr int W = 8;
-  double run[W] = {}, bad[W] = {};
-  int m = m0;
-  for (; m + W <= m1; m += W)
-    for (int k = 0; k < W; ++k) {
-      const double r2 = EX[m + k] * EX[m + k] + EY[m + k] * EY[m + k];
-      const bool owned = own[m + k] != 0.0;
-      run[k] = std::max(run[k], owned ? r2 : 0.0);
-      bad[k] += owned ? 0.0 * r2 : 0.0;
-    }
-  for (int k = 0; m < m1; ++m, ++k) {
-    const double r2 = EX[m] * EX[m] + EY[m] * EY[m];
-    const bool owned = own[m] != 0.0;
-    run[k] = std::max(run[k], owned ? r2 : 0.0);
-    bad[k] += owned ? 0.0 * r2 : 0.0;
-  }
-  double largest = 0.0, poison = 0.0;
-  for (int k = 0; k < W; ++k) {
-    largest = std::max(largest, run[k]);
-    poison += bad[k];
-  }
   return largest + poison;
 }
 
