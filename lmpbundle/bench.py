@@ -11,7 +11,8 @@ Everything a report compares is measured in one call, so the ratios hold on a no
 * MPI: the plugin on 1 and 2 ranks, speed-up and efficiency. The plugin's times are the best
   of several runs taken in turn, 1 and 2 ranks alternating (the others are kept).
 * Time to a minimum from the same seed: LAMMPS min styles (one stage each, thermo every
-  iteration with the ``cpu`` clock) and scipy L-BFGS-B on the reference; the target is the
+  iteration with the ``cpu`` clock), lmpbundle's preconditioned L-BFGS (:mod:`lmpbundle.lbfgs`)
+  and scipy L-BFGS-B, each on the plugin and on the reference; the target is the
   lowest final energy of all methods, reached when within ``rel_energy`` of it. Evaluations to
   the target for LAMMPS are iterations-to-target x (evaluations / iterations) of that run.
 * Scaling: plugin ms per evaluation against vertex count, fitted exponent.
@@ -31,8 +32,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
-from . import reference
+from . import lbfgs, reference
 from .analysis import mean_tilt
 from .bundle import Bundle, apply_seed, extrude
 from .crosssection import disclination
@@ -41,7 +43,9 @@ from .fits import fit_power_law
 from .lammps_io import read_bundle, read_dump_positions, write_bundle
 from .model import Model
 from .plugin import lammps_environment
+from .precondition import BundlePreconditioner
 from .runner import LammpsError, lammps_command, parse_minimization
+from .session import LammpsSession
 
 SIZES = {"small": 5.0, "medium": 7.0, "paper": 10.0}          # R; 5-fold, L/R = 8, l0 = 0.2
 
@@ -278,9 +282,10 @@ def _scipy_minimum(b: Bundle, m: Model, minimizer: Minimizer, max_wall_s: float 
             raise StopIteration    # scipy >= 1.11 ends the minimisation with the current iterate
 
     t0 = time.perf_counter()
-    res = minimize(counted, b.xy.ravel(), jac=True, method="L-BFGS-B", callback=callback,
-                   options=dict(ftol=max(minimizer.etol, 1e-15), gtol=minimizer.ftol, maxiter=minimizer.maxiter,
-                                maxfun=minimizer.maxeval, maxcor=20))
+    with threadpool_limits(1, user_api="blas"):       # as for lmpbundle's L-BFGS (see lmpbundle.session)
+        res = minimize(counted, b.xy.ravel(), jac=True, method="L-BFGS-B", callback=callback,
+                       options=dict(ftol=max(minimizer.etol, 1e-15), gtol=minimizer.ftol, maxiter=minimizer.maxiter,
+                                    maxfun=minimizer.maxeval, maxcor=20))
     wall = time.perf_counter() - t0
     stop = str(res.message)
     if max_wall_s is not None and trace["time"] and trace["time"][-1] > max_wall_s:
@@ -290,61 +295,47 @@ def _scipy_minimum(b: Bundle, m: Model, minimizer: Minimizer, max_wall_s: float 
             "mean_tilt": mean_tilt(res.x.reshape(b.xy.shape), b.l0), "trace": {k: np.array(v) for k, v in trace.items()}}
 
 
-def plugin_energy_function(b: Bundle, m: Model, workdir: Path):
-    """E_total and its gradient (N_f N_v 2 flat, reference order) of ``b``'s layout at flat xy,
-    computed by an in-process LAMMPS with the plugin on one rank: the new positions go into the
-    atoms and ``run 1 pre no post no`` with no integrator evaluates once (LAMMPS re-neighbours when
-    atoms moved more than half the skin; no setup per call, so the fix keeps its adapted windows).
-    Returns the function and the LAMMPS instance (close it)."""
-    from .plugin import preload_mpi
+def _lbfgs_minimum(b: Bundle, m: Model, minimizer: Minimizer, fun, method: str) -> dict:
+    """lmpbundle's preconditioned L-BFGS (:mod:`lmpbundle.lbfgs`) from ``b.xy`` on ``fun``."""
+    trace = {"iteration": [], "E": [], "time": [], "evals": []}
 
-    preload_mpi()
-    os.environ["LAMMPS_PLUGIN_PATH"] = lammps_environment()["LAMMPS_PLUGIN_PATH"]    # read by lammps()
-    from lammps import lammps
+    def callback(it, E, evals):
+        for k, v in zip(trace, (it, E, time.perf_counter() - t0, evals)):
+            trace[k].append(v)
 
-    workdir.mkdir(parents=True, exist_ok=True)
-    data, topo = write_bundle(b, workdir / "start.data")
-    deck = render_deck(data_file=str(data), topology_file=str(topo), model=m, comm_cutoff=communication_cutoff(b),
-                       mode="energy", title="scipy L-BFGS on the plugin")
-    lmp = lammps(cmdargs=["-screen", "none", "-log", str(workdir / "log.lammps"), "-nocite"])
-    for line in deck.splitlines():
-        lmp.command(line)
-    lmp.command("thermo 1")    # pe at the end of every one-step run
-
-    def fun(flat):
-        x = lmp.numpy.extract_atom("x")
-        ids = lmp.numpy.extract_atom("id") - 1       # local order changes when LAMMPS sorts atoms
-        x[:, :2] = flat.reshape(-1, 2)[ids]
-        lmp.command("run 1 pre no post no")
-        f = lmp.numpy.extract_atom("f")
-        ids = lmp.numpy.extract_atom("id") - 1
-        grad = np.empty_like(flat).reshape(-1, 2)
-        grad[ids] = -f[:, :2]
-        return float(lmp.get_thermo("pe")), grad.ravel()
-
-    return fun, lmp
-
-
-def _scipy_plugin_minimum(b: Bundle, m: Model, workdir: Path, minimizer: Minimizer,
-                          max_wall_s: float | None = None) -> dict:
-    fun, lmp = plugin_energy_function(b, m, workdir)
-    try:
-        return _scipy_minimum(b, m, minimizer, max_wall_s=max_wall_s, fun=fun, method="scipy L-BFGS-B (plugin)")
-    finally:
-        lmp.close()
+    t0 = time.perf_counter()
+    with threadpool_limits(1, user_api="blas"):
+        res = lbfgs.minimize(fun, b.xy.ravel(), BundlePreconditioner.for_bundle(b, m).apply, etol=minimizer.etol,
+                             ftol=minimizer.ftol, maxiter=int(minimizer.maxiter), maxeval=int(minimizer.maxeval),
+                             callback=callback)
+    wall = time.perf_counter() - t0
+    return {"method": method, "E": res.E, "iterations": res.iterations, "evaluations": res.evaluations,
+            "wall_s": wall, "loop_s": wall, "stop_criterion": res.stop_criterion,
+            "mean_tilt": mean_tilt(res.x.reshape(b.xy.shape), b.l0), "trace": {k: np.array(v) for k, v in trace.items()}}
 
 
 def time_to_minimum(case: Case, workdir: Path, styles=("cg", "fire", "hftn"), scipy: bool = True,
                     minimizer: Minimizer | None = None, rel_energy: float = 1e-6,
-                    scipy_wall_s: float | None = None, scipy_plugin: bool = True) -> dict:
+                    scipy_wall_s: float | None = None, scipy_plugin: bool = True, lbfgs_arms: bool = True) -> dict:
     """Each method from the same seed; evaluations and time to within ``rel_energy`` of the
-    lowest energy any of them found (module docstring). ``scipy_wall_s`` caps the wall time of
-    the scipy arm (the numpy reference is ~20x slower per evaluation than the plugin)."""
+    lowest energy any of them found (module docstring): LAMMPS ``styles``; lmpbundle's
+    preconditioned L-BFGS on the plugin and on the reference (``lbfgs_arms``); scipy L-BFGS-B
+    on the plugin (``scipy_plugin``) and on the reference (``scipy``). ``scipy_wall_s`` caps the
+    wall time of each scipy arm."""
     minimizer = minimizer or ttm_minimizer()
     b, m = case.build()
     runs = [_lammps_minimum(b, m, s, workdir / f"min_{s}", minimizer) for s in styles]
-    if scipy_plugin:
-        runs.append(_scipy_plugin_minimum(b, m, workdir / "scipy_plugin", minimizer, max_wall_s=scipy_wall_s))
+    if lbfgs_arms or scipy_plugin:
+        with LammpsSession(b, m, workdir / "session") as session:
+            if lbfgs_arms:
+                session.reset()
+                runs.append(_lbfgs_minimum(b, m, minimizer, session.energy_gradient, "lmpbundle L-BFGS (plugin)"))
+            if scipy_plugin:
+                session.reset()
+                runs.append(_scipy_minimum(b, m, minimizer, max_wall_s=scipy_wall_s, fun=session.energy_gradient,
+                                           method="scipy L-BFGS-B (plugin)"))
+    if lbfgs_arms:
+        runs.append(_lbfgs_minimum(b, m, minimizer, _reference_function(b, m), "lmpbundle L-BFGS (reference)"))
     if scipy:
         runs.append(_scipy_minimum(b, m, minimizer, max_wall_s=scipy_wall_s))
     return {"case": case.__dict__, "vertices": b.n_filaments * b.n_layers, "minimizer": minimizer.__dict__,

@@ -36,6 +36,12 @@ class Minimizer:
         require(int(self.maxeval) == self.maxeval and self.maxeval >= 1, "maxeval", self.maxeval, "integer >= 1")
 
 
+def angle_coeff_command(model: Model) -> str:
+    """The ``angle_coeff`` line of ``model``'s bending (the decks' ``_system.in.j2`` writes the same)."""
+    K = model.B if model.bending == "paper" else model.B / model.l0
+    return f"angle_coeff 1 {K!r}"
+
+
 def communication_cutoff(bundle: Bundle) -> float:
     """Ghost cutoff that holds every segment a closest-contact search can reach.
 

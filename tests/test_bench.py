@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 
 from lmpbundle import reference
-from lmpbundle.bench import Case, external_lammps, plugin_energy_function, time_to_minimum
+from lmpbundle.bench import Case, external_lammps, time_to_minimum
 from lmpbundle.lammps_io import write_bundle
 from lmpbundle.model import Model
+from lmpbundle.session import LammpsSession
 
 from conftest import wrinkled_bundle
 
@@ -38,8 +39,13 @@ def test_time_to_minimum_methods_agree_on_the_minimum(tmp_path):
     # LAMMPS energies are the reference's (not normalised by atom count): hftn and L-BFGS find
     # the same minimum; cg may stop early on the kinks of E_coh (it is judged, not assumed)
     assert by["lammps hftn"]["E"] == pytest.approx(e_scipy, rel=1e-6)
-    # the same L-BFGS on the plugin's energy and forces lands on the same minimum
+    # the same L-BFGS on the plugin's energy and forces lands on the same minimum, and so does
+    # the preconditioned L-BFGS on either
     assert by["scipy L-BFGS-B (plugin)"]["E"] == pytest.approx(e_scipy, rel=1e-6)
+    for engine in ("plugin", "reference"):
+        ours = by[f"lmpbundle L-BFGS ({engine})"]
+        assert ours["E"] == pytest.approx(e_scipy, rel=1e-6) and ours["stop_criterion"] == "energy tolerance"
+        assert ours["tilt_difference_deg"] < 0.01
     assert r["E_best"] == min(x["E"] for x in r["runs"])
     for x in r["runs"]:
         assert x["E"] >= r["E_best"]
@@ -82,19 +88,20 @@ def test_bench_cli_rejects_bad_caps_before_running(tmp_path, option, value):
     assert not (tmp_path / "w").exists()
 
 
-def test_plugin_energy_function_is_the_reference(tmp_path):
+def test_session_energy_gradient_is_the_reference(tmp_path):
     # E and gradient through the in-process LAMMPS + plugin, at a tilted, wrinkled configuration
     # and after moving the vertices by less and by more than half the skin (0.15: LAMMPS then
     # re-neighbours and re-sorts inside the one-step run)
     b = wrinkled_bundle("7", R=3, length_ratio=2, seed_n=2, A=0.4, wrinkle=0.1)
     m = Model.from_gamma(300, 3, l0=b.l0)
-    fun, lmp = plugin_energy_function(b, m, tmp_path)
-    try:
+    with LammpsSession(b, m, tmp_path) as session:
         wave = np.sin(np.arange(b.xy.size)).reshape(b.xy.shape)
         for xy in (b.xy, b.xy + 0.05 * wave, b.xy + 0.3 * wave, b.xy):
-            e, g = fun(xy.ravel())
+            e, g = session.energy_gradient(xy.ravel())
             ref = reference.energy(xy, b.pairs, m)
             assert e == pytest.approx(ref.E_total, rel=1e-10)
             assert np.abs(g - ref.gradient.ravel()).max() < 1e-8 * np.abs(ref.gradient).max()
-    finally:
-        lmp.close()
+        session.set_model(Model(B=2 * m.B, eps=m.eps, l0=m.l0))       # a sweep's next step
+        e, _ = session.energy_gradient(b.xy.ravel())
+        ref = reference.energy(b.xy, b.pairs, m)
+        assert e == pytest.approx(ref.E_coh + 2 * ref.E_bend, rel=1e-10)

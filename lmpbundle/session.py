@@ -1,0 +1,115 @@
+"""LAMMPS in this process (the wheel's Python module, one rank) for minimisers driven from Python.
+
+A :class:`LammpsSession` reads a bundle with the plugin's styles from a deck rendered by
+:func:`lmpbundle.decks.render_deck` (written beside the log: the exact input). Each
+:meth:`~LammpsSession.energy_gradient` puts new positions into the atoms and runs ``run 1 pre no
+post no`` with no integrator: one evaluation of bending + cohesion; LAMMPS re-neighbours when
+atoms moved more than half the skin, and the contact fix keeps its adapted windows between
+calls. :meth:`~LammpsSession.reset` (``run 0``, a full set-up) starts every minimisation from
+the same window state, so its numbers depend on its start only (a resumed sweep repeats an
+uninterrupted one bit for bit).
+
+:func:`minimize_lbfgs` is the ``lbfgs`` minimiser: :mod:`lmpbundle.lbfgs` with the
+preconditioner of :mod:`lmpbundle.precondition` on a session's forces.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from pathlib import Path
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from . import lbfgs
+from .bundle import Bundle
+from .decks import Minimizer, angle_coeff_command, communication_cutoff, render_deck
+from .lammps_io import write_bundle
+from .model import Model
+from .plugin import lammps_environment, preload_mpi
+from .precondition import BundlePreconditioner
+
+_CREATE = threading.Lock()      # LAMMPS's plugin registry is process-global
+
+
+class LammpsSession:
+    """One in-process LAMMPS holding ``bundle`` (positions in atom-ID order = reference order)."""
+
+    def __init__(self, bundle: Bundle, model: Model, workdir: Path, name: str = "session",
+                 data_file: Path | None = None, topology_file: Path | None = None):
+        preload_mpi()
+        os.environ["LAMMPS_PLUGIN_PATH"] = lammps_environment()["LAMMPS_PLUGIN_PATH"]   # read by lammps()
+        from lammps import lammps
+
+        workdir = Path(workdir).resolve()
+        workdir.mkdir(parents=True, exist_ok=True)
+        if data_file is None:
+            data_file, topology_file = write_bundle(bundle, workdir / f"{name}.data")
+        deck = render_deck(data_file=str(Path(data_file).resolve()), topology_file=str(Path(topology_file).resolve()),
+                           model=model, comm_cutoff=communication_cutoff(bundle), mode="energy",
+                           title=f"in-process LAMMPS ({name})")
+        self.deck_path = workdir / f"{name}.in"
+        self.deck_path.write_text(deck)
+        self.shape = bundle.xy.shape
+        self.model = model
+        with _CREATE:
+            self.lmp = lammps(cmdargs=["-screen", "none", "-log", str(workdir / f"{name}.log"), "-nocite"])
+        self.lmp.file(str(self.deck_path))
+        n = self.shape[0] * self.shape[1]
+        if self.lmp.get_natoms() != n:
+            raise ValueError(f"data file holds {self.lmp.get_natoms()} atoms, the bundle {n}")
+
+    def command(self, line: str) -> None:
+        self.lmp.command(line)
+
+    def set_model(self, model: Model) -> None:
+        """New bending stiffness (eps, l0 and the bending variant are the deck's)."""
+        self.command(angle_coeff_command(model))
+        self.model = model
+
+    def reset(self) -> None:
+        """A full set-up (``run 0``): re-neighbouring and the contact fix's initial windows."""
+        self.command("run 0")
+
+    def energy_gradient(self, flat: np.ndarray) -> tuple[float, np.ndarray]:
+        """E_total and its gradient w.r.t. the flat (N_f N_v 2) in-plane positions."""
+        x = self.lmp.numpy.extract_atom("x")
+        ids = self.lmp.numpy.extract_atom("id")
+        pos = flat.reshape(-1, 2)
+        x[:, :2] = pos if _identity(ids) else pos[ids - 1]
+        self.command("run 1 pre no post no")
+        f = self.lmp.numpy.extract_atom("f")
+        ids = self.lmp.numpy.extract_atom("id")
+        if _identity(ids):
+            grad = -f[:, :2]
+        else:                                    # LAMMPS reordered its atoms
+            grad = np.empty((len(ids), 2))
+            grad[ids - 1] = -f[:, :2]
+        return float(self.lmp.get_thermo("pe")), grad.ravel()
+
+    def close(self) -> None:
+        self.lmp.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def _identity(ids: np.ndarray) -> bool:
+    return ids[0] == 1 and ids[-1] == len(ids) and bool(np.all(np.diff(ids) == 1))
+
+
+def minimize_lbfgs(session: LammpsSession, start: np.ndarray, minimizer: Minimizer,
+                   preconditioner: BundlePreconditioner, callback=None) -> lbfgs.LbfgsResult:
+    """Preconditioned L-BFGS from ``start`` (N_f, N_v, 2) on the session's forces, after a
+    :meth:`~LammpsSession.reset`; ``preconditioner`` for the session's model. BLAS runs on one
+    thread meanwhile: its idle threads spin on the core LAMMPS computes on (measured at paper
+    size: the preconditioner 8 -> 18 ms per call, the L-BFGS vector updates 5 -> 39 ms)."""
+    session.reset()
+    with threadpool_limits(1, user_api="blas"):
+        return lbfgs.minimize(session.energy_gradient, np.asarray(start, float).ravel(), preconditioner.apply,
+                              etol=minimizer.etol, ftol=minimizer.ftol, maxiter=int(minimizer.maxiter),
+                              maxeval=int(minimizer.maxeval), callback=callback)
