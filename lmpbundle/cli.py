@@ -110,7 +110,8 @@ def energy(data, topology, gamma, R, B, eps, bending, np_ranks, as_json, engine)
 @main.command()
 @click.argument("data", type=click.Path(path_type=Path))
 @_model_options
-@click.option("--min-style", default="cg", show_default=True)
+@click.option("--min-style", default="lbfgs", show_default=True,
+              help="lbfgs (lmpbundle's preconditioned L-BFGS, one rank) or a LAMMPS min style (cg, fire, hftn, ...).")
 @click.option("--etol", type=float, default=1e-12, show_default=True)
 @click.option("--ftol", type=float, default=1e-8, show_default=True)
 @click.option("--maxiter", type=int, default=20000, show_default=True)
@@ -118,7 +119,7 @@ def energy(data, topology, gamma, R, B, eps, bending, np_ranks, as_json, engine)
 @click.option("-o", "output", type=click.Path(path_type=Path), required=True, help="OUT.data")
 def minimize(data, topology, gamma, R, B, eps, bending, np_ranks, as_json, min_style, etol, ftol,
              maxiter, maxeval, output):
-    """One LAMMPS minimisation; writes OUT.data and OUT.topology."""
+    """One minimisation on LAMMPS's forces; writes OUT.data and OUT.topology."""
     from .decks import Minimizer
     from .runner import lammps_minimize
 

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from .crosssection import DEFECTS
-from .decks import MIN_STYLES, Minimizer
+from .decks import DEFAULT_POLISH, LAMMPS_MIN_STYLES, MIN_STYLES, Minimizer
 from .errors import InputError, require
 from .model import BENDING_VARIANTS
 
@@ -243,10 +243,12 @@ def parse_config(data: dict, default_name: str = "run", source_text: str = "") -
     protocol = ProtocolSpec(kind, seeds, amplitude, gamma)
 
     mn = _check_keys("minimizer", data.get("minimizer", {}))
-    style = mn.get("style", "cg")
+    style = mn.get("style", "lbfgs")
     require(style in MIN_STYLES, "minimizer.style", style, ", ".join(MIN_STYLES))
-    polish = mn.get("polish", "hftn")
-    require(polish in MIN_STYLES + ("none",), "minimizer.polish", polish, "none or " + ", ".join(MIN_STYLES))
+    polish = mn.get("polish", DEFAULT_POLISH[style] or "none")
+    require(polish in LAMMPS_MIN_STYLES + ("none",), "minimizer.polish", polish,
+            "none or " + ", ".join(LAMMPS_MIN_STYLES))
+    require(style != "lbfgs" or polish == "none", "minimizer.polish", polish, "none with minimizer.style = lbfgs")
     minimizer = Minimizer(
         style=style, polish=None if polish == "none" else polish,
         etol=_number("minimizer.etol", mn.get("etol", 1e-12), "0 <= etol < 1", lambda x: 0 <= x < 1),
@@ -260,6 +262,10 @@ def parse_config(data: dict, default_name: str = "run", source_text: str = "") -
                                lambda x: x >= 1),
         parallel_runs=_integer("resources.parallel_runs", r.get("parallel_runs", 1), "integer >= 1",
                                lambda x: x >= 1))
+    if minimizer.in_process and kind != "rigid":
+        require(resources.ranks_per_run == 1, "resources.ranks_per_run", resources.ranks_per_run,
+                "1 with minimizer.style = lbfgs (LAMMPS in the lmpbundle process; a LAMMPS style such as "
+                "cg runs on more ranks)")
     if kind == "rigid":
         require(resources.ranks_per_run == 1, "resources.ranks_per_run", resources.ranks_per_run,
                 "1 for the rigid protocol (scipy on the numpy reference)")

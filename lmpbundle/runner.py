@@ -65,7 +65,7 @@ _LIBC = ctypes.CDLL(None, use_errno=True)
 _PR_SET_PDEATHSIG = 1
 
 
-def _die_with_parent() -> None:
+def die_with_parent() -> None:
     """In the child before exec: get SIGKILL when the Python parent dies (Linux), so a killed
     sweep leaves no orphan LAMMPS writing into the run directory."""
     _LIBC.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
@@ -77,7 +77,7 @@ def run_deck(deck_path: Path, workdir: Path, np_ranks: int = 1, log_name: str = 
     log = workdir / log_name
     cmd = lammps_command(np_ranks) + ["-in", str(Path(deck_path).name), "-log", log_name, "-screen", "none", "-nocite"]
     proc = subprocess.run(cmd, cwd=workdir, env=lammps_environment(), capture_output=True, text=True,
-                          preexec_fn=_die_with_parent)
+                          preexec_fn=die_with_parent)
     text = log.read_text() if log.exists() else ""
     error_lines = [ln for ln in (text + "\n" + proc.stdout + "\n" + proc.stderr).splitlines() if "ERROR" in ln]
     if proc.returncode != 0 or error_lines:
@@ -151,14 +151,29 @@ def lammps_energy(bundle: Bundle, model: Model, workdir: Path, np_ranks: int = 1
 def lammps_minimize(bundle: Bundle, model: Model, workdir: Path, minimizer: Minimizer | None = None,
                     np_ranks: int = 1, output_data: str = "minimum.data",
                     dump_file: str | None = None) -> MinimizationRecord:
-    """Minimise ``bundle`` with LAMMPS; writes ``output_data`` (and its topology) in workdir."""
+    """Minimise ``bundle`` with LAMMPS; writes ``output_data`` (and its topology) in workdir.
+    Style ``lbfgs`` (the default): lmpbundle's L-BFGS on an in-process LAMMPS, one rank
+    (``minimize.in``/``minimize.log`` are then the session's deck and the minimisation's log);
+    any other: a deck with ``minimize`` run by ``lmp``, whose ``dump_file`` holds every iteration."""
     workdir = Path(workdir)
+    minimizer = minimizer or Minimizer()
     data, topo = _prepare(bundle, workdir)
-    deck = render_deck(data_file=data.name, topology_file=topo.name, model=model,
-                       comm_cutoff=communication_cutoff(bundle), mode="minimize",
-                       minimizer=minimizer, output_data=output_data, dump_file=dump_file,
-                       title="minimisation")
-    (workdir / "minimize.in").write_text(deck)
-    log = run_deck(workdir / "minimize.in", workdir, np_ranks)
+    if minimizer.in_process:
+        require(np_ranks == 1, "np", np_ranks, "1 with min style lbfgs (LAMMPS in this process)")
+        require(dump_file is None, "dump_file", dump_file, "none with min style lbfgs (a LAMMPS min-style feature)")
+        from .precondition import BundlePreconditioner
+        from .session import LammpsSession, minimize_step
+
+        with LammpsSession(bundle, model, workdir, name="minimize", data_file=data, topology_file=topo) as s:
+            rec, _ = minimize_step(s, bundle.xy, minimizer, BundlePreconditioner.for_bundle(bundle, model),
+                                   workdir / "minimize.log", data=workdir / output_data)
+    else:
+        deck = render_deck(data_file=data.name, topology_file=topo.name, model=model,
+                           comm_cutoff=communication_cutoff(bundle), mode="minimize",
+                           minimizer=minimizer, output_data=output_data, dump_file=dump_file,
+                           title="minimisation")
+        (workdir / "minimize.in").write_text(deck)
+        log = run_deck(workdir / "minimize.in", workdir, np_ranks)
+        rec = {**parse_result(log), **parse_minimization(log)}
     topology_path(workdir / output_data).write_text(topo.read_text())
-    return MinimizationRecord(**parse_result(log), **parse_minimization(log))
+    return MinimizationRecord(**rec)

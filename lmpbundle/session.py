@@ -15,7 +15,9 @@ preconditioner of :mod:`lmpbundle.precondition` on a session's forces.
 
 from __future__ import annotations
 
+import json
 import os
+import sys
 import threading
 from pathlib import Path
 
@@ -25,7 +27,7 @@ from threadpoolctl import threadpool_limits
 from . import lbfgs
 from .bundle import Bundle
 from .decks import Minimizer, angle_coeff_command, communication_cutoff, render_deck
-from .lammps_io import write_bundle
+from .lammps_io import read_bundle, write_bundle
 from .model import Model
 from .plugin import lammps_environment, preload_mpi
 from .precondition import BundlePreconditioner
@@ -113,3 +115,70 @@ def minimize_lbfgs(session: LammpsSession, start: np.ndarray, minimizer: Minimiz
         return lbfgs.minimize(session.energy_gradient, np.asarray(start, float).ravel(), preconditioner.apply,
                               etol=minimizer.etol, ftol=minimizer.ftol, maxiter=int(minimizer.maxiter),
                               maxeval=int(minimizer.maxeval), callback=callback)
+
+
+def _q(path: Path | str) -> str:
+    """A path for a LAMMPS command (quoted: paths may hold spaces)."""
+    return f'"{Path(path).resolve()}"'
+
+
+def minimize_step(session: LammpsSession, start: np.ndarray, minimizer: Minimizer,
+                  preconditioner: BundlePreconditioner, log: Path, dump: Path | None = None,
+                  data: Path | None = None, header: str | None = None) -> tuple[dict, np.ndarray]:
+    """One minimisation with the files a deck's minimisation writes: LAMMPS's ``log`` (the
+    ``header`` line, the final ``run 0`` and its LMPBUNDLE_RESULT line; the evaluations
+    themselves are not logged), the minimum as a ``dump`` frame (17 digits) and a ``data`` file.
+    Returns the record (keys of :class:`lmpbundle.runner.MinimizationRecord`) and xy."""
+    session.command(f"log {_q(log)}")
+    if header:
+        session.command(f'print "{header}"')
+    session.command("log none")
+    res = minimize_lbfgs(session, start, minimizer, preconditioner)
+    session.energy_gradient(res.x)                  # the atoms hold the last trial, not the minimum
+    session.command(f"log {_q(log)} append")
+    session.command(f'print "LMPBUNDLE_LBFGS stop={res.stop_criterion} iterations={res.iterations} '
+                    f'evaluations={res.evaluations} E_initial={res.E_initial!r}"')
+    session.command("run 0")
+    session.command('print "LMPBUNDLE_RESULT E_total=$(pe:%.17g) E_bend=$(c_ebend:%.17g) E_coh=$(f_coh:%.17g)"')
+    energies = {k: float(session.lmp.extract_variable(k)) for k in ("E_total", "E_bend", "E_coh")}
+    rec = {**energies, "stop_criterion": res.stop_criterion,
+           "converged": res.converged, "fnorm": res.fnorm, "fmax": res.fmax, "iterations": res.iterations,
+           "evaluations": res.evaluations, "E_initial": res.E_initial, "stage_criteria": res.stop_criterion}
+    if dump is not None:
+        session.command(f"write_dump all custom {_q(dump)} id mol type x y z modify sort id format float %.17g")
+    if data is not None:
+        session.command(f"write_data {_q(data)} nocoeff")
+    return rec, res.x.reshape(session.shape)
+
+
+def run_sweep_job(job_file: Path) -> None:
+    """Every step of a continuation job (``job_KKKK.json`` in a task directory, written by
+    :mod:`lmpbundle.sweep`; file names in it are relative to that directory): one session,
+    each step from the previous minimum at its own B. A step's files are complete when its
+    ``.done`` marker exists: the record ``.json`` and the marker are written last."""
+    job_file = Path(job_file).resolve()
+    job = json.loads(job_file.read_text())
+    d = job_file.parent
+    bundle = read_bundle(d / job["data_file"], d / job["topology_file"])
+    minimizer = Minimizer(**job["minimizer"])
+    first = job["steps"][0]
+    model = Model(B=first["B"], eps=job["eps"], l0=job["l0"], bending=job["bending"])
+    base = BundlePreconditioner.for_bundle(bundle, model)
+    xy = bundle.xy
+    with LammpsSession(bundle, model, d, name=job["name"], data_file=d / job["data_file"],
+                       topology_file=d / job["topology_file"]) as session:
+        for step in job["steps"]:
+            model = Model(B=step["B"], eps=job["eps"], l0=job["l0"], bending=job["bending"])
+            session.set_model(model)
+            header = f"LMPBUNDLE_STEP index={step['index']} gamma={step['gamma']!r} B={step['B']!r}"
+            rec, xy = minimize_step(session, xy, minimizer, base.for_model(model), d / step["log"],
+                                    d / step["dump"], d / step["data"], header=header)
+            rec.update(gamma=step["gamma"], B=step["B"])
+            tmp = d / (step["record"] + ".tmp")
+            tmp.write_text(json.dumps(rec, indent=1) + "\n")
+            os.replace(tmp, d / step["record"])
+            (d / step["done"]).write_text(f"{step['index']}\n")
+
+
+if __name__ == "__main__":          # the child process of a sweep task (lmpbundle.sweep)
+    run_sweep_job(Path(sys.argv[1]))

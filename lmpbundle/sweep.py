@@ -7,11 +7,16 @@ Run directory ``<dir>/``::
     results.h5              every minimum (schema: :mod:`lmpbundle.storage`)
     tasks/<task>/           initial.data/.topology   the seeded start
                             deck_KKKK.in, log_KKKK.lammps   the deck that started at step K
+                              (LAMMPS min styles), or
+                            job_KKKK.json, session_KKKK.{in,log}   the job, its LAMMPS deck and
+                              log (minimizer.style = lbfgs, :mod:`lmpbundle.session`)
                             restart_KKKK.data        the start of a resumed deck (step K-1)
                             step_KKKK.{log,dump,data,topology,done}   one per minimum
+                            step_KKKK.json           its record (lbfgs and rigid)
 
-A step is complete when its ``.done`` marker exists; LAMMPS writes the marker after the
-step's log is closed and its dump and data file are written (``templates/sweep.in.j2``).
+A step is complete when its ``.done`` marker exists; LAMMPS (or the session) writes the marker
+after the step's log is closed and its dump, data file (and record) are written
+(``templates/sweep.in.j2``, :func:`lmpbundle.session.run_sweep_job`).
 The driver appends complete steps to ``results.h5`` as they appear. After an interruption
 (SIGKILL included) ``run`` again ingests what is complete, rebuilds ``results.h5`` if it was
 left unreadable, and restarts each unfinished task from its last complete minimum. LAMMPS
@@ -26,9 +31,11 @@ import json
 import os
 import re
 import shutil
+import subprocess
+import sys
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from importlib import metadata
 from pathlib import Path
 
@@ -46,7 +53,8 @@ from .errors import InputError, require
 from .lammps_io import format_dump_frame, read_dump_positions, write_bundle
 from .model import Model
 from .protocols import bending_values, initial_bundle, minimize_rigid
-from .runner import LammpsError, parse_minimization, parse_result, run_deck
+from .plugin import lammps_environment
+from .runner import LammpsError, die_with_parent, parse_minimization, parse_result, run_deck
 
 
 def versions() -> dict:
@@ -178,7 +186,7 @@ def _read_step(state: TaskState, k: int, eps: float) -> tuple[dict, np.ndarray] 
         return None
     _, pos = read_dump_positions(d / f"{name}.dump")
     rec_json = d / f"{name}.json"
-    if rec_json.exists():                                  # rigid protocol (scipy)
+    if rec_json.exists():                                  # rigid protocol (scipy), lmpbundle L-BFGS
         rec = json.loads(rec_json.read_text())
     else:                                                  # LAMMPS step log
         log = (d / f"{name}.log").read_text()
@@ -239,6 +247,9 @@ def _run_sweep_task(run: RunDirectory, state: TaskState) -> None:
             (d / f"{_step_name(k)}{suffix}").unlink(missing_ok=True)
     steps = [SweepStep(k, gammas[k], float(Bs[k]), f"{_step_name(k)}.log", f"{_step_name(k)}.dump",
                        f"{_step_name(k)}.data", f"{_step_name(k)}.done") for k in range(start, len(gammas))]
+    if cfg.minimizer.in_process:
+        _run_session_job(cfg, task, d, start, data, steps)
+        return
     model = Model(B=float(Bs[start]), eps=cfg.model.eps, l0=task.l0, bending=cfg.model.bending)
     main_log = f"log_{start:04d}.lammps"
     deck = render_sweep_deck(data_file=data, topology_file="initial.topology", model=model,
@@ -252,6 +263,27 @@ def _run_sweep_task(run: RunDirectory, state: TaskState) -> None:
         logs = sorted(d.glob("step_*.log"))
         tail = "\n".join(logs[-1].read_text().strip().splitlines()[-15:]) if logs else ""
         raise LammpsError(f"{exc}\n--- end of {logs[-1].name if logs else 'step log'} ---\n{tail}") from None
+
+
+def _run_session_job(cfg: RunConfig, task: Task, d: Path, start: int, data: str, steps: list[SweepStep]) -> None:
+    """The steps of a task with lmpbundle's L-BFGS: ``job_KKKK.json`` (the inputs) run by a child
+    Python process (:func:`lmpbundle.session.run_sweep_job`), which writes ``session_KKKK.in``
+    (its LAMMPS deck), ``session_KKKK.log`` and per step the files of the module docstring plus
+    ``step_KKKK.json`` (the minimiser's record)."""
+    job = {"name": f"session_{start:04d}", "data_file": data, "topology_file": "initial.topology",
+           "eps": cfg.model.eps, "l0": task.l0, "bending": cfg.model.bending, "minimizer": asdict(cfg.minimizer),
+           "steps": [{**asdict(s), "record": f"{_step_name(s.index)}.json"} for s in steps]}
+    for s in steps:
+        (d / f"{_step_name(s.index)}.json").unlink(missing_ok=True)
+    job_path = d / f"job_{start:04d}.json"
+    job_path.write_text(json.dumps(job, indent=1) + "\n")
+    proc = subprocess.run([sys.executable, "-m", "lmpbundle.session", job_path.name], cwd=d,
+                          env=lammps_environment(), capture_output=True, text=True, preexec_fn=die_with_parent)
+    if proc.returncode != 0:
+        log = d / f"{job['name']}.log"
+        tail = "\n".join(log.read_text().strip().splitlines()[-15:]) if log.exists() else ""
+        raise LammpsError(f"lmpbundle L-BFGS in {d} failed (exit code {proc.returncode}):\n"
+                          f"{proc.stderr.strip()[-3000:]}\n--- end of {log.name} ---\n{tail}")
 
 
 def _run_rigid_task(run: RunDirectory, state: TaskState) -> None:

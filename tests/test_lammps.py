@@ -167,10 +167,11 @@ def test_angle_virial_and_per_atom_energies(tmp_path, np_ranks):
     assert np.abs(per_atom - expected).max() < 1e-10 * np.abs(expected).max()    # (1 - cos) cancels digits
 
 
-def test_minimum_matches_scipy_lbfgs_on_reference(tmp_path):
+@pytest.mark.parametrize("style", ["cg", "lbfgs"])
+def test_minimum_matches_scipy_lbfgs_on_reference(tmp_path, style):
     b = wrinkled_bundle("5", R=2, length_ratio=2, seed_n=0, A=0.2, wrinkle=0.0)
     m = Model.from_gamma(300, 2, l0=b.l0)
-    rec = lammps_minimize(b, m, tmp_path, Minimizer("cg", etol=1e-14, ftol=1e-10))
+    rec = lammps_minimize(b, m, tmp_path, Minimizer(style, etol=1e-14, ftol=1e-10))
     assert rec.E_total < rec.E_initial
     shape = b.xy.shape
 
@@ -188,10 +189,11 @@ def test_minimum_matches_scipy_lbfgs_on_reference(tmp_path):
     assert rec.stop_criterion and rec.iterations > 0 and rec.evaluations >= rec.iterations
 
 
-def test_non_converged_minimisation_is_flagged(tmp_path):
+@pytest.mark.parametrize("style", ["cg", "lbfgs"])
+def test_non_converged_minimisation_is_flagged(tmp_path, style):
     b = wrinkled_bundle("5", R=2, length_ratio=2, seed_n=1, A=0.3)
     rec = lammps_minimize(b, Model.from_gamma(300, 2, l0=b.l0), tmp_path,
-                          Minimizer("cg", etol=0.0, ftol=0.0, maxiter=5, maxeval=50))
+                          Minimizer(style, etol=0.0, ftol=0.0, maxiter=5, maxeval=50))
     assert not rec.converged
     assert rec.stop_criterion in ("max iterations", "max force evaluations")
     assert "max" in rec.stage_criteria.split(";")[0]

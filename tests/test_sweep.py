@@ -1,6 +1,7 @@
 """Sweeps end to end: config validation, run directories, results.h5, resume after SIGKILL."""
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -48,8 +49,12 @@ def _config(tmp_path, text=TINY, name="cfg.toml"):
     return load_config(p)
 
 
-def test_tiny_sweep_end_to_end(tmp_path):
-    cfg = _config(tmp_path)
+INPUTS = {"lbfgs": ("job_0000.json", "session_0000.in"), "cg": ("deck_0000.in",)}
+
+
+@pytest.mark.parametrize("style", ["lbfgs", "cg"])
+def test_tiny_sweep_end_to_end(tmp_path, style):
+    cfg = _config(tmp_path, TINY.replace("[minimizer]", f"[minimizer]\nstyle = \"{style}\""))
     out = tmp_path / "run"
     summary = execute(cfg, out, quiet=True)
     assert not summary.failed and summary.computed_steps == 6
@@ -72,7 +77,8 @@ def test_tiny_sweep_end_to_end(tmp_path):
             # the data file of the minimum holds the same positions
             back = read_bundle(out / "tasks" / name / f"step_{k:04d}.data")
             np.testing.assert_allclose(back.xy, t["positions"][k], atol=1e-14)
-    for f in ("config.toml", "config.resolved.json", "tasks/n0/deck_0000.in", "tasks/n0/step_0002.dump"):
+    for f in ("config.toml", "config.resolved.json", "tasks/n0/step_0002.dump") + tuple(
+            f"tasks/n0/{name}" for name in INPUTS[style]):
         assert (out / f).exists(), f
     # re-running a finished run computes nothing
     again = execute(cfg, out, quiet=True)
@@ -88,12 +94,33 @@ def test_tiny_sweep_end_to_end(tmp_path):
         execute(_config(tmp_path, TINY.replace("steps = 2", "steps = 3"), "other.toml"), out, quiet=True)
 
 
+def test_lbfgs_minima_are_at_or_below_the_decks_cg(tmp_path):
+    # the deck's cg + hftn polish and lmpbundle's L-BFGS, from the same seeds along the same path,
+    # both to etol = 1e-12. Measured: equal to 1e-7 at 3 of 6 steps; at the others cg + hftn stopped
+    # on its energy tolerance 1e-4 .. 1 (relative) above, at points from which L-BFGS descends further
+    runs = {}
+    for style in ("lbfgs", "cg"):
+        out = tmp_path / style
+        text = TINY.replace("etol = 1e-10", f"etol = 1e-12\nstyle = \"{style}\"")
+        execute(_config(tmp_path, text, f"{style}.toml"), out, quiet=True)
+        runs[style] = read_results(out, positions=True)["tasks"]
+    agree = 0
+    for name in ("n0", "n1"):
+        a, b = runs["lbfgs"][name], runs["cg"][name]
+        assert np.all(a["E_total"] <= b["E_total"] * (1 + 1e-7))      # 1e-7: the kinks of E_coh
+        same = np.abs(a["E_total"] - b["E_total"]) <= 1e-6 * b["E_total"]
+        np.testing.assert_allclose(a["mean_tilt"][same], b["mean_tilt"][same], atol=1e-3)
+        agree += same.sum()
+        assert np.all(a["evaluations"] * 5 < b["evaluations"])     # measured: 30-100x fewer
+    assert agree >= 3
+
+
 RESUME = """
 name = "resume"
 [bundle]
 defects = "5"
 R = 3.0
-length_ratio = 2.0
+length_ratio = 4.0
 [protocol]
 seeds = [1]
 [protocol.gamma]
@@ -116,9 +143,10 @@ def _datasets(path):
     return out
 
 
-def test_sigkill_then_resume_is_bitwise_identical(tmp_path):
+@pytest.mark.parametrize("style, inputs", [("lbfgs", "job_*.json"), ("cg", "deck_*.in")])
+def test_sigkill_then_resume_is_bitwise_identical(tmp_path, style, inputs):
     cfg_path = tmp_path / "resume.toml"
-    cfg_path.write_text(RESUME)
+    cfg_path.write_text(RESUME + f'style = "{style}"\n')
     ref, cut = tmp_path / "uninterrupted", tmp_path / "killed"
     subprocess.run(_lmpbundle("run", str(cfg_path), "--out", str(ref), "--quiet"), check=True)
 
@@ -136,10 +164,10 @@ def test_sigkill_then_resume_is_bitwise_identical(tmp_path):
     assert 3 <= len(done_before) < 6
 
     subprocess.run(_lmpbundle("run", str(cfg_path), "--out", str(cut), "--quiet"), check=True)
-    # nothing finished was recomputed: the resumed deck starts after the last complete step
-    decks = sorted(p.name for p in (cut / "tasks" / "n1").glob("deck_*.in"))
-    assert decks[0] == "deck_0000.in" and len(decks) == 2
-    assert int(decks[1][5:9]) >= len(done_before)
+    # nothing finished was recomputed: the resumed deck (job) starts after the last complete step
+    decks = sorted(p.name for p in (cut / "tasks" / "n1").glob(inputs))
+    assert decks[0] == inputs.replace("*", "0000") and len(decks) == 2
+    assert int(re.search(r"_(\d{4})\.", decks[1]).group(1)) >= len(done_before)
     a, b = _datasets(ref / "results.h5"), _datasets(cut / "results.h5")
     assert a.keys() == b.keys()
     for k in a:
@@ -171,6 +199,16 @@ def test_invalid_values_name_the_field_and_write_nothing(tmp_path, edit, field):
     assert proc.returncode == 2
     assert field in proc.stderr and "allowed" in proc.stderr
     assert not out.exists()
+
+
+def test_lbfgs_runs_on_one_rank_without_polish():
+    with pytest.raises(InputError, match="resources.ranks_per_run.*1 with minimizer.style = lbfgs"):
+        parse_config({"resources": {"ranks_per_run": 2}})
+    with pytest.raises(InputError, match="minimizer.polish.*none with minimizer.style = lbfgs"):
+        parse_config({"minimizer": {"polish": "hftn"}})
+    cg = parse_config({"minimizer": {"style": "cg"}, "resources": {"ranks_per_run": 2}}).minimizer
+    assert cg.polish == "hftn" and not cg.in_process
+    assert parse_config({}).minimizer.style == "lbfgs" and parse_config({}).minimizer.polish is None
 
 
 def test_unknown_keys_and_core_budget(tmp_path):
