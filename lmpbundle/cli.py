@@ -264,7 +264,7 @@ def plot(run_dir, out, step, trim, highlight, colour, heights, quiet):
 @click.option("--size", type=click.Choice(["small", "medium", "paper"]), default="small", show_default=True,
               help="5-fold bundle, L/R = 8, l0 = 0.2, R = 5 / 7 / 10.")
 @click.option("--minimize", "with_minimize", is_flag=True,
-              help="Also time cg, fire, hftn and scipy L-BFGS to a minimum (5-fold gamma = 100, 7-fold gamma = 3000).")
+              help="Also time LAMMPS cg, fire, hftn, lmpbundle's L-BFGS and scipy L-BFGS-B to a minimum (5-fold gamma = 100, 7-fold gamma = 3000).")
 @click.option("--maxiter", type=click.IntRange(min=1), default=30000, show_default=True,
               help="With --minimize: iteration cap of every method.")
 @click.option("--maxeval", type=click.IntRange(min=1), default=60000, show_default=True,
