@@ -58,12 +58,19 @@ def read_topology(path: str | Path) -> tuple[int, int, np.ndarray]:
     return nf, nv, pairs - 1
 
 
+def _atom_rows(bundle: Bundle) -> list[str]:
+    """``id mol type x y z`` per vertex in ID order (17 digits), as data files and dumps hold them."""
+    nf, nv = bundle.n_filaments, bundle.n_layers
+    mol = np.repeat(np.arange(1, nf + 1), nv)
+    return [f"{i} {m} 1 {x:.17g} {y:.17g} {z:.17g}"
+            for i, m, (x, y, z) in zip(range(1, nf * nv + 1), mol, bundle.positions3d().reshape(-1, 3))]
+
+
 def format_data(bundle: Bundle, title: str = "lmpbundle bundle") -> str:
     """The LAMMPS data file text of a bundle."""
     nf, nv = bundle.n_filaments, bundle.n_layers
     pos = bundle.positions3d().reshape(-1, 3)
     ids = np.arange(1, nf * nv + 1)
-    mol = np.repeat(np.arange(1, nf + 1), nv)
     lo = pos[:, :2].min(axis=0) - BOX_MARGIN
     hi = pos[:, :2].max(axis=0) + BOX_MARGIN
     zlo, zhi = -0.5 * bundle.l0, bundle.length + 0.5 * bundle.l0
@@ -75,7 +82,7 @@ def format_data(bundle: Bundle, title: str = "lmpbundle bundle") -> str:
            "1 atom types", "1 bond types", "1 angle types", "",
            f"{lo[0]:.17g} {hi[0]:.17g} xlo xhi", f"{lo[1]:.17g} {hi[1]:.17g} ylo yhi",
            f"{zlo:.17g} {zhi:.17g} zlo zhi", "", "Masses", "", "1 1.0", "", "Atoms # molecular", ""]
-    out += [f"{i} {m} 1 {x:.17g} {y:.17g} {z:.17g}" for i, m, (x, y, z) in zip(ids, mol, pos)]
+    out += _atom_rows(bundle)
     out += ["", "Bonds", ""]
     out += [f"{k} 1 {a} {b}" for k, (a, b) in enumerate(bonds, 1)]
     out += ["", "Angles", ""]
@@ -126,10 +133,7 @@ def format_dump_frame(bundle: Bundle, timestep: int = 0) -> str:
     hi = pos.max(axis=0) + [BOX_MARGIN, BOX_MARGIN, 0.5 * bundle.l0]
     head = ["ITEM: TIMESTEP", str(timestep), "ITEM: NUMBER OF ATOMS", str(nf * nv), "ITEM: BOX BOUNDS ss ss ff"]
     head += [f"{a:.17g} {b:.17g}" for a, b in zip(lo, hi)] + ["ITEM: ATOMS id mol type x y z"]
-    ids = np.arange(1, nf * nv + 1)
-    mol = np.repeat(np.arange(1, nf + 1), nv)
-    rows = [f"{i} {m} 1 {x:.17g} {y:.17g} {z:.17g}" for i, m, (x, y, z) in zip(ids, mol, pos)]
-    return "\n".join(head + rows) + "\n"
+    return "\n".join(head + _atom_rows(bundle)) + "\n"
 
 
 def read_dump_positions(path: str | Path) -> tuple[int, np.ndarray]:
