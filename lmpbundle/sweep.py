@@ -90,9 +90,10 @@ def _step_name(k: int) -> str:
 
 
 class RunDirectory:
-    """The files of one run; holds an exclusive lock while open."""
+    """The files of one run; holds an exclusive lock while open (``config`` None: a reader, such
+    as the analysis of a finished run, that only needs the lock)."""
 
-    def __init__(self, root: Path, config: RunConfig):
+    def __init__(self, root: Path, config: RunConfig | None):
         self.root = Path(root)
         self.config = config
         self.results = self.root / "results.h5"
