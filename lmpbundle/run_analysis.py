@@ -66,7 +66,8 @@ def analyze_run(root: str | Path, quiet: bool = False) -> AnalysisSummary:
     root = Path(root)
     results = root / "results.h5"
     if not storage.is_readable(results):
-        raise InputError(f"{root}: no readable results.h5; allowed: a run directory of `lmpbundle run`")
+        raise InputError(f"{root}: no readable results.h5; allowed: a run directory of `lmpbundle run` "
+                         "(after an interrupted run, `lmpbundle run` on it again rebuilds results.h5)")
     with RunDirectory(root, None):
         res = storage.read_results(results)
         todo = {}

@@ -19,12 +19,16 @@ Layout::
 
 Step k of a task is row k. The durable record of a step is its files in the task directory
 (dump, log, done marker); ``results.h5`` is appended one step at a time (open, write, flush,
-close) and rebuilt from those files if an interruption left it unreadable.
+close) and rebuilt from those files if an interruption left it unreadable. While a write is
+under way the marker ``results.h5.writing`` exists: a kill in the middle of a write leaves it
+(and an HDF5 file that may open but not take the next write), so :func:`is_readable` says no.
 """
 
 from __future__ import annotations
 
 import json
+import os
+from contextlib import contextmanager
 from pathlib import Path
 
 import h5py
@@ -47,7 +51,31 @@ def create(path: Path, attrs: dict) -> None:
         f.create_group("tasks")
 
 
+def _marker(path: Path) -> Path:
+    return Path(f"{path}.writing")
+
+
+@contextmanager
+def _writing(path: Path):
+    """``path`` open for appending, the write marker on disk meanwhile (module docstring)."""
+    marker = _marker(path)
+    marker.touch()
+    with h5py.File(path, "a") as f:
+        yield f
+        f.flush()
+    marker.unlink()
+
+
+def install(tmp: Path, path: Path) -> None:
+    """Put a freshly created results file in place of ``path`` (atomically; clears its marker)."""
+    os.replace(tmp, path)
+    _marker(path).unlink(missing_ok=True)
+
+
 def is_readable(path: Path) -> bool:
+    """True if ``path`` is a complete results file of this schema (no interrupted write)."""
+    if _marker(path).exists():
+        return False
     try:
         with h5py.File(path, "r") as f:
             return f.attrs.get("schema_version") == SCHEMA_VERSION and "tasks" in f
@@ -57,7 +85,7 @@ def is_readable(path: Path) -> bool:
 
 def add_task(path: Path, name: str, attrs: dict, pairs: np.ndarray, initial_xy: np.ndarray) -> None:
     """Create the group of a task (no-op if it exists)."""
-    with h5py.File(path, "a") as f:
+    with _writing(path) as f:
         if name in f["tasks"]:
             return
         g = f["tasks"].create_group(name)
@@ -88,7 +116,7 @@ def task_progress(path: Path, name: str) -> tuple[int, dict, list[int]]:
 
 def append_step(path: Path, name: str, index: int, record: dict, xy: np.ndarray) -> None:
     """Write step ``index`` (must be the next row) of task ``name``."""
-    with h5py.File(path, "a") as f:
+    with _writing(path) as f:
         g = f["tasks"][name]
         n = g["gamma"].shape[0]
         if index != n:
@@ -98,7 +126,6 @@ def append_step(path: Path, name: str, index: int, record: dict, xy: np.ndarray)
             g[k][n] = record[k]
         g["positions"].resize((n + 1,) + g["positions"].shape[1:])
         g["positions"][n] = xy
-        f.flush()
 
 
 def _read_group(g, positions: bool) -> dict:
@@ -138,7 +165,7 @@ def analysed_steps(path: Path, task: str) -> int:
 def append_analysis(path: Path, task: str, index: int, record: dict) -> None:
     """Append row ``index`` (must be the next) to /analysis/<task>; datasets are created on the
     first row from the record's shapes and dtypes, resizable along the first axis."""
-    with h5py.File(path, "a") as f:
+    with _writing(path) as f:
         g = f.require_group(f"analysis/{task}")
         n = g["step"].shape[0] if "step" in g else 0
         if index != n:
@@ -150,11 +177,10 @@ def append_analysis(path: Path, task: str, index: int, record: dict) -> None:
                                  chunks=(1,) + v.shape if v.shape else (64,))
             g[k].resize((n + 1,) + v.shape)
             g[k][n] = v
-        f.flush()
 
 
 def set_analysis_attrs(path: Path, task: str, attrs: dict) -> None:
-    with h5py.File(path, "a") as f:
+    with _writing(path) as f:
         g = f.require_group(f"analysis/{task}")
         for k, v in attrs.items():
             g.attrs[k] = v

@@ -160,7 +160,7 @@ def _initialise(run: RunDirectory) -> list[TaskState]:
         tmp = run.results.with_suffix(".h5.tmp")
         storage.create(tmp, {"run_name": cfg.name, "protocol": cfg.protocol.kind, "config_toml": cfg.source_text,
                              "config_resolved": json.dumps(cfg.resolved()), "versions": json.dumps(versions())})
-        os.replace(tmp, run.results)
+        storage.install(tmp, run.results)
     states = []
     for task in cfg.tasks():
         d = run.task_dir(task)

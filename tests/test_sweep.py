@@ -18,6 +18,7 @@ from lmpbundle.errors import InputError
 from lmpbundle.lammps_io import read_bundle
 from lmpbundle.model import Model
 from lmpbundle.protocols import richardson
+from lmpbundle.run_analysis import analyze_run
 from lmpbundle.storage import read_results
 from lmpbundle.sweep import execute
 
@@ -88,6 +89,15 @@ def test_tiny_sweep_end_to_end(tmp_path, style):
     (out / "results.h5").write_bytes(b"\x89HDF garbage")
     rebuilt = execute(cfg, out, quiet=True)
     assert rebuilt.computed_steps == 0
+    after = _datasets(out / "results.h5")
+    assert before.keys() == after.keys() and all(np.array_equal(before[k], after[k]) for k in before)
+    # a kill in the middle of a write leaves the write marker (and a file that may still open but
+    # not take the next write): rebuilt as well
+    (out / "results.h5.writing").touch()
+    with pytest.raises(InputError, match="rebuilds results.h5"):
+        analyze_run(out, quiet=True)
+    assert execute(cfg, out, quiet=True).computed_steps == 0
+    assert not (out / "results.h5.writing").exists()
     after = _datasets(out / "results.h5")
     assert before.keys() == after.keys() and all(np.array_equal(before[k], after[k]) for k in before)
     with pytest.raises(InputError, match="different configuration"):
