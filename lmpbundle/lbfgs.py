@@ -10,10 +10,11 @@ this loop costs a few vector operations per stored pair. The line search is scip
 
 Stop criteria, as LAMMPS names them: ``energy tolerance`` (|E_k - E_{k-1}| <= etol (|E_k| +
 |E_{k-1}| + 1e-8) / 2, LAMMPS's test), ``force tolerance`` (|grad E|_2 <= ftol), ``max
-iterations``, ``max force evaluations``; and ``linesearch failed``: no strong-Wolfe step along the L-BFGS
-direction nor, after clearing the memory, along -P^-1 grad E, and no sufficient decrease on
-halving the step along the latter 30 times. The first two count as converged; the energy test
-is not applied after a backtracking step (a short step at a kink of E_coh, not a sign of a
+iterations``, ``max force evaluations`` (tested between iterations: the last line search may
+go a few evaluations past the cap); and ``linesearch failed``: no strong-Wolfe step along the
+L-BFGS direction nor, after clearing the memory, along -P^-1 grad E, and no sufficient decrease
+on halving the step along the latter 30 times. The first two count as converged; the energy
+test is not applied after a backtracking step (a short step at a kink of E_coh, not a sign of a
 minimum).
 """
 
