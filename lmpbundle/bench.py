@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from . import lbfgs, reference
+from . import reference
 from .analysis import mean_tilt
 from .bundle import Bundle, apply_seed, extrude
 from .crosssection import disclination
@@ -45,7 +45,7 @@ from .model import Model
 from .plugin import lammps_environment
 from .precondition import BundlePreconditioner
 from .runner import LammpsError, lammps_command, parse_minimization
-from .session import LammpsSession
+from .session import LammpsSession, minimize_function
 
 SIZES = {"small": 5.0, "medium": 7.0, "paper": 10.0}          # R; 5-fold, L/R = 8, l0 = 0.2
 
@@ -304,10 +304,7 @@ def _lbfgs_minimum(b: Bundle, m: Model, minimizer: Minimizer, fun, method: str) 
             trace[k].append(v)
 
     t0 = time.perf_counter()
-    with threadpool_limits(1, user_api="blas"):
-        res = lbfgs.minimize(fun, b.xy.ravel(), BundlePreconditioner.for_bundle(b, m).apply, etol=minimizer.etol,
-                             ftol=minimizer.ftol, maxiter=int(minimizer.maxiter), maxeval=int(minimizer.maxeval),
-                             callback=callback)
+    res = minimize_function(fun, b.xy, minimizer, BundlePreconditioner.for_bundle(b, m), callback)
     wall = time.perf_counter() - t0
     return {"method": method, "E": res.E, "iterations": res.iterations, "evaluations": res.evaluations,
             "wall_s": wall, "loop_s": wall, "stop_criterion": res.stop_criterion,

@@ -111,8 +111,15 @@ def minimize_lbfgs(session: LammpsSession, start: np.ndarray, minimizer: Minimiz
     thread meanwhile: its idle threads spin on the core LAMMPS computes on (measured at paper
     size: the preconditioner 8 -> 18 ms per call, the L-BFGS vector updates 5 -> 39 ms)."""
     session.reset()
+    return minimize_function(session.energy_gradient, start, minimizer, preconditioner, callback)
+
+
+def minimize_function(fun, start: np.ndarray, minimizer: Minimizer, preconditioner: BundlePreconditioner,
+                      callback=None) -> lbfgs.LbfgsResult:
+    """Preconditioned L-BFGS on any ``fun(flat xy) -> (E, grad)`` (a session's or the numpy
+    reference's) with ``minimizer``'s tolerances and caps, BLAS on one thread."""
     with threadpool_limits(1, user_api="blas"):
-        return lbfgs.minimize(session.energy_gradient, np.asarray(start, float).ravel(), preconditioner.apply,
+        return lbfgs.minimize(fun, np.asarray(start, float).ravel(), preconditioner.apply,
                               etol=minimizer.etol, ftol=minimizer.ftol, maxiter=int(minimizer.maxiter),
                               maxeval=int(minimizer.maxeval), callback=callback)
 

@@ -244,7 +244,7 @@ def _run_sweep_task(run: RunDirectory, state: TaskState) -> None:
         data = f"restart_{start:04d}.data"
         write_bundle(seed.with_xy(pos[:, :2]), d / data, title=f"lmpbundle {cfg.name} {task.name} restart")
     for k in range(start, len(gammas)):        # stale files of an interrupted step
-        for suffix in (".log", ".dump", ".data", ".done"):
+        for suffix in (".log", ".dump", ".data", ".json", ".done"):
             (d / f"{_step_name(k)}{suffix}").unlink(missing_ok=True)
     steps = [SweepStep(k, gammas[k], float(Bs[k]), f"{_step_name(k)}.log", f"{_step_name(k)}.dump",
                        f"{_step_name(k)}.data", f"{_step_name(k)}.done") for k in range(start, len(gammas))]
@@ -274,8 +274,6 @@ def _run_session_job(cfg: RunConfig, task: Task, d: Path, start: int, data: str,
     job = {"name": f"session_{start:04d}", "data_file": data, "topology_file": "initial.topology",
            "eps": cfg.model.eps, "l0": task.l0, "bending": cfg.model.bending, "minimizer": asdict(cfg.minimizer),
            "steps": [{**asdict(s), "record": f"{_step_name(s.index)}.json"} for s in steps]}
-    for s in steps:
-        (d / f"{_step_name(s.index)}.json").unlink(missing_ok=True)
     job_path = d / f"job_{start:04d}.json"
     job_path.write_text(json.dumps(job, indent=1) + "\n")
     proc = subprocess.run([sys.executable, "-m", "lmpbundle.session", job_path.name], cwd=d,
