@@ -25,21 +25,36 @@ execute_process(
   COMMAND "${Python_EXECUTABLE}" -c
           "import importlib.metadata as m; v = m.version('lammps').split('.'); import datetime; d = datetime.date(int(v[0]), int(v[1]), int(v[2])); print(d.strftime('%-d %b %Y'))"
   OUTPUT_VARIABLE LAMMPS_VERSION_STRING OUTPUT_STRIP_TRAILING_WHITESPACE COMMAND_ERROR_IS_FATAL ANY)
+# BLAS and LAPACK for bundle/minimize's preconditioner: the scipy-openblas32 wheel (symbols
+# prefixed scipy_), found at run time beside lmpbundle in site-packages
+execute_process(
+  COMMAND "${Python_EXECUTABLE}" -c
+          "import scipy_openblas32 as s; print(s.get_include_dir()); print(s.get_lib_dir())"
+  OUTPUT_VARIABLE OPENBLAS_DIRS OUTPUT_STRIP_TRAILING_WHITESPACE COMMAND_ERROR_IS_FATAL ANY)
+string(REPLACE "\n" ";" OPENBLAS_DIRS "${OPENBLAS_DIRS}")
+list(GET OPENBLAS_DIRS 0 OPENBLAS_INCLUDE_DIR)
+list(GET OPENBLAS_DIRS 1 OPENBLAS_LIB_DIR)
 message(STATUS "lmpbundle plugin: LAMMPS ${LAMMPS_VERSION_STRING} headers in ${LAMMPS_INCLUDE_DIR}")
 
 add_library(lmpbundleplugin MODULE
   plugin/lmpbundle_plugin.cpp
   plugin/fix_bundle_contact.cpp
-  plugin/angle_bundle_bend.cpp)
-set_target_properties(lmpbundleplugin PROPERTIES PREFIX "" SUFFIX ".so")
+  plugin/angle_bundle_bend.cpp
+  plugin/bundle_minimize.cpp
+  plugin/bundle_precondition.cpp)
+set_target_properties(lmpbundleplugin PROPERTIES PREFIX "" SUFFIX ".so"
+  # installed as site-packages/lmpbundle/_plugin/; the BLAS wheel as site-packages/scipy_openblas32/
+  INSTALL_RPATH "$ORIGIN/../../scipy_openblas32/lib" BUILD_RPATH "${OPENBLAS_LIB_DIR}")
 target_include_directories(lmpbundleplugin PRIVATE "${LAMMPS_INCLUDE_DIR}" plugin)
+target_include_directories(lmpbundleplugin SYSTEM PRIVATE "${OPENBLAS_INCLUDE_DIR}")
 target_compile_definitions(lmpbundleplugin PRIVATE LAMMPS_SMALLBIG
   LMPBUNDLE_LAMMPS_VERSION="${LAMMPS_VERSION_STRING}")
 # -fno-math-errno (sqrt sets no errno) and -fno-trapping-math (no floating-point traps) let the
 # branch-free contact stream vectorise; -ffp-contract=off keeps every instruction-set clone of it
 # bit-identical. None of them changes a result.
 target_compile_options(lmpbundleplugin PRIVATE -O3 -fopenmp-simd -fno-math-errno -fno-trapping-math -ffp-contract=off -Wall -Wextra)
-target_link_libraries(lmpbundleplugin PRIVATE "${LAMMPS_PKG_DIR}/liblammps.so" MPI::MPI_CXX)
+target_link_libraries(lmpbundleplugin PRIVATE "${LAMMPS_PKG_DIR}/liblammps.so" MPI::MPI_CXX
+  "${OPENBLAS_LIB_DIR}/libscipy_openblas.so")
 
 install(TARGETS lmpbundleplugin LIBRARY DESTINATION lmpbundle/_plugin)
 install(DIRECTORY templates/ DESTINATION lmpbundle/templates)

@@ -136,8 +136,9 @@ def energy(data, topology, gamma, R, B, eps, bending, np_ranks, as_json, engine)
 @main.command()
 @click.argument("data", type=click.Path(path_type=Path))
 @_model_options
-@click.option("--min-style", default="lbfgs", show_default=True,
-              help="lbfgs (lmpbundle's preconditioned L-BFGS, one rank) or a LAMMPS min style (cg, fire, hftn, ...).")
+@click.option("--min-style", default="bundle/lbfgs", show_default=True,
+              help="bundle/lbfgs (lmpbundle's preconditioned L-BFGS inside LAMMPS, any --np), lbfgs (the same "
+                   "in Python, one rank) or a LAMMPS min style (cg, fire, hftn, ...).")
 @click.option("--etol", type=float, default=1e-12, show_default=True)
 @click.option("--ftol", type=float, default=1e-8, show_default=True)
 @click.option("--maxiter", type=int, default=20000, show_default=True)

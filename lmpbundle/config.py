@@ -27,7 +27,7 @@ import numpy as np
 
 from .bundle import SEED_AMPLITUDE, SEED_AMPLITUDES, SEED_MODES
 from .crosssection import DEFECTS, multi_disclination
-from .decks import DEFAULT_POLISH, LAMMPS_MIN_STYLES, MIN_STYLES, Minimizer
+from .decks import DEFAULT_POLISH, DEFAULT_STYLE, LAMMPS_MIN_STYLES, MIN_STYLES, Minimizer
 from .errors import InputError, require
 from .model import BENDING_VARIANTS
 from .resources import footprint, require_run_fits
@@ -303,7 +303,7 @@ def parse_config(data: dict, default_name: str = "run", source_text: str = "") -
     protocol = ProtocolSpec(kind, seeds, amplitude, gamma, pattern, counter, restarts)
 
     mn = _check_keys("minimizer", data.get("minimizer", {}))
-    style = mn.get("style", "lbfgs")
+    style = mn.get("style", DEFAULT_STYLE)
     require(style in MIN_STYLES, "minimizer.style", style, ", ".join(MIN_STYLES))
     polish = mn.get("polish", DEFAULT_POLISH[style] or "none")
     require(polish in LAMMPS_MIN_STYLES + ("none",), "minimizer.polish", polish,
@@ -324,8 +324,8 @@ def parse_config(data: dict, default_name: str = "run", source_text: str = "") -
                                lambda x: x >= 1))
     if minimizer.in_process and kind != "rigid":
         require(resources.ranks_per_run == 1, "resources.ranks_per_run", resources.ranks_per_run,
-                "1 with minimizer.style = lbfgs (LAMMPS in the lmpbundle process; a LAMMPS style such as "
-                "cg runs on more ranks)")
+                "1 with minimizer.style = lbfgs (LAMMPS in the lmpbundle process; bundle/lbfgs, the same "
+                "L-BFGS inside LAMMPS, runs on more ranks)")
     if kind == "rigid":
         require(resources.ranks_per_run == 1, "resources.ranks_per_run", resources.ranks_per_run,
                 "1 for the rigid protocol (scipy over straight lines on an in-process LAMMPS)")

@@ -14,19 +14,27 @@ from .model import Model
 from .plugin import templates_directory
 
 LAMMPS_MIN_STYLES = ("cg", "sd", "fire", "hftn", "quickmin")
-MIN_STYLES = ("lbfgs",) + LAMMPS_MIN_STYLES
-DEFAULT_POLISH = {"lbfgs": None, **{s: "hftn" for s in LAMMPS_MIN_STYLES}}
+PLUGIN_MIN_STYLE = "bundle/lbfgs"       # the plugin's bundle/minimize command in a deck
+DECK_STYLES = (PLUGIN_MIN_STYLE,) + LAMMPS_MIN_STYLES
+MIN_STYLES = DECK_STYLES + ("lbfgs",)
+DEFAULT_STYLE = PLUGIN_MIN_STYLE
+DEFAULT_POLISH = {"lbfgs": None, PLUGIN_MIN_STYLE: None, **{s: "hftn" for s in LAMMPS_MIN_STYLES}}
 
 
 @dataclass(frozen=True)
 class Minimizer:
-    """How each minimum is found: ``style`` ``lbfgs`` (the default) is lmpbundle's preconditioned
-    L-BFGS on LAMMPS's forces in this process (:mod:`lmpbundle.session`, one rank); any other is
-    LAMMPS ``min_style`` in a deck (``minimize etol ftol maxiter maxeval``), followed by an
-    optional ``polish`` stage (LAMMPS styles only; ``"auto"``: hftn after a LAMMPS style, none
-    after lbfgs)."""
+    """How each minimum is found. ``style``:
 
-    style: str = "lbfgs"
+    * ``bundle/lbfgs`` (the default): the plugin's ``bundle/minimize`` command in a deck, the
+      preconditioned L-BFGS inside LAMMPS, on any number of ranks;
+    * ``lbfgs``: the same algorithm in Python (:mod:`lmpbundle.lbfgs`) on an in-process LAMMPS,
+      one rank: the reference that ``bundle/lbfgs`` is tested against;
+    * a LAMMPS ``min_style`` (cg, fire, hftn, ...): ``minimize etol ftol maxiter maxeval`` in a deck.
+
+    ``polish``: an optional second stage (a LAMMPS style) after a deck style; ``"auto"``: hftn
+    after a LAMMPS style, none after the L-BFGS styles."""
+
+    style: str = DEFAULT_STYLE
     etol: float = 1e-12
     ftol: float = 1e-8
     maxiter: int = 20000
@@ -39,7 +47,7 @@ class Minimizer:
             object.__setattr__(self, "polish", DEFAULT_POLISH[self.style])
         require(self.polish in (None,) + LAMMPS_MIN_STYLES, "polish", self.polish,
                 "none or " + ", ".join(LAMMPS_MIN_STYLES))
-        require(self.style in LAMMPS_MIN_STYLES or self.polish is None, "polish", self.polish,
+        require(self.style in DECK_STYLES or self.polish is None, "polish", self.polish,
                 "none with min style lbfgs")
         require(0 <= self.etol < 1, "etol", self.etol, "0 <= etol < 1")
         require(self.ftol >= 0, "ftol", self.ftol, "ftol >= 0")
@@ -49,7 +57,7 @@ class Minimizer:
     @property
     def in_process(self) -> bool:
         """True for ``lbfgs``: driven from Python, not by a LAMMPS ``minimize`` command."""
-        return self.style not in LAMMPS_MIN_STYLES
+        return self.style not in DECK_STYLES
 
 
 def angle_coeff_command(model: Model) -> str:

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from .bundle import Bundle
-from .decks import Minimizer, communication_cutoff, render_deck
+from .decks import LAMMPS_MIN_STYLES, Minimizer, communication_cutoff, render_deck
 from .errors import require
 from .lammps_io import read_data, write_bundle
 from .model import Model
@@ -216,6 +216,8 @@ def lammps_minimize(bundle: Bundle, model: Model, workdir: Path, minimizer: Mini
             rec, xy = minimize_step(s, bundle.xy, minimizer, BundlePreconditioner.for_bundle(bundle, model),
                                     workdir / "minimize.log")
     else:
+        require(dump_file is None or minimizer.style in LAMMPS_MIN_STYLES, "dump_file", dump_file,
+                f"none with min style {minimizer.style} (a LAMMPS min-style feature)")
         deck = render_deck(data_file=data.name, topology_file=topo.name, model=model,
                            comm_cutoff=communication_cutoff(bundle), mode="minimize",
                            minimizer=minimizer, output_data=output_data, dump_file=dump_file,

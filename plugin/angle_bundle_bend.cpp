@@ -10,6 +10,7 @@
 #include "simd_clones.h"
 
 #include <cmath>
+#include <cstring>
 
 using namespace LAMMPS_NS;
 
@@ -272,4 +273,12 @@ double AngleBundleBend::single(int type, int i1, int i2, int i3)
   const double r2 = sqrt(bx * bx + by * by + bz * bz);
   const double c = (ax * bx + ay * by + az * bz) / (r1 * r2);
   return k[type] * (1.0 + c) / r1;
+}
+
+// "k": the coefficient per angle type (1-based), as LAMMPS's own angle styles extract it
+void *AngleBundleBend::extract(const char *str, int &dim)
+{
+  dim = 1;
+  if (strcmp(str, "k") == 0) return (void *) k;
+  return nullptr;
 }

@@ -37,6 +37,14 @@ class FixBundleContact : public Fix {
   void unpack_reverse_comm(int, int *, double *) override;
   double memory_usage() override;
 
+  // the bundle, for bundle/minimize's preconditioner (spacing() is known after init())
+  int filaments() const { return nfil; }
+  int layers() const { return nlayer; }
+  double cohesion() const { return eps; }
+  double spacing() const { return l0; }
+  const std::vector<int> &neighbour_start() const { return nbr_start; }    // CSR over filaments
+  const std::vector<int> &neighbour_list() const { return nbr_list; }
+
  private:
   void read_topology(const char *path);
   void gather();

@@ -1,7 +1,8 @@
-// Registers fix bundle/contact and angle_style bundle/bend with LAMMPS.
+// Registers fix bundle/contact, angle_style bundle/bend and the command bundle/minimize with LAMMPS.
 #include "lmpbundle_plugin.h"
 
 #include "angle_bundle_bend.h"
+#include "bundle_minimize.h"
 #include "fix_bundle_contact.h"
 #include "lammps.h"
 
@@ -10,6 +11,11 @@ using namespace LAMMPS_NS;
 static void *fix_creator(void *lmp, int argc, char **argv)
 {
   return (void *) new FixBundleContact((LAMMPS *) lmp, argc, argv);
+}
+
+static void *command_creator(void *lmp)
+{
+  return (void *) new BundleMinimize((LAMMPS *) lmp);
 }
 
 static void *angle_creator(void *lmp)
@@ -35,5 +41,11 @@ extern "C" void lammpsplugin_init(void *lmp, void *handle, void *regfunc)
   plugin.name = "bundle/bend";
   plugin.info = "lmpbundle: bending (1 + cos theta) / r1, the paper's form";
   plugin.creator.v1 = (lmpbundle_factory1 *) &angle_creator;
+  (*reg)(&plugin, lmp);
+
+  plugin.style = "command";
+  plugin.name = "bundle/minimize";
+  plugin.info = "lmpbundle: preconditioned L-BFGS over the bundle's in-plane positions, any number of ranks";
+  plugin.creator.v1 = (lmpbundle_factory1 *) &command_creator;
   (*reg)(&plugin, lmp);
 }

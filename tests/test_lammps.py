@@ -249,7 +249,12 @@ def test_cli_lammps_energy_and_minimize(tmp_path):
     again = json.loads(_cli("energy", "out/m.data", "--gamma", "80", "--R", "2", "--json", cwd=tmp_path).stdout)
     assert again["E_total"] == pytest.approx(out["E_total"], rel=1e-12)
     assert out["E_total"] < ref["E_total"] and out["converged"]
-    # the default lbfgs runs LAMMPS in process: one rank, said before anything is written
-    bad = _cli("minimize", "b.data", "--gamma", "80", "--R", "2", "--np", "2", "-o", "never/m.data", cwd=tmp_path)
+    # the default bundle/lbfgs on 2 ranks: the same minimum
+    two = json.loads(_cli("minimize", "b.data", "--gamma", "80", "--R", "2", "--np", "2", "--json", "-o", "two/m.data",
+                          cwd=tmp_path).stdout)
+    assert two["converged"] and two["E_total"] == pytest.approx(out["E_total"], rel=1e-9)
+    # the Python lbfgs runs LAMMPS in process: one rank, said before anything is written
+    bad = _cli("minimize", "b.data", "--gamma", "80", "--R", "2", "--np", "2", "--min-style", "lbfgs",
+               "-o", "never/m.data", cwd=tmp_path)
     assert bad.returncode == 2 and "np" in bad.stderr and "1 with min style lbfgs" in bad.stderr
     assert not (tmp_path / "never").exists()

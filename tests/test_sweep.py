@@ -53,10 +53,10 @@ def _config(tmp_path, text=TINY, name="cfg.toml"):
     return load_config(p)
 
 
-INPUTS = {"lbfgs": ("job_0000.json", "session_0000.in"), "cg": ("deck_0000.in",)}
+INPUTS = {"lbfgs": ("job_0000.json", "session_0000.in"), "cg": ("deck_0000.in",), "bundle/lbfgs": ("deck_0000.in",)}
 
 
-@pytest.mark.parametrize("style", ["lbfgs", "cg"])
+@pytest.mark.parametrize("style", ["lbfgs", "cg", "bundle/lbfgs"])
 def test_tiny_sweep_end_to_end(tmp_path, style):
     cfg = _config(tmp_path, TINY.replace("[minimizer]", f"[minimizer]\nstyle = \"{style}\""))
     out = tmp_path / "run"
@@ -156,7 +156,7 @@ def _datasets(path):
     return out
 
 
-@pytest.mark.parametrize("style, inputs", [("lbfgs", "job_*.json"), ("cg", "deck_*.in")])
+@pytest.mark.parametrize("style, inputs", [("lbfgs", "job_*.json"), ("cg", "deck_*.in"), ("bundle/lbfgs", "deck_*.in")])
 def test_sigkill_then_resume_is_bitwise_identical(tmp_path, style, inputs):
     cfg_path = tmp_path / "resume.toml"
     cfg_path.write_text(RESUME + f'style = "{style}"\n')
@@ -216,12 +216,15 @@ def test_invalid_values_name_the_field_and_write_nothing(tmp_path, edit, field):
 
 def test_lbfgs_runs_on_one_rank_without_polish():
     with pytest.raises(InputError, match="resources.ranks_per_run.*1 with minimizer.style = lbfgs"):
-        parse_config({"resources": {"ranks_per_run": 2}})
+        parse_config({"minimizer": {"style": "lbfgs"}, "resources": {"ranks_per_run": 2}})
     with pytest.raises(InputError, match="minimizer.polish.*none with minimizer.style = lbfgs"):
-        parse_config({"minimizer": {"polish": "hftn"}})
+        parse_config({"minimizer": {"style": "lbfgs", "polish": "hftn"}})
     cg = parse_config({"minimizer": {"style": "cg"}, "resources": {"ranks_per_run": 2}}).minimizer
     assert cg.polish == "hftn" and not cg.in_process
-    assert parse_config({}).minimizer.style == "lbfgs" and parse_config({}).minimizer.polish is None
+    # the default: the same L-BFGS inside LAMMPS, on any number of ranks, no polish
+    default = parse_config({"resources": {"ranks_per_run": 2}})
+    assert default.minimizer.style == "bundle/lbfgs" and default.minimizer.polish is None
+    assert not default.minimizer.in_process and default.resources.ranks_per_run == 2
 
 
 def test_unknown_keys_and_core_budget(tmp_path):

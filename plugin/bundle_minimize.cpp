@@ -1,0 +1,737 @@
+#include "bundle_minimize.h"
+
+#include "angle.h"
+#include "atom.h"
+#include "bond.h"
+#include "bundle_precondition.h"
+#include "comm.h"
+#include "compute.h"
+#include "dihedral.h"
+#include "domain.h"
+#include "error.h"
+#include "fix_bundle_contact.h"
+#include "force.h"
+#include "improper.h"
+#include "modify.h"
+#include "neighbor.h"
+#include "output.h"
+#include "pair.h"
+#include "update.h"
+
+#include <algorithm>
+#include <cmath>
+#include <cstring>
+#include <memory>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+using namespace LAMMPS_NS;
+
+namespace {
+
+using PairReal = double;    // storage of the L-BFGS pairs
+constexpr double kEpsEnergy = 1e-8;    // LAMMPS's EPS_ENERGY in the energy tolerance
+constexpr double kC1 = 1e-4, kC2 = 0.9;    // strong Wolfe conditions
+constexpr int kWolfeSteps = 20, kZoomSteps = 10, kHalvings = 30;
+
+/* ---------------------------------------------------------------------- */
+// Layer blocks and the atoms of this rank: which block entry each local atom is, on which rank.
+
+class AtomMap {
+ public:
+  AtomMap(LAMMPS *lmp, const LayerBlocks &b) : lmp(lmp), blocks(b)
+  {
+    owner.resize(b.nlayer);
+    for (int r = 0; r < b.nprocs; ++r)
+      for (int l = b.start[r]; l < b.start[r + 1]; ++l) owner[l] = r;
+  }
+
+  // after LAMMPS (re)built its atom lists; false if the atoms do not fill the blocks exactly once
+  bool build()
+  {
+    Atom *atom = lmp->atom;
+    const int np = blocks.nprocs;
+    local_atom.clear();
+    local_pos.clear();
+    std::vector<std::vector<int>> atoms(np), pos(np);
+    for (int i = 0; i < atom->nlocal; ++i) {
+      const tagint t = atom->tag[i] - 1;
+      if (t < 0 || t >= (tagint) blocks.nfil * blocks.nlayer) return fail();
+      const int f = (int) (t / blocks.nlayer), l = (int) (t % blocks.nlayer), r = owner[l];
+      const int p = f * 2 * blocks.count(r) + (l - blocks.start[r]) * 2;
+      if (r == blocks.me) {
+        local_atom.push_back(i);
+        local_pos.push_back(p);
+      } else {
+        atoms[r].push_back(i);
+        pos[r].push_back(p);
+      }
+    }
+    send_count.assign(np, 0);
+    recv_count.assign(np, 0);
+    send_atom.clear();
+    std::vector<int> send_pos;
+    for (int r = 0; r < np; ++r) {
+      send_count[r] = (int) atoms[r].size();
+      send_atom.insert(send_atom.end(), atoms[r].begin(), atoms[r].end());
+      send_pos.insert(send_pos.end(), pos[r].begin(), pos[r].end());
+    }
+    if (np > 1) MPI_Alltoall(send_count.data(), 1, MPI_INT, recv_count.data(), 1, MPI_INT, lmp->world);
+    displs(send_count, send_displ);
+    displs(recv_count, recv_displ);
+    recv_pos.assign(recv_displ[np], 0);
+    if (np > 1)
+      MPI_Alltoallv(send_pos.data(), send_count.data(), send_displ.data(), MPI_INT, recv_pos.data(),
+                    recv_count.data(), recv_displ.data(), MPI_INT, lmp->world);
+    // every entry of this rank's block exactly once
+    std::vector<char> seen(blocks.size() / 2, 0);
+    int ok = 1;
+    for (int p : local_pos) ok &= mark(seen, p);
+    for (int p : recv_pos) ok &= mark(seen, p);
+    ok &= (local_pos.size() + recv_pos.size() == seen.size());
+    int all = 0;
+    MPI_Allreduce(&ok, &all, 1, MPI_INT, MPI_MIN, lmp->world);
+    return all == 1;
+  }
+
+  // block entries (x, y) -> the atoms' x and y
+  void to_atoms(const double *block)
+  {
+    double **x = lmp->atom->x;
+    for (size_t k = 0; k < local_atom.size(); ++k) {
+      x[local_atom[k]][0] = block[local_pos[k]];
+      x[local_atom[k]][1] = block[local_pos[k] + 1];
+    }
+    if (blocks.nprocs == 1) return;
+    out.resize(2 * recv_pos.size());
+    for (size_t k = 0; k < recv_pos.size(); ++k) {
+      out[2 * k] = block[recv_pos[k]];
+      out[2 * k + 1] = block[recv_pos[k] + 1];
+    }
+    in.resize(2 * send_atom.size());
+    exchange(out, recv_count, recv_displ, in, send_count, send_displ);
+    for (size_t k = 0; k < send_atom.size(); ++k) {
+      x[send_atom[k]][0] = in[2 * k];
+      x[send_atom[k]][1] = in[2 * k + 1];
+    }
+  }
+
+  // the atoms' x and y positions -> block entries
+  void positions(double *block) { gather(lmp->atom->x, 1.0, block); }
+  // minus the atoms' x and y forces -> block entries (the gradient)
+  void gradient(double *block) { gather(lmp->atom->f, -1.0, block); }
+
+ private:
+  LAMMPS *lmp;
+  LayerBlocks blocks;
+  std::vector<int> owner;                        // rank of each layer
+  std::vector<int> local_atom, local_pos;        // local atoms of this rank's block
+  std::vector<int> send_atom;                    // local atoms of other blocks, by rank
+  std::vector<int> send_count, send_displ;
+  std::vector<int> recv_pos, recv_count, recv_displ;    // this block's entries held elsewhere
+  std::vector<double> out, in;
+
+  static bool fail() { return false; }
+  static int mark(std::vector<char> &seen, int p)
+  {
+    const size_t e = (size_t) p / 2;
+    if (p < 0 || e >= seen.size() || seen[e]) return 0;
+    seen[e] = 1;
+    return 1;
+  }
+  static void displs(const std::vector<int> &count, std::vector<int> &displ)
+  {
+    displ.assign(count.size() + 1, 0);
+    for (size_t r = 0; r < count.size(); ++r) displ[r + 1] = displ[r] + count[r];
+  }
+  // sign * the atoms' (v_x, v_y) -> block entries
+  void gather(double **v, double sign, double *block)
+  {
+    for (size_t k = 0; k < local_atom.size(); ++k) {
+      block[local_pos[k]] = sign * v[local_atom[k]][0];
+      block[local_pos[k] + 1] = sign * v[local_atom[k]][1];
+    }
+    if (blocks.nprocs == 1) return;
+    out.resize(2 * send_atom.size());
+    for (size_t k = 0; k < send_atom.size(); ++k) {
+      out[2 * k] = sign * v[send_atom[k]][0];
+      out[2 * k + 1] = sign * v[send_atom[k]][1];
+    }
+    in.resize(2 * recv_pos.size());
+    exchange(out, send_count, send_displ, in, recv_count, recv_displ);
+    for (size_t k = 0; k < recv_pos.size(); ++k) {
+      block[recv_pos[k]] = in[2 * k];
+      block[recv_pos[k] + 1] = in[2 * k + 1];
+    }
+  }
+
+  // pairs of doubles: count[r] pairs to rank r
+  void exchange(const std::vector<double> &sbuf, const std::vector<int> &scount, const std::vector<int> &sdispl,
+                std::vector<double> &rbuf, const std::vector<int> &rcount, const std::vector<int> &rdispl)
+  {
+    std::vector<int> sc(scount), sd(sdispl), rc(rcount), rd(rdispl);
+    for (auto *v : {&sc, &sd, &rc, &rd})
+      for (int &c : *v) c *= 2;
+    MPI_Alltoallv(sbuf.data(), sc.data(), sd.data(), MPI_DOUBLE, rbuf.data(), rc.data(), rd.data(), MPI_DOUBLE,
+                  lmp->world);
+  }
+};
+
+/* ---------------------------------------------------------------------- */
+// The minimisation: L-BFGS over this rank's layer block, LAMMPS computing the forces.
+
+class Lbfgs : protected Pointers {
+ public:
+  struct Settings {
+    double etol, ftol;
+    bigint maxiter, maxeval;
+    int memory;
+    bool precondition;
+    double shift;    // <= 0: the default
+  };
+
+  Lbfgs(LAMMPS *lmp, FixBundleContact *fix, const Settings &s) : Pointers(lmp), fix(fix), set(s) {}
+  void run();
+
+ private:
+  FixBundleContact *fix;
+  Settings set;
+  LayerBlocks blocks;
+  std::unique_ptr<AtomMap> map;
+  std::unique_ptr<StraightBundlePreconditioner> pre;
+  Compute *pe = nullptr;
+  size_t n = 0;
+  bigint neval = 0;
+  // positions, gradient, P^-1 gradient at the current point; the trial point; the direction
+  std::vector<double> x, g, pg, xt, gt, pgt, dir;
+  double E = 0.0, Et = 0.0;
+  // the stored pairs (float32): s, y and z = P^-1 y, their Gram matrices SY[i][j] = s_i.y_j and
+  // YZ[i][j] = y_i.z_j, rho_i = 1 / s_i.y_i
+  std::vector<std::vector<PairReal>> S, Y, Z;
+  std::vector<double> SY, YZ, rho;
+  int stored = 0, newest = -1;
+
+  void setup_blocks();
+  void setup_system();
+  double energy_forces(bool setup);
+  double evaluate(const std::vector<double> &at, std::vector<double> &grad);
+  void precondition(const std::vector<double> &v, std::vector<double> &out);
+  double dot(const std::vector<double> &a, const std::vector<double> &b);
+  void direction();
+  void store_pair();
+  bool wolfe(double dphi0, double &alpha);
+  bool zoom(double dphi0, double alo, double plo, double dlo, double ahi, double phi_hi, double dhi, double &alpha);
+  bool backtrack(double dphi0, double &alpha);
+  double trial(double alpha);
+};
+
+double Lbfgs::dot(const std::vector<double> &a, const std::vector<double> &b)
+{
+  double s = 0.0, all = 0.0;
+  for (size_t k = 0; k < n; ++k) s += a[k] * b[k];
+  MPI_Allreduce(&s, &all, 1, MPI_DOUBLE, MPI_SUM, world);
+  return all;
+}
+
+// Layer blocks: the ranks' own layers when each rank owns whole, contiguous layers in rank
+// order (LAMMPS's z-decomposition, "processors 1 1 *": then no atom data moves), else an even split.
+void Lbfgs::setup_blocks()
+{
+  const int nf = fix->filaments(), nv = fix->layers();
+  blocks.nfil = nf;
+  blocks.nlayer = nv;
+  blocks.me = comm->me;
+  blocks.nprocs = comm->nprocs;
+  int mine[3] = {nv, -1, atom->nlocal};    // lowest, highest layer, atoms
+  for (int i = 0; i < atom->nlocal; ++i) {
+    const int l = (int) ((atom->tag[i] - 1) % nv);
+    mine[0] = std::min(mine[0], l);
+    mine[1] = std::max(mine[1], l);
+  }
+  std::vector<int> all(3 * comm->nprocs);
+  MPI_Allgather(mine, 3, MPI_INT, all.data(), 3, MPI_INT, world);
+  bool whole = true;
+  int next = 0;
+  blocks.start.assign(comm->nprocs + 1, 0);
+  for (int r = 0; r < comm->nprocs; ++r) {
+    const int lo = all[3 * r], hi = all[3 * r + 1] + 1, count = all[3 * r + 2];
+    if (count == 0) {
+      blocks.start[r + 1] = next;
+      continue;
+    }
+    whole = whole && lo == next && count == nf * (hi - lo);
+    next = hi;
+    blocks.start[r + 1] = next;
+  }
+  if (!whole || next != nv)
+    for (int r = 0; r <= comm->nprocs; ++r) blocks.start[r] = (int) ((long) nv * r / comm->nprocs);
+  n = blocks.size();
+}
+
+// LAMMPS's set-up of a minimisation: box, ghosts, neighbour and topology lists
+void Lbfgs::setup_system()
+{
+  update->setupflag = 1;
+  modify->setup_pre_exchange();
+  domain->pbc();
+  domain->reset_box();
+  comm->setup();
+  if (neighbor->style) neighbor->setup_bins();
+  comm->exchange();
+  if (atom->sortfreq > 0) atom->sort();
+  comm->borders();
+  domain->image_check();
+  domain->box_too_small_check();
+  modify->setup_pre_neighbor();
+  neighbor->build(1);
+  modify->setup_post_neighbor();
+  neighbor->ncalls = 0;
+  update->setupflag = 0;
+}
+
+// One evaluation of LAMMPS's forces at the atoms' positions (as Min::energy_force does);
+// `setup`: the first one, the fixes' min_setup (fix bundle/contact resets its windows)
+double Lbfgs::energy_forces(bool setup)
+{
+  const int eflag = 1, vflag = 0;
+  bool rebuilt = false;
+  if (setup) {
+    update->setupflag = 1;
+  } else if (neighbor->decide() == 0) {
+    comm->forward_comm();
+  } else {
+    if (modify->n_min_pre_exchange) modify->min_pre_exchange();
+    domain->pbc();
+    if (domain->box_change) {
+      domain->reset_box();
+      comm->setup();
+      if (neighbor->style) neighbor->setup_bins();
+    }
+    comm->exchange();
+    if (atom->sortfreq > 0 && update->ntimestep >= atom->nextsort) atom->sort();
+    comm->borders();
+    if (modify->n_min_pre_neighbor) modify->min_pre_neighbor();
+    neighbor->build(1);
+    if (modify->n_min_post_neighbor) modify->min_post_neighbor();
+    rebuilt = true;
+  }
+  update->eflag_global = update->ntimestep;
+  const size_t nall = (size_t) atom->nlocal + atom->nghost;
+  if (nall) memset(&atom->f[0][0], 0, 3 * nall * sizeof(double));
+  if (setup) modify->setup_pre_force(vflag);
+  else if (modify->n_min_pre_force) modify->min_pre_force(vflag);
+  if (force->pair && force->pair->compute_flag) force->pair->compute(eflag, vflag);
+  if (atom->molecular != Atom::ATOMIC) {
+    if (force->bond) force->bond->compute(eflag, vflag);
+    if (force->angle) force->angle->compute(eflag, vflag);
+    if (force->dihedral) force->dihedral->compute(eflag, vflag);
+    if (force->improper) force->improper->compute(eflag, vflag);
+  }
+  if (setup) modify->setup_pre_reverse(eflag, vflag);
+  else if (modify->n_min_pre_reverse) modify->min_pre_reverse(eflag, vflag);
+  if (force->newton) comm->reverse_comm();
+  if (setup) {
+    modify->setup(vflag);
+    update->setupflag = 0;
+  } else {
+    modify->min_post_force(vflag);
+  }
+  if (rebuilt && !map->build())
+    error->all(FLERR, "bundle/minimize: atom IDs do not follow the lmpbundle layout after re-neighbouring");
+  return pe->compute_scalar();
+}
+
+double Lbfgs::evaluate(const std::vector<double> &at, std::vector<double> &grad)
+{
+  map->to_atoms(at.data());
+  const double e = energy_forces(false);
+  map->gradient(grad.data());
+  ++neval;
+  return e;
+}
+
+void Lbfgs::precondition(const std::vector<double> &v, std::vector<double> &out)
+{
+  if (pre)
+    pre->apply(v.data(), out.data());
+  else
+    std::copy(v.begin(), v.begin() + n, out.begin());
+}
+
+// d = -H g for the stored pairs, H0 = gamma P^-1 (gamma = s.y / y.P^-1 y of the newest pair):
+// the two-loop recursion of Nocedal & Wright (algorithm 7.4) with its dot products taken from
+// the Gram matrices, so that P^-1 is applied once per iteration (to g; P^-1 y = z is stored)
+void Lbfgs::direction()
+{
+  const int m = set.memory;
+  std::vector<int> idx(stored);
+  for (int k = 0; k < stored; ++k) idx[k] = (newest - k + m) % m;    // newest first
+  std::vector<double> local(2 * stored, 0.0), ab(2 * stored, 0.0);
+  for (int k = 0; k < stored; ++k) {
+    const PairReal *s = S[idx[k]].data(), *y = Y[idx[k]].data();
+    double a = 0.0, b = 0.0;
+    for (size_t q = 0; q < n; ++q) {
+      a += s[q] * g[q];
+      b += y[q] * pg[q];
+    }
+    local[2 * k] = a;
+    local[2 * k + 1] = b;
+  }
+  if (stored) MPI_Allreduce(local.data(), ab.data(), 2 * stored, MPI_DOUBLE, MPI_SUM, world);
+  std::vector<double> alpha(stored), beta(stored);
+  for (int k = 0; k < stored; ++k) {
+    const int i = idx[k];
+    double sq = ab[2 * k];
+    for (int kk = 0; kk < k; ++kk) sq -= alpha[kk] * SY[i * m + idx[kk]];
+    alpha[k] = rho[i] * sq;
+  }
+  const double gamma = stored ? 1.0 / (rho[idx[0]] * YZ[idx[0] * m + idx[0]]) : 1.0;
+  for (int k = stored - 1; k >= 0; --k) {
+    const int i = idx[k];
+    double yq = ab[2 * k + 1];
+    for (int kk = 0; kk < stored; ++kk) yq -= alpha[kk] * YZ[i * m + idx[kk]];
+    double yr = gamma * yq;
+    for (int kk = k + 1; kk < stored; ++kk) yr += (alpha[kk] - beta[kk]) * SY[idx[kk] * m + i];
+    beta[k] = rho[i] * yr;
+  }
+  for (size_t q = 0; q < n; ++q) dir[q] = gamma * pg[q];
+  for (int k = 0; k < stored; ++k) {
+    const PairReal *s = S[idx[k]].data(), *z = Z[idx[k]].data();
+    const double cz = -gamma * alpha[k], cs = alpha[k] - beta[k];
+    for (size_t q = 0; q < n; ++q) dir[q] += cz * z[q] + cs * s[q];
+  }
+  for (size_t q = 0; q < n; ++q) dir[q] = -dir[q];
+}
+
+// the pair of the step just taken (x, g, pg: old; xt, gt, pgt: new), if its curvature is positive
+void Lbfgs::store_pair()
+{
+  double loc[3] = {0.0, 0.0, 0.0}, all[3];
+  for (size_t q = 0; q < n; ++q) {
+    const double s = xt[q] - x[q], y = gt[q] - g[q];
+    loc[0] += s * y;
+    loc[1] += s * s;
+    loc[2] += y * y;
+  }
+  MPI_Allreduce(loc, all, 3, MPI_DOUBLE, MPI_SUM, world);
+  if (!(all[0] > 1e-12 * std::sqrt(all[1]) * std::sqrt(all[2]))) return;    // kinks can break it
+  const int m = set.memory, k = (newest + 1) % m;
+  newest = k;
+  stored = std::min(stored + 1, m);
+  PairReal *s = S[k].data(), *y = Y[k].data(), *z = Z[k].data();
+  for (size_t q = 0; q < n; ++q) {
+    s[q] = (PairReal) (xt[q] - x[q]);
+    y[q] = (PairReal) (gt[q] - g[q]);
+    z[q] = (PairReal) (pgt[q] - pg[q]);
+  }
+  // SY[k][j], SY[j][k], YZ[k][j], YZ[j][k] for every stored j
+  std::vector<int> idx(stored);
+  for (int j = 0; j < stored; ++j) idx[j] = (k - j + m) % m;
+  std::vector<double> local(4 * stored, 0.0), gram(4 * stored, 0.0);
+  for (int j = 0; j < stored; ++j) {
+    const PairReal *sj = S[idx[j]].data(), *yj = Y[idx[j]].data(), *zj = Z[idx[j]].data();
+    double a = 0.0, b = 0.0, c = 0.0, d = 0.0;
+    for (size_t q = 0; q < n; ++q) {
+      a += (double) s[q] * yj[q];
+      b += (double) sj[q] * y[q];
+      c += (double) y[q] * zj[q];
+      d += (double) yj[q] * z[q];
+    }
+    local[4 * j] = a;
+    local[4 * j + 1] = b;
+    local[4 * j + 2] = c;
+    local[4 * j + 3] = d;
+  }
+  MPI_Allreduce(local.data(), gram.data(), 4 * stored, MPI_DOUBLE, MPI_SUM, world);
+  for (int j = 0; j < stored; ++j) {
+    SY[k * m + idx[j]] = gram[4 * j];
+    SY[idx[j] * m + k] = gram[4 * j + 1];
+    YZ[k * m + idx[j]] = gram[4 * j + 2];
+    YZ[idx[j] * m + k] = gram[4 * j + 3];
+  }
+  rho[k] = 1.0 / SY[k * m + k];
+}
+
+// E at x + alpha d (into xt, gt, Et); returns the slope gt.d
+double Lbfgs::trial(double alpha)
+{
+  for (size_t q = 0; q < n; ++q) xt[q] = x[q] + alpha * dir[q];
+  Et = evaluate(xt, gt);
+  return dot(gt, dir);
+}
+
+// A step with the strong Wolfe conditions (Nocedal & Wright, algorithm 3.5), evaluated last
+bool Lbfgs::wolfe(double dphi0, double &alpha)
+{
+  double aprev = 0.0, pprev = E, dprev = dphi0, a = 1.0;
+  for (int it = 0; it < kWolfeSteps; ++it) {
+    const double dphi = trial(a), phi = Et;
+    if (!std::isfinite(phi)) return false;
+    if (phi > E + kC1 * a * dphi0 || (it > 0 && phi >= pprev)) return zoom(dphi0, aprev, pprev, dprev, a, phi, dphi, alpha);
+    if (std::fabs(dphi) <= -kC2 * dphi0) {
+      alpha = a;
+      return true;
+    }
+    if (dphi >= 0.0) return zoom(dphi0, a, phi, dphi, aprev, pprev, dprev, alpha);
+    aprev = a;
+    pprev = phi;
+    dprev = dphi;
+    a *= 2.0;
+  }
+  return false;
+}
+
+// Algorithm 3.6: the bracket [lo, hi] shrinks around a strong-Wolfe step; trial steps at the
+// minimum of the cubic through both ends' values and slopes, bisection where that is unsafe
+bool Lbfgs::zoom(double dphi0, double alo, double plo, double dlo, double ahi, double phi_hi, double dhi, double &alpha)
+{
+  for (int it = 0; it < kZoomSteps; ++it) {
+    const double width = ahi - alo;
+    double a = 0.5 * (alo + ahi);
+    const double d1 = dlo + dhi - 3.0 * (plo - phi_hi) / (alo - ahi);
+    const double disc = d1 * d1 - dlo * dhi;
+    if (disc >= 0.0) {
+      const double d2 = (ahi > alo ? 1.0 : -1.0) * std::sqrt(disc);
+      const double denom = dhi - dlo + 2.0 * d2;
+      if (denom != 0.0) {
+        const double c = ahi - width * (dhi + d2 - d1) / denom;
+        const double lo = std::min(alo, ahi) + 0.1 * std::fabs(width), hi = std::max(alo, ahi) - 0.1 * std::fabs(width);
+        if (std::isfinite(c) && c >= lo && c <= hi) a = c;
+      }
+    }
+    const double dphi = trial(a), phi = Et;
+    if (!std::isfinite(phi)) return false;
+    if (phi > E + kC1 * a * dphi0 || phi >= plo) {
+      ahi = a;
+      phi_hi = phi;
+      dhi = dphi;
+    } else {
+      if (std::fabs(dphi) <= -kC2 * dphi0) {
+        alpha = a;
+        return true;
+      }
+      if (dphi * (ahi - alo) >= 0.0) {
+        ahi = alo;
+        phi_hi = plo;
+        dhi = dlo;
+      }
+      alo = a;
+      plo = phi;
+      dlo = dphi;
+    }
+  }
+  return false;
+}
+
+// The first of 1, 1/2, 1/4, ... with sufficient decrease: at a kink of E_coh the curvature
+// condition can fail for every step while the energy still decreases
+bool Lbfgs::backtrack(double dphi0, double &alpha)
+{
+  double a = 1.0;
+  for (int it = 0; it < kHalvings; ++it) {
+    trial(a);
+    if (Et <= E + kC1 * a * dphi0) {
+      alpha = a;
+      return true;
+    }
+    a *= 0.5;
+  }
+  return false;
+}
+
+void Lbfgs::run()
+{
+  pe = modify->get_compute_by_id("thermo_pe");
+  if (!pe) error->all(FLERR, "bundle/minimize: no thermo_pe compute");
+  setup_system();
+  setup_blocks();
+  map = std::make_unique<AtomMap>(lmp, blocks);
+  if (!map->build())
+    error->all(FLERR, "bundle/minimize: atom IDs do not follow the lmpbundle layout (ID = (filament - 1) N_v + "
+               "layer + 1 for N_f = {} filaments of N_v = {} layers)", blocks.nfil, blocks.nlayer);
+  double B = 0.0;
+  const double eps = fix->cohesion(), l0 = fix->spacing();
+  if (set.precondition) {
+    int dim = 0;
+    const bool known = force->angle && (utils::strmatch(force->angle_style, "^bundle/bend$") ||
+                                        utils::strmatch(force->angle_style, "^cosine$"));
+    auto *k = known ? (double *) force->angle->extract("k", dim) : nullptr;
+    if (!k || dim != 1)
+      error->all(FLERR, "bundle/minimize precondition straight: angle style {} is not one of lmpbundle's "
+                 "bending variants (allowed: bundle/bend, cosine; or precondition none)",
+                 force->angle ? force->angle_style : "none");
+    if (atom->nangletypes != 1)
+      error->all(FLERR, "bundle/minimize precondition straight: {} angle types (allowed: 1)", atom->nangletypes);
+    // bundle/bend: K = B; cosine: K = B / l0 (lmpbundle's two bending variants)
+    B = utils::strmatch(force->angle_style, "^bundle/bend") ? k[1] : k[1] * l0;
+    const double shift = set.shift > 0.0 ? set.shift : (eps > 0.0 ? 0.01 * eps : 0.01 * B / (l0 * l0 * l0));
+    if (!(shift > 0.0))
+      error->all(FLERR, "bundle/minimize: preconditioner shift = {} (allowed: > 0; set shift, or eps > 0)", shift);
+    try {
+      pre = std::make_unique<StraightBundlePreconditioner>(world, blocks, fix->neighbour_start(), fix->neighbour_list());
+    } catch (std::exception &e) {
+      error->all(FLERR, "bundle/minimize: {}", e.what());
+    }
+    pre->set_model(eps, B, l0, shift);
+  }
+  const int m = set.memory;
+  for (auto *v : {&x, &g, &pg, &xt, &gt, &pgt, &dir}) v->assign(n, 0.0);
+  S.assign(m, std::vector<PairReal>(n));
+  Y.assign(m, std::vector<PairReal>(n));
+  Z.assign(m, std::vector<PairReal>(n));
+  SY.assign((size_t) m * m, 0.0);
+  YZ.assign((size_t) m * m, 0.0);
+  rho.assign(m, 0.0);
+
+  // the start: positions from the atoms, the first evaluation with the fixes' set-up
+  map->positions(x.data());
+  E = energy_forces(true);
+  map->gradient(g.data());
+  neval = 1;
+  const double E0 = E;
+  double fn[2];
+  auto norms = [&](const std::vector<double> &v, double out[2]) {
+    double s = 0.0, mx = 0.0;
+    for (size_t q = 0; q < n; ++q) {
+      s += v[q] * v[q];
+      mx = std::max(mx, std::fabs(v[q]));
+    }
+    double r[2];
+    MPI_Allreduce(&s, &r[0], 1, MPI_DOUBLE, MPI_SUM, world);
+    MPI_Allreduce(&mx, &r[1], 1, MPI_DOUBLE, MPI_MAX, world);
+    out[0] = std::sqrt(r[0]);
+    out[1] = r[1];
+  };
+  norms(g, fn);
+  const double fnorm0 = fn[0], fmax0 = fn[1];
+  precondition(g, pg);
+
+  std::string stop;
+  bigint it = 0;
+  double Eprev = E, alpha = 0.0;
+  bool atoms_at_x = true;
+  if (fn[0] <= set.ftol) stop = "force tolerance";
+  const int every = output->thermo_every;
+  while (stop.empty()) {
+    if (it >= set.maxiter) { stop = "max iterations"; break; }
+    if (neval >= set.maxeval) { stop = "max force evaluations"; break; }
+    bool ok = false;
+    int attempt = 0;
+    for (; attempt < 3 && !ok; ++attempt) {
+      if (attempt > 0) stored = 0;    // start afresh along -P^-1 grad E
+      direction();
+      const double dphi0 = dot(g, dir);
+      if (!(dphi0 < 0.0)) continue;    // lost descent in the last bits
+      ok = attempt < 2 ? wolfe(dphi0, alpha) : backtrack(dphi0, alpha);
+      atoms_at_x = false;
+    }
+    if (!ok) { stop = "linesearch failed"; break; }
+    const bool backtracked = attempt == 3;
+    // the accepted step is the last evaluation: xt, gt, Et
+    precondition(gt, pgt);
+    store_pair();
+    x.swap(xt);
+    g.swap(gt);
+    pg.swap(pgt);
+    Eprev = E;
+    E = Et;
+    atoms_at_x = true;
+    ++it;
+    ++update->ntimestep;
+    norms(g, fn);
+    if (every > 0 && it % every == 0)
+      utils::logmesg(lmp, "  bundle/minimize: iteration {} E {:.15g} fnorm {:.6g} evaluations {}\n", it, E, fn[0], neval);
+    if (fn[0] <= set.ftol)
+      stop = "force tolerance";
+    else if (!backtracked && std::fabs(E - Eprev) <= set.etol * 0.5 * (std::fabs(E) + std::fabs(Eprev) + kEpsEnergy))
+      stop = "energy tolerance";
+  }
+  if (!atoms_at_x) {    // the atoms hold the last trial: put back the minimum (not counted)
+    map->to_atoms(x.data());
+    E = energy_forces(false);
+    map->gradient(g.data());
+  }
+  norms(g, fn);
+  update->eflag_global = update->ntimestep;    // the energies tallied last are those of the minimum
+  if (comm->me == 0)
+    utils::logmesg(lmp,
+                   "Minimization stats:\n"
+                   "  Stopping criterion = {}\n"
+                   "  Energy initial, next-to-last, final = \n"
+                   "    {:25.17g} {:25.17g} {:25.17g}\n"
+                   "  Search direction = preconditioned L-BFGS (bundle/minimize, memory {}, precondition {})\n"
+                   "  Iterations, force evaluations = {} {}\n\n"
+                   "  Force two-norm initial, final = {:.17g} {:.17g}\n"
+                   "  Force max component initial, final = {:.17g} {:.17g}\n"
+                   "  Final line search alpha = {:.17g}\n\n",
+                   stop, E0, Eprev, E, set.memory, pre ? "straight" : "none", it, neval, fnorm0, fn[0], fmax0,
+                   fn[1], alpha);
+}
+
+}    // namespace
+
+/* ---------------------------------------------------------------------- */
+
+void BundleMinimize::command(int narg, char **arg)
+{
+  if (narg < 4)
+    error->all(FLERR, "Illegal bundle/minimize command: bundle/minimize etol ftol maxiter maxeval "
+               "[memory M] [precondition straight|none] [shift S]");
+  if (domain->box_exist == 0) error->all(FLERR, "bundle/minimize command before simulation box is defined");
+  Lbfgs::Settings s;
+  s.etol = utils::numeric(FLERR, arg[0], false, lmp);
+  s.ftol = utils::numeric(FLERR, arg[1], false, lmp);
+  s.maxiter = utils::bnumeric(FLERR, arg[2], false, lmp);
+  s.maxeval = utils::bnumeric(FLERR, arg[3], false, lmp);
+  s.memory = 8;
+  s.precondition = true;
+  s.shift = 0.0;
+  if (!(s.etol >= 0.0 && s.etol < 1.0)) error->all(FLERR, "bundle/minimize: etol = {} (allowed: 0 <= etol < 1)", s.etol);
+  if (!(s.ftol >= 0.0)) error->all(FLERR, "bundle/minimize: ftol = {} (allowed: ftol >= 0)", s.ftol);
+  if (s.maxiter < 0) error->all(FLERR, "bundle/minimize: maxiter = {} (allowed: >= 0)", s.maxiter);
+  if (s.maxeval < 1) error->all(FLERR, "bundle/minimize: maxeval = {} (allowed: >= 1)", s.maxeval);
+  for (int iarg = 4; iarg < narg; iarg += 2) {
+    const std::string key = arg[iarg];
+    if (iarg + 1 >= narg) error->all(FLERR, "bundle/minimize: keyword {} needs a value", key);
+    if (key == "memory") {
+      s.memory = utils::inumeric(FLERR, arg[iarg + 1], false, lmp);
+      if (s.memory < 1 || s.memory > 100)
+        error->all(FLERR, "bundle/minimize: memory = {} (allowed: an integer 1 .. 100)", s.memory);
+    } else if (key == "precondition") {
+      const std::string v = arg[iarg + 1];
+      if (v != "straight" && v != "none")
+        error->all(FLERR, "bundle/minimize: precondition = {} (allowed: straight, none)", v);
+      s.precondition = v == "straight";
+    } else if (key == "shift") {
+      s.shift = utils::numeric(FLERR, arg[iarg + 1], false, lmp);
+      if (!(s.shift > 0.0)) error->all(FLERR, "bundle/minimize: shift = {} (allowed: > 0)", s.shift);
+    } else {
+      error->all(FLERR, "bundle/minimize: unknown keyword {} (allowed: memory, precondition, shift)", key);
+    }
+  }
+  auto fixes = modify->get_fix_by_style("^bundle/contact$");
+  if (fixes.size() != 1)
+    error->all(FLERR, "bundle/minimize needs exactly one fix bundle/contact (the bundle's layout), found {}",
+               fixes.size());
+  if (domain->triclinic) error->all(FLERR, "bundle/minimize: triclinic boxes are not supported");
+  if (force->kspace) error->all(FLERR, "bundle/minimize: kspace styles are not supported");
+  auto *fix = dynamic_cast<FixBundleContact *>(fixes[0]);
+  if (!fix) error->all(FLERR, "bundle/minimize: fix {} is not lmpbundle's bundle/contact", fixes[0]->id);
+
+  // LAMMPS's initialisation of styles, fixes, computes and neighbour lists (with whichflag 0:
+  // neither an integrator nor LAMMPS's own minimizer is set up), then the fixes see a
+  // minimisation (min_setup, min_post_force)
+  update->whichflag = 0;
+  update->nsteps = s.maxiter;
+  update->beginstep = update->firststep = update->ntimestep;
+  update->endstep = update->laststep = update->firststep + s.maxiter;
+  lmp->init();
+  update->whichflag = 2;
+  if (fix->spacing() <= 0.0) error->all(FLERR, "bundle/minimize: fix bundle/contact has no layer spacing");
+  Lbfgs(lmp, fix, s).run();
+  modify->post_run();
+  update->whichflag = 0;
+  update->firststep = update->laststep = 0;
+  update->beginstep = update->endstep = 0;
+}

@@ -1,0 +1,63 @@
+/* The straight bundle's Hessian as a preconditioner for bundle/minimize, on many ranks.
+
+   Around a straight bundle the energy's Hessian in the in-plane displacements is, for x and y
+   alike (docs/minimizers.md),
+
+       P = (eps / 2) G (x) I_v  +  (B / l0^3) I_f (x) D^T D  +  shift I,
+
+   G the graph Laplacian of the neighbour pairs (N_f x N_f), D the second difference along a
+   filament ((N_v - 2) x N_v). With G = U diag(lam) U^T, P^-1 g = U A_m^-1 U^T g where, for each
+   cross-section mode m, A_m = (eps/2 lam_m + shift) I + (B / l0^3) D^T D is pentadiagonal: two
+   matrix products (float32 BLAS, ranks split the layers) around N_f banded Cholesky solves
+   along the filaments (ranks split the modes; an all-to-all turns one split into the other).
+
+   Vectors live in layer blocks: rank r holds layers [start[r], start[r+1]) of every filament,
+   entry (f, l, c) at f * 2 n_r + (l - start[r]) * 2 + c, n_r its layer count, c = 0, 1 for x, y. */
+#ifndef LMPBUNDLE_BUNDLE_PRECONDITION_H
+#define LMPBUNDLE_BUNDLE_PRECONDITION_H
+
+#include <mpi.h>
+
+#include <cstddef>
+#include <vector>
+
+namespace LAMMPS_NS {
+
+struct LayerBlocks {
+  int nfil = 0, nlayer = 0, me = 0, nprocs = 1;
+  std::vector<int> start;    // nprocs + 1 layer boundaries
+  int first() const { return start[me]; }
+  int count(int rank) const { return start[rank + 1] - start[rank]; }
+  int count() const { return count(me); }
+  size_t size() const { return (size_t) nfil * 2 * count(); }
+};
+
+class StraightBundlePreconditioner {
+ public:
+  // nbr_start, nbr_list: the pair graph in CSR form (each pair in both rows)
+  StraightBundlePreconditioner(MPI_Comm world, const LayerBlocks &blocks, const std::vector<int> &nbr_start,
+                               const std::vector<int> &nbr_list);
+  // the stiffnesses (a new B along a sweep): factorises the banded systems
+  void set_model(double eps, double B, double l0, double shift);
+  // out = P^-1 g for vectors of this rank's layer block
+  void apply(const double *g, double *out);
+
+ private:
+  MPI_Comm world;
+  LayerBlocks blocks;
+  std::vector<int> mode_start;       // nprocs + 1: rank r solves modes [mode_start[r], mode_start[r+1])
+  std::vector<float> U;              // N_f x N_f row-major, U[f * N_f + m]: eigenvectors of G
+  std::vector<double> lam;           // eigenvalues of G (>= 0)
+  std::vector<double> M0, M1, M2;    // D^T D: diagonal, first and second superdiagonal
+  std::vector<double> d, l1, l2;     // per local mode, N_v each: 1 / L_ii, L_{i,i-1}, L_{i,i-2}
+  std::vector<float> gf, modes;      // N_f x 2 n (this block): g, then U^T g, then the solution
+  std::vector<float> sendbuf, recvbuf;
+  std::vector<double> pencil;        // local modes x N_v x 2: the banded solves' right-hand sides
+  std::vector<int> scount, sdispl, rcount, rdispl;
+  void to_pencils();
+  void from_pencils();
+};
+
+}    // namespace LAMMPS_NS
+
+#endif

@@ -1,0 +1,138 @@
+"""bundle/minimize (the plugin's preconditioned L-BFGS inside LAMMPS) against the Python L-BFGS,
+on one and two ranks, in decks, sessions and sweeps; its stop criteria and its errors."""
+
+import re
+
+import numpy as np
+import pytest
+
+from lmpbundle import reference
+from lmpbundle.bundle import apply_seed, extrude
+from lmpbundle.config import load_config
+from lmpbundle.crosssection import disclination
+from lmpbundle.decks import Minimizer
+from lmpbundle.lammps_io import read_bundle
+from lmpbundle.model import Model, bending_from_gamma
+from lmpbundle.runner import lammps_minimize
+from lmpbundle.session import LammpsSession
+from lmpbundle.storage import read_results
+from lmpbundle.sweep import execute
+
+
+def _seeded(defect="5", R=3.0, length_ratio=4.0, n=1, gamma=300.0):
+    b = apply_seed(extrude(disclination(R, defect), R, length_ratio, 0.2), R, n)
+    return b, Model(B=bending_from_gamma(gamma, 1.0, R, 0.2), eps=1.0, l0=0.2, bending="paper")
+
+
+@pytest.mark.parametrize("defect, R, n", [("5", 3.0, 1), ("7", 2.0, 2)])
+def test_same_minimum_as_the_python_lbfgs_on_one_and_two_ranks(tmp_path, defect, R, n):
+    b, m = _seeded(defect, R, n=n)
+    tight = dict(etol=1e-14, ftol=1e-9)
+    ref = lammps_minimize(b, m, tmp_path / "py", Minimizer("lbfgs", **tight))
+    assert ref.converged
+    for ranks in (1, 2):
+        rec = lammps_minimize(b, m, tmp_path / f"np{ranks}", Minimizer("bundle/lbfgs", **tight), ranks)
+        assert rec.converged and rec.stop_criterion in ("energy tolerance", "force tolerance")
+        assert rec.E_total == pytest.approx(ref.E_total, rel=1e-9)
+        assert rec.E_initial == pytest.approx(ref.E_initial, rel=1e-12)
+        # the record is the numpy reference's energy at the written minimum
+        xy = read_bundle(tmp_path / f"np{ranks}" / "minimum.data").xy
+        e = reference.energy(xy, b.pairs, m)
+        assert e.E_total == pytest.approx(rec.E_total, rel=1e-12)
+        assert np.linalg.norm(e.gradient) == pytest.approx(rec.fnorm, rel=1e-6, abs=1e-12)
+
+
+def _minimize_in_session(session, tmp_path, args):
+    log = tmp_path / "bm.log"
+    session.command(f"log {log}")
+    session.command(f"bundle/minimize {args}")
+    session.command("log none")
+    text = log.read_text()
+    it, ev = map(int, re.search(r"Iterations, force evaluations = (\d+) (\d+)", text).groups())
+    return re.search(r"Stopping criterion = (.+)", text).group(1).strip(), it, ev
+
+
+def test_stop_criteria_caps_and_the_preconditioner(tmp_path):
+    b, m = _seeded(length_ratio=4.0)
+    with LammpsSession(b, m, tmp_path) as s:
+        assert _minimize_in_session(s, tmp_path, "1e-12 1e-8 3 1000")[:2] == ("max iterations", 3)
+    with LammpsSession(b, m, tmp_path) as s:
+        stop, it, ev = _minimize_in_session(s, tmp_path, "1e-12 1e-8 1000 5")
+        assert stop == "max force evaluations" and ev >= 5
+    # the straight bundle's Hessian as preconditioner: the condition number ~ (L / l0)^4 is gone
+    with LammpsSession(b, m, tmp_path) as s:
+        stop, _, with_p = _minimize_in_session(s, tmp_path, "1e-10 1e-8 20000 20000")
+        E_p = s.lmp.get_thermo("pe")
+    with LammpsSession(b, m, tmp_path) as s:
+        stop_none, _, without = _minimize_in_session(s, tmp_path, "1e-10 1e-8 20000 20000 precondition none memory 8")
+        E_none = s.lmp.get_thermo("pe")
+    assert stop == "energy tolerance" and with_p < 500
+    assert without > 5 * with_p, (with_p, without)
+    assert E_none == pytest.approx(E_p, rel=1e-6) or stop_none != "energy tolerance"
+
+
+@pytest.mark.parametrize("args, message", [
+    ("1e-10 1e-8 100 100 memry 5", "unknown keyword memry"),
+    ("1e-10 1e-8 100 100 memory -3", "memory = -3"),
+    ("1e-10 1e-8 100 100 precondition diagonal", "precondition = diagonal"),
+    ("1e-10 1e-8 100 100 shift 0", "shift = 0"),
+    ("1.5 1e-8 100 100", "etol = 1.5"),
+    ("1e-10 1e-8 100", "Illegal bundle/minimize command"),
+])
+def test_bad_settings_are_lammps_errors_naming_the_keyword(tmp_path, args, message):
+    b, m = _seeded(R=2.0, length_ratio=2.0)
+    with LammpsSession(b, m, tmp_path) as s:
+        with pytest.raises(Exception, match=re.escape(message)):
+            s.command(f"bundle/minimize {args}")
+
+
+def test_a_preconditioner_on_a_system_it_does_not_fit(tmp_path):
+    b, m = _seeded(R=2.0, length_ratio=2.0)
+    with LammpsSession(b, m, tmp_path) as s:
+        s.command("angle_style harmonic")
+        s.command("angle_coeff 1 1.0 180.0")
+        with pytest.raises(Exception, match="angle style harmonic is not one of lmpbundle's bending variants"):
+            s.command("bundle/minimize 1e-10 1e-8 100 100")
+    with LammpsSession(b, m, tmp_path) as s:
+        s.command("unfix coh")
+        with pytest.raises(Exception, match="needs exactly one fix bundle/contact"):
+            s.command("bundle/minimize 1e-10 1e-8 100 100 precondition none")
+
+
+SWEEP = """
+name = "ranks"
+[bundle]
+defects = "5"
+R = 2.0
+length_ratio = 4.0
+l0 = 0.2
+[protocol]
+seeds = [1]
+[protocol.gamma]
+start = 1000.0
+stop = 100.0
+steps = 2
+spacing = "log"
+[minimizer]
+etol = 1e-13
+[resources]
+ranks_per_run = {ranks}
+"""
+
+
+def test_sweep_with_the_default_style_on_two_ranks(tmp_path):
+    out = {}
+    for ranks in (1, 2):
+        p = tmp_path / f"r{ranks}.toml"
+        p.write_text(SWEEP.format(ranks=ranks))
+        cfg = load_config(p)
+        assert cfg.minimizer.style == "bundle/lbfgs"
+        summary = execute(cfg, tmp_path / f"run{ranks}", quiet=True)
+        assert not summary.failed
+        out[ranks] = read_results(tmp_path / f"run{ranks}")["tasks"]["n1"]
+        assert "bundle/minimize" in (tmp_path / f"run{ranks}" / "tasks" / "n1" / "deck_0000.in").read_text()
+    assert out[1]["converged"].all() and out[2]["converged"].all()
+    # two ranks sum the forces in another order, so the paths part in the last bits; E_coh has
+    # kinks (a contact switching segment) where these minima sit, and a stop on the energy
+    # tolerance fixes E to ~1e-8 there (a tighter ftol ends in "linesearch failed" on both)
+    np.testing.assert_allclose(out[2]["E_total"], out[1]["E_total"], rtol=1e-7)
