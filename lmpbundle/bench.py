@@ -253,6 +253,38 @@ def read_lammps_minimum(workdir: Path, b: Bundle, style: str) -> dict:
                       "evals": rows[:, 0] * stats["evaluations"] / max(stats["iterations"], 1)}}
 
 
+_BUNDLE_PROGRESS = re.compile(r"\s+bundle/minimize: iteration (\d+) E (\S+) fnorm \S+ evaluations (\d+) time (\S+)")
+
+
+def _bundle_minimum(b: Bundle, m: Model, workdir: Path, minimizer: Minimizer, ranks: int = 1) -> dict:
+    """The plugin's ``bundle/minimize`` (minimizer style ``bundle/lbfgs``) on ``ranks`` ranks, a
+    progress line per iteration (``thermo 1``); ``loop_s`` is the command's own wall time."""
+    workdir.mkdir(parents=True, exist_ok=True)
+    data, topo = write_bundle(b, workdir / "start.data")
+    deck = render_deck(data_file=data.name, topology_file=topo.name, model=m, comm_cutoff=communication_cutoff(b),
+                       mode="energy", title=f"benchmark: time to minimum, bundle/lbfgs on {ranks} ranks")
+    deck += (f"thermo 1\nreset_timestep 0\nbundle/minimize {minimizer.etol!r} {minimizer.ftol!r} {minimizer.maxiter} "
+             f"{minimizer.maxeval}\n"
+             "write_dump all custom minimum.dump id mol type x y z modify sort id format float %.17g\n")
+    (workdir / "min.in").write_text(deck)
+    cmd = lammps_command(ranks) + ["-in", "min.in", "-log", "min.log", "-screen", "none", "-nocite"]
+    t = time.perf_counter()
+    _run_measured(cmd, workdir, lammps_environment())
+    wall = time.perf_counter() - t
+    log = (workdir / "min.log").read_text()
+    stats = parse_minimization(log)
+    rows = np.array([[float(v) for v in mt.groups()] for mt in map(_BUNDLE_PROGRESS.match, log.splitlines()) if mt])
+    loop = float(re.search(r"Loop time of (\S+) on", log[log.rindex("Minimization stats:"):]).group(1))
+    _, pos = read_dump_positions(workdir / "minimum.dump")
+    xy = pos[:, :2].reshape(b.xy.shape)
+    E = float(reference.energy(xy, b.pairs, m).E_total)
+    return {"method": f"lmpbundle bundle/lbfgs ({ranks} rank{'s' if ranks > 1 else ''})", "E": E,
+            "iterations": stats["iterations"], "evaluations": stats["evaluations"], "wall_s": wall, "loop_s": loop,
+            "ranks": ranks, "ms_per_eval": 1e3 * loop / stats["evaluations"], "stop_criterion": stats["stop_criterion"],
+            "mean_tilt": mean_tilt(xy, b.l0), "xy": xy,
+            "trace": {"iteration": rows[:, 0], "E": rows[:, 1], "time": rows[:, 3], "evals": rows[:, 2]}}
+
+
 def _reference_function(b: Bundle, m: Model):
     def fun(x):
         e = reference.energy(x.reshape(b.xy.shape), b.pairs, m)
@@ -313,15 +345,19 @@ def _lbfgs_minimum(b: Bundle, m: Model, minimizer: Minimizer, fun, method: str) 
 
 def time_to_minimum(case: Case, workdir: Path, styles=("cg", "fire", "hftn"), scipy: bool = True,
                     minimizer: Minimizer | None = None, rel_energy: float = 1e-6,
-                    scipy_wall_s: float | None = None, scipy_plugin: bool = True, lbfgs_arms: bool = True) -> dict:
+                    scipy_wall_s: float | None = None, scipy_plugin: bool = True, lbfgs_arms: bool = True,
+                    bundle_ranks: tuple[int, ...] = (1, 2), reference_arms: bool = True) -> dict:
     """Each method from the same seed; evaluations and time to within ``rel_energy`` of the
-    lowest energy any of them found (module docstring): LAMMPS ``styles``; lmpbundle's
-    preconditioned L-BFGS on the plugin and on the reference (``lbfgs_arms``); scipy L-BFGS-B
-    on the plugin (``scipy_plugin``) and on the reference (``scipy``). ``scipy_wall_s`` caps the
-    wall time of each scipy arm."""
+    lowest energy any of them found (module docstring): the plugin's bundle/minimize on
+    ``bundle_ranks`` (the default minimiser; its ms per evaluation against the plugin's own
+    evaluation under ``minimizer``); LAMMPS ``styles``; lmpbundle's preconditioned L-BFGS in
+    Python on the plugin (``lbfgs_arms``) and on the reference (``lbfgs_arms`` and
+    ``reference_arms``); scipy L-BFGS-B on the plugin (``scipy_plugin``) and on the reference
+    (``scipy`` and ``reference_arms``). ``scipy_wall_s`` caps the wall time of each scipy arm."""
     minimizer = minimizer or ttm_minimizer()
     b, m = case.build()
-    runs = [_lammps_minimum(b, m, s, workdir / f"min_{s}", minimizer) for s in styles]
+    bundle_runs = [_bundle_minimum(b, m, workdir / f"min_bundle_np{r}", minimizer, r) for r in bundle_ranks]
+    runs = list(bundle_runs) + [_lammps_minimum(b, m, s, workdir / f"min_{s}", minimizer) for s in styles]
     if lbfgs_arms or scipy_plugin:
         with LammpsSession(b, m, workdir / "session") as session:
             if lbfgs_arms:
@@ -331,12 +367,25 @@ def time_to_minimum(case: Case, workdir: Path, styles=("cg", "fire", "hftn"), sc
                 session.reset()
                 runs.append(_scipy_minimum(b, m, minimizer, max_wall_s=scipy_wall_s, fun=session.energy_gradient,
                                            method="scipy L-BFGS-B (plugin)"))
-    if lbfgs_arms:
+    if lbfgs_arms and reference_arms:
         runs.append(_lbfgs_minimum(b, m, minimizer, _reference_function(b, m), "lmpbundle L-BFGS (reference)"))
-    if scipy:
+    if scipy and reference_arms:
         runs.append(_scipy_minimum(b, m, minimizer, max_wall_s=scipy_wall_s))
-    return {"case": case.__dict__, "vertices": b.n_filaments * b.n_layers, "minimizer": minimizer.__dict__,
-            **compare_runs(runs, rel_energy)}
+    out = {"case": case.__dict__, "vertices": b.n_filaments * b.n_layers, "settings": minimizer.__dict__}
+    if bundle_runs:
+        # the default minimiser per evaluation against the plugin's own evaluation at the same
+        # minimum (the cost of a contact search depends on the tilt), measured in this run
+        one = bundle_runs[0]
+        at_min = best_plugin_evals(b.with_xy(one.pop("xy")), m, workdir / "plugin_at_minimum", steps=50, repeats=3,
+                                   ranks=(1,))[1]["ms_per_eval"]
+        out["minimizer"] = {"style": "bundle/lbfgs", "ms_per_eval": one["ms_per_eval"], "evaluations": one["evaluations"],
+                            "plugin_ms_per_eval_at_minimum": at_min, "ratio_to_plugin": one["ms_per_eval"] / at_min}
+        for r in bundle_runs[1:]:
+            r.pop("xy")
+            out["minimizer"][f"ranks_{r['ranks']}"] = {"ms_per_eval": r["ms_per_eval"], "evaluations": r["evaluations"],
+                                                      "speedup_per_eval": one["ms_per_eval"] / r["ms_per_eval"],
+                                                      "E_difference": r["E"] - one["E"]}
+    return {**out, **compare_runs(runs, rel_energy)}
 
 
 def ttm_minimizer(maxiter: int = 30000, maxeval: int = 60000) -> Minimizer:
@@ -382,10 +431,12 @@ def analysis_benchmark(size: str) -> dict:
 
 
 def run(size: str, workdir: Path | None = None, minimize: bool = False, scale: bool = False,
-        minimizer: Minimizer | None = None, scipy_wall_s: float | None = None) -> dict:
+        minimizer: Minimizer | None = None, scipy_wall_s: float | None = None, all_methods: bool = False) -> dict:
     """The benchmarks of ``lmpbundle bench``: force evaluation at ``size``, optionally the
     time-to-minimum cases (5-fold at gamma = 100 of that size, a 7-fold R = size, L/R = 2 at
-    gamma = 3000) and the scaling series."""
+    gamma = 3000: the default minimiser on 1 and 2 ranks and the Python L-BFGS; with
+    ``all_methods`` also LAMMPS cg, fire, hftn, scipy and the numpy reference arms) and the
+    scaling series."""
     with tempfile.TemporaryDirectory(prefix="lmpbundle-bench-") as tmp:
         w = Path(workdir) if workdir is not None else Path(tmp)
         out = force_benchmark(size, w / f"force_{size}")
@@ -393,8 +444,10 @@ def run(size: str, workdir: Path | None = None, minimize: bool = False, scale: b
         if scale:
             out["scaling"] = scaling(w / "scaling")
         if minimize:
+            arms = {} if all_methods else dict(styles=(), scipy=False, scipy_plugin=False, reference_arms=False)
             out["time_to_minimum"] = [time_to_minimum(c, w / f"ttm_{name}_{size}", minimizer=minimizer,
-                                                      scipy_wall_s=scipy_wall_s) for name, c in ttm_cases(size).items()]
+                                                      scipy_wall_s=scipy_wall_s, **arms)
+                                      for name, c in ttm_cases(size).items()]
     return out
 
 
@@ -456,6 +509,14 @@ def ttm_markdown(t: dict) -> str:
         lines.append(f"| {r['method']} | {r['E']:.10g} | {r['evaluations']} | {r['wall_s']:.1f} | {ec} | {tt} | {ts} | "
                      f"{r['tilt_difference_deg']:.2g} | {r['stop_criterion']} |")
     lines += ["", f"Fastest to the target: {t['fastest']}."]
+    if "minimizer" in t:
+        mz = t["minimizer"]
+        line = (f"Default minimiser (bundle/lbfgs): {mz['ms_per_eval']:.2f} ms per evaluation over {mz['evaluations']} "
+                f"evaluations, {mz['ratio_to_plugin']:.2f}x the plugin's own evaluation at the minimum "
+                f"({mz['plugin_ms_per_eval_at_minimum']:.2f} ms)")
+        if "ranks_2" in mz:
+            line += f"; on 2 ranks {mz['ranks_2']['ms_per_eval']:.2f} ms ({mz['ranks_2']['speedup_per_eval']:.2f}x)"
+        lines += ["", line + "."]
     return "\n".join(lines)
 
 

@@ -376,7 +376,10 @@ def view(path, task, step, colour, trim, output):
 @click.option("--size", type=click.Choice(["small", "medium", "paper"]), default="small", show_default=True,
               help="5-fold bundle, L/R = 8, l0 = 0.2, R = 5 / 7 / 10.")
 @click.option("--minimize", "with_minimize", is_flag=True,
-              help="Also time LAMMPS cg, fire, hftn, lmpbundle's L-BFGS and scipy L-BFGS-B to a minimum (5-fold gamma = 100, 7-fold gamma = 3000).")
+              help="Also time the default minimiser (bundle/lbfgs, 1 and 2 ranks) and the Python L-BFGS to a minimum "
+                   "(5-fold gamma = 100, 7-fold gamma = 3000).")
+@click.option("--all-methods", is_flag=True,
+              help="With --minimize: also LAMMPS cg, fire, hftn, scipy L-BFGS-B and the numpy-reference arms (hours at paper size).")
 @click.option("--maxiter", type=click.IntRange(min=1), default=30000, show_default=True,
               help="With --minimize: iteration cap of every method.")
 @click.option("--maxeval", type=click.IntRange(min=1), default=60000, show_default=True,
@@ -387,13 +390,13 @@ def view(path, task, step, colour, trim, output):
 @click.option("--workdir", type=click.Path(path_type=Path), default=None, help="Keep the benchmark's files here.")
 @click.option("--markdown", "md_path", type=click.Path(path_type=Path), default=None, help="Also write the table here.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
-def bench(size, with_minimize, maxiter, maxeval, scipy_wall, scaling, workdir, md_path, as_json):
+def bench(size, with_minimize, all_methods, maxiter, maxeval, scipy_wall, scaling, workdir, md_path, as_json):
     """Force evaluation (plugin, fix external + numpy, numpy reference), MPI 1 vs 2 ranks, peak
     memory; optionally time to a minimum and scaling. All measured in this one call."""
     from .bench import markdown, run, ttm_minimizer
 
     result = run(size, workdir, minimize=with_minimize, scale=scaling, minimizer=ttm_minimizer(maxiter, maxeval),
-                 scipy_wall_s=scipy_wall)
+                 scipy_wall_s=scipy_wall, all_methods=all_methods)
     if md_path is not None:
         md_path.write_text(markdown(result))
     click.echo(json.dumps(result, indent=None if as_json else 2) if as_json else markdown(result))

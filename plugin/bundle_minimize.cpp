@@ -16,6 +16,7 @@
 #include "neighbor.h"
 #include "output.h"
 #include "pair.h"
+#include "platform.h"
 #include "update.h"
 
 #include <algorithm>
@@ -542,6 +543,7 @@ bool Lbfgs::backtrack(double dphi0, double &alpha)
 
 void Lbfgs::run()
 {
+  const double t0 = platform::walltime();
   pe = modify->get_compute_by_id("thermo_pe");
   if (!pe) error->all(FLERR, "bundle/minimize: no thermo_pe compute");
   setup_system();
@@ -641,7 +643,8 @@ void Lbfgs::run()
     ++update->ntimestep;
     norms(g, fn);
     if (every > 0 && it % every == 0)
-      utils::logmesg(lmp, "  bundle/minimize: iteration {} E {:.15g} fnorm {:.6g} evaluations {}\n", it, E, fn[0], neval);
+      utils::logmesg(lmp, "  bundle/minimize: iteration {} E {:.17g} fnorm {:.6g} evaluations {} time {:.6f}\n", it, E,
+                     fn[0], neval, platform::walltime() - t0);
     if (fn[0] <= set.ftol)
       stop = "force tolerance";
     else if (!backtracked && std::fabs(E - Eprev) <= set.etol * 0.5 * (std::fabs(E) + std::fabs(Eprev) + kEpsEnergy))
@@ -664,9 +667,10 @@ void Lbfgs::run()
                    "  Iterations, force evaluations = {} {}\n\n"
                    "  Force two-norm initial, final = {:.17g} {:.17g}\n"
                    "  Force max component initial, final = {:.17g} {:.17g}\n"
-                   "  Final line search alpha = {:.17g}\n\n",
+                   "  Final line search alpha = {:.17g}\n\n"
+                   "Loop time of {:.6g} on {} procs for {} steps with {} atoms\n\n",
                    stop, E0, Eprev, E, set.memory, pre ? "straight" : "none", it, neval, fnorm0, fn[0], fmax0,
-                   fn[1], alpha);
+                   fn[1], alpha, platform::walltime() - t0, comm->nprocs, it, atom->natoms);
 }
 
 }    // namespace

@@ -42,6 +42,14 @@ def test_time_to_minimum_methods_agree_on_the_minimum(tmp_path):
     # the same L-BFGS on the plugin's energy and forces lands on the same minimum, and so does
     # the preconditioned L-BFGS on either
     assert by["scipy L-BFGS-B (plugin)"]["E"] == pytest.approx(e_scipy, rel=1e-6)
+    # the plugin's bundle/minimize (the default minimiser) on 1 and 2 ranks, its cost per evaluation
+    for ranks in ("1 rank", "2 ranks"):
+        ours = by[f"lmpbundle bundle/lbfgs ({ranks})"]
+        assert ours["E"] == pytest.approx(e_scipy, rel=1e-6) and ours["stop_criterion"] == "energy tolerance"
+    mz = r["minimizer"]
+    assert mz["evaluations"] == by["lmpbundle bundle/lbfgs (1 rank)"]["evaluations"] and mz["ms_per_eval"] > 0
+    assert mz["ratio_to_plugin"] == pytest.approx(mz["ms_per_eval"] / mz["plugin_ms_per_eval_at_minimum"])
+    assert abs(mz["ranks_2"]["E_difference"]) <= 1e-6 * abs(e_scipy)
     for engine in ("plugin", "reference"):
         ours = by[f"lmpbundle L-BFGS ({engine})"]
         assert ours["E"] == pytest.approx(e_scipy, rel=1e-6) and ours["stop_criterion"] == "energy tolerance"
