@@ -188,7 +188,7 @@ class Lbfgs : protected Pointers {
     double etol, ftol;
     bigint maxiter, maxeval;
     int memory;
-    bool precondition;
+    bool precondition, tilted;    // P^-1 of the straight or tilted bundle, or none
     double shift;    // <= 0: the default
   };
 
@@ -552,6 +552,7 @@ void Lbfgs::run()
   if (!map->build())
     error->all(FLERR, "bundle/minimize: atom IDs do not follow the lmpbundle layout (ID = (filament - 1) N_v + "
                "layer + 1 for N_f = {} filaments of N_v = {} layers)", blocks.nfil, blocks.nlayer);
+  for (auto *v : {&x, &g, &pg, &xt, &gt, &pgt, &dir}) v->assign(n, 0.0);
   double B = 0.0;
   const double eps = fix->cohesion(), l0 = fix->spacing();
   if (set.precondition) {
@@ -560,25 +561,41 @@ void Lbfgs::run()
                                         utils::strmatch(force->angle_style, "^cosine$"));
     auto *k = known ? (double *) force->angle->extract("k", dim) : nullptr;
     if (!k || dim != 1)
-      error->all(FLERR, "bundle/minimize precondition straight: angle style {} is not one of lmpbundle's "
+      error->all(FLERR, "bundle/minimize precondition: angle style {} is not one of lmpbundle's "
                  "bending variants (allowed: bundle/bend, cosine; or precondition none)",
                  force->angle ? force->angle_style : "none");
     if (atom->nangletypes != 1)
-      error->all(FLERR, "bundle/minimize precondition straight: {} angle types (allowed: 1)", atom->nangletypes);
+      error->all(FLERR, "bundle/minimize precondition: {} angle types (allowed: 1)", atom->nangletypes);
     // bundle/bend: K = B; cosine: K = B / l0 (lmpbundle's two bending variants)
     B = utils::strmatch(force->angle_style, "^bundle/bend") ? k[1] : k[1] * l0;
     const double shift = set.shift > 0.0 ? set.shift : (eps > 0.0 ? 0.01 * eps : 0.01 * B / (l0 * l0 * l0));
     if (!(shift > 0.0))
       error->all(FLERR, "bundle/minimize: preconditioner shift = {} (allowed: > 0; set shift, or eps > 0)", shift);
+    std::vector<double> weight(blocks.nfil, 1.0);
+    if (set.tilted) {    // C = (1 + t_f^2)^(-3/2), t_f the rms slope of filament f's segments at the start
+      map->positions(x.data());
+      const int nl = blocks.count();
+      std::vector<double> loc(2 * blocks.nfil, 0.0), all(2 * blocks.nfil, 0.0);
+      for (int f = 0; f < blocks.nfil; ++f)
+        for (int l = 0; l + 1 < nl; ++l) {
+          const double *a = &x[(size_t) f * 2 * nl + 2 * l];
+          const double dx = a[2] - a[0], dy = a[3] - a[1];
+          loc[2 * f] += (dx * dx + dy * dy) / (l0 * l0);
+          loc[2 * f + 1] += 1.0;
+        }
+      MPI_Allreduce(loc.data(), all.data(), 2 * blocks.nfil, MPI_DOUBLE, MPI_SUM, world);
+      for (int f = 0; f < blocks.nfil; ++f)
+        if (all[2 * f + 1] > 0.0) weight[f] = std::pow(1.0 + all[2 * f] / all[2 * f + 1], -1.5);
+    }
     try {
-      pre = std::make_unique<StraightBundlePreconditioner>(world, blocks, fix->neighbour_start(), fix->neighbour_list());
+      pre = std::make_unique<StraightBundlePreconditioner>(world, blocks, fix->neighbour_start(), fix->neighbour_list(),
+                                                           weight, eps, shift);
     } catch (std::exception &e) {
       error->all(FLERR, "bundle/minimize: {}", e.what());
     }
-    pre->set_model(eps, B, l0, shift);
+    pre->set_bending(B, l0);
   }
   const int m = set.memory;
-  for (auto *v : {&x, &g, &pg, &xt, &gt, &pgt, &dir}) v->assign(n, 0.0);
   S.assign(m, std::vector<PairReal>(n));
   Y.assign(m, std::vector<PairReal>(n));
   Z.assign(m, std::vector<PairReal>(n));
@@ -669,7 +686,7 @@ void Lbfgs::run()
                    "  Force max component initial, final = {:.17g} {:.17g}\n"
                    "  Final line search alpha = {:.17g}\n\n"
                    "Loop time of {:.6g} on {} procs for {} steps with {} atoms\n\n",
-                   stop, E0, Eprev, E, set.memory, pre ? "straight" : "none", it, neval, fnorm0, fn[0], fmax0,
+                   stop, E0, Eprev, E, set.memory, !pre ? "none" : set.tilted ? "tilted" : "straight", it, neval, fnorm0, fn[0], fmax0,
                    fn[1], alpha, platform::walltime() - t0, comm->nprocs, it, atom->natoms);
 }
 
@@ -681,7 +698,7 @@ void BundleMinimize::command(int narg, char **arg)
 {
   if (narg < 4)
     error->all(FLERR, "Illegal bundle/minimize command: bundle/minimize etol ftol maxiter maxeval "
-               "[memory M] [precondition straight|none] [shift S]");
+               "[memory M] [precondition tilted|straight|none] [shift S]");
   if (domain->box_exist == 0) error->all(FLERR, "bundle/minimize command before simulation box is defined");
   Lbfgs::Settings s;
   s.etol = utils::numeric(FLERR, arg[0], false, lmp);
@@ -690,6 +707,7 @@ void BundleMinimize::command(int narg, char **arg)
   s.maxeval = utils::bnumeric(FLERR, arg[3], false, lmp);
   s.memory = 8;
   s.precondition = true;
+  s.tilted = true;
   s.shift = 0.0;
   if (!(s.etol >= 0.0 && s.etol < 1.0)) error->all(FLERR, "bundle/minimize: etol = {} (allowed: 0 <= etol < 1)", s.etol);
   if (!(s.ftol >= 0.0)) error->all(FLERR, "bundle/minimize: ftol = {} (allowed: ftol >= 0)", s.ftol);
@@ -704,9 +722,10 @@ void BundleMinimize::command(int narg, char **arg)
         error->all(FLERR, "bundle/minimize: memory = {} (allowed: an integer 1 .. 100)", s.memory);
     } else if (key == "precondition") {
       const std::string v = arg[iarg + 1];
-      if (v != "straight" && v != "none")
-        error->all(FLERR, "bundle/minimize: precondition = {} (allowed: straight, none)", v);
-      s.precondition = v == "straight";
+      if (v != "tilted" && v != "straight" && v != "none")
+        error->all(FLERR, "bundle/minimize: precondition = {} (allowed: tilted, straight, none)", v);
+      s.precondition = v != "none";
+      s.tilted = v == "tilted";
     } else if (key == "shift") {
       s.shift = utils::numeric(FLERR, arg[iarg + 1], false, lmp);
       if (!(s.shift > 0.0)) error->all(FLERR, "bundle/minimize: shift = {} (allowed: > 0)", s.shift);

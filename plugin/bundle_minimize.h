@@ -1,6 +1,6 @@
 /* bundle/minimize: lmpbundle's preconditioned L-BFGS as a LAMMPS command, on any number of ranks.
 
-   bundle/minimize etol ftol maxiter maxeval [memory M] [precondition straight|none] [shift S]
+   bundle/minimize etol ftol maxiter maxeval [memory M] [precondition tilted|straight|none] [shift S]
 
    Minimises the potential energy over the in-plane positions (x, y) of every atom of a bundle
    set up with fix bundle/contact (z is left alone: the fixed layers), with LAMMPS's own force

@@ -13,28 +13,37 @@ using namespace LAMMPS_NS;
 
 StraightBundlePreconditioner::StraightBundlePreconditioner(MPI_Comm world_, const LayerBlocks &blocks_,
                                                            const std::vector<int> &nbr_start,
-                                                           const std::vector<int> &nbr_list) :
+                                                           const std::vector<int> &nbr_list,
+                                                           const std::vector<double> &weight, double eps,
+                                                           double shift) :
     world(world_), blocks(blocks_)
 {
   const int nf = blocks.nfil, nv = blocks.nlayer, np = blocks.nprocs;
   // OpenBLAS's idle threads would spin on the cores the ranks compute on
   scipy_openblas_set_num_threads(1);
 
-  // G = U diag(lam) U^T (every rank the same: the same input on the same library)
-  std::vector<double> G((size_t) nf * nf, 0.0), w(nf);
-  for (int i = 0; i < nf; ++i)
+  // H = (eps/2) C^-1/2 G C^-1/2 + shift C^-1 = U diag(mu) U^T (every rank the same: the same
+  // input on the same library)
+  std::vector<double> H((size_t) nf * nf, 0.0), w(nf), cis(nf);
+  for (int i = 0; i < nf; ++i) cis[i] = 1.0 / std::sqrt(weight[i]);
+  for (int i = 0; i < nf; ++i) {
     for (int k = nbr_start[i]; k < nbr_start[i + 1]; ++k) {
-      G[(size_t) i * nf + nbr_list[k]] -= 1.0;
-      G[(size_t) i * nf + i] += 1.0;
+      const int j = nbr_list[k];
+      H[(size_t) i * nf + j] -= 0.5 * eps * cis[i] * cis[j];
+      H[(size_t) i * nf + i] += 0.5 * eps * cis[i] * cis[i];
     }
+    H[(size_t) i * nf + i] += shift * cis[i] * cis[i];
+  }
   if (nf > 0) {
-    const lapack_int info = scipy_LAPACKE_dsyevd(LAPACK_ROW_MAJOR, 'V', 'U', nf, G.data(), nf, w.data());
+    const lapack_int info = scipy_LAPACKE_dsyevd(LAPACK_ROW_MAJOR, 'V', 'U', nf, H.data(), nf, w.data());
     if (info != 0) throw std::runtime_error("eigendecomposition of the pair graph failed (dsyevd info " +
                                             std::to_string(info) + ")");
   }
-  U.assign(G.begin(), G.end());
-  lam.resize(nf);
-  for (int m = 0; m < nf; ++m) lam[m] = std::max(w[m], 0.0);
+  U.assign(H.begin(), H.end());
+  mu.resize(nf);
+  for (int m = 0; m < nf; ++m) mu[m] = std::max(w[m], 0.5 * shift * *std::min_element(cis.begin(), cis.end()) *
+                                                          *std::min_element(cis.begin(), cis.end()));
+  scale.assign(cis.begin(), cis.end());
 
   // D^T D, D the second difference: rows k = 0 .. N_v - 3 hold (1, -2, 1) at k, k + 1, k + 2
   M0.assign(nv, 0.0);
@@ -72,16 +81,16 @@ StraightBundlePreconditioner::StraightBundlePreconditioner(MPI_Comm world_, cons
   recvbuf.assign(std::max<size_t>(blocks.size(), (size_t) displ), 0.0f);
 }
 
-void StraightBundlePreconditioner::set_model(double eps, double B, double l0, double shift)
+void StraightBundlePreconditioner::set_bending(double B, double l0)
 {
   const int nv = blocks.nlayer, m0 = mode_start[blocks.me], nm = mode_start[blocks.me + 1] - m0;
   const double b = B / (l0 * l0 * l0);
   d.assign((size_t) nm * nv, 0.0);
   l1.assign((size_t) nm * nv, 0.0);
   l2.assign((size_t) nm * nv, 0.0);
-  // banded Cholesky A_m = L L^T of A_m = (eps/2 lam_m + shift) I + b D^T D
+  // banded Cholesky A_m = L L^T of A_m = mu_m I + b D^T D
   for (int q = 0; q < nm; ++q) {
-    const double c = 0.5 * eps * lam[m0 + q] + shift;
+    const double c = mu[m0 + q];
     double *dq = &d[(size_t) q * nv], *a1 = &l1[(size_t) q * nv], *a2 = &l2[(size_t) q * nv];
     for (int i = 0; i < nv; ++i) {
       a2[i] = i >= 2 ? b * M2[i - 2] * dq[i - 2] : 0.0;
@@ -128,8 +137,8 @@ void StraightBundlePreconditioner::apply(const double *g, double *out)
 {
   const int nf = blocks.nfil, nv = blocks.nlayer, n2 = 2 * blocks.count();
   const int nm = mode_start[blocks.me + 1] - mode_start[blocks.me];
-  const size_t size = blocks.size();
-  for (size_t k = 0; k < size; ++k) gf[k] = (float) g[k];
+  for (int f = 0; f < nf; ++f)    // C^-1/2
+    for (int j = 0; j < n2; ++j) gf[(size_t) f * n2 + j] = (float) g[(size_t) f * n2 + j] * scale[f];
   if (n2 > 0)    // modes = U^T g
     scipy_cblas_sgemm(CblasRowMajor, CblasTrans, CblasNoTrans, nf, n2, nf, 1.0f, U.data(), nf, gf.data(), n2,
                       0.0f, modes.data(), n2);
@@ -156,5 +165,6 @@ void StraightBundlePreconditioner::apply(const double *g, double *out)
   if (n2 > 0)    // g = U modes
     scipy_cblas_sgemm(CblasRowMajor, CblasNoTrans, CblasNoTrans, nf, n2, nf, 1.0f, U.data(), nf, modes.data(), n2,
                       0.0f, gf.data(), n2);
-  for (size_t k = 0; k < size; ++k) out[k] = (double) gf[k];
+  for (int f = 0; f < nf; ++f)
+    for (int j = 0; j < n2; ++j) out[(size_t) f * n2 + j] = (double) (gf[(size_t) f * n2 + j] * scale[f]);
 }

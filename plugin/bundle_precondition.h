@@ -1,15 +1,20 @@
-/* The straight bundle's Hessian as a preconditioner for bundle/minimize, on many ranks.
+/* The bundle's Hessian as a preconditioner for bundle/minimize, on many ranks.
 
    Around a straight bundle the energy's Hessian in the in-plane displacements is, for x and y
    alike (docs/minimizers.md),
 
-       P = (eps / 2) G (x) I_v  +  (B / l0^3) I_f (x) D^T D  +  shift I,
+       P = (eps / 2) G (x) I_v  +  (B / l0^3) C (x) D^T D  +  shift I,
 
    G the graph Laplacian of the neighbour pairs (N_f x N_f), D the second difference along a
-   filament ((N_v - 2) x N_v). With G = U diag(lam) U^T, P^-1 g = U A_m^-1 U^T g where, for each
-   cross-section mode m, A_m = (eps/2 lam_m + shift) I + (B / l0^3) D^T D is pentadiagonal: two
-   matrix products (float32 BLAS, ranks split the layers) around N_f banded Cholesky solves
-   along the filaments (ranks split the modes; an all-to-all turns one split into the other).
+   filament ((N_v - 2) x N_v), C = I for the straight bundle. A filament tilted by a slope t
+   bends more softly: its segments are longer, l = l0 (1 + t^2)^(1/2), and "tilted" takes
+   C = diag((1 + t_f^2)^(-3/2)), t_f the rms slope of filament f at the start. With
+   C^(1/2) P C^(1/2)-congruence, P = (C^(1/2) (x) I) (H (x) I + (B / l0^3) I (x) D^T D) (C^(1/2) (x) I),
+   H = (eps/2) C^(-1/2) G C^(-1/2) + shift C^(-1) = U diag(mu) U^T, so that
+   P^-1 g = (C^(-1/2) (x) I) U A_m^-1 U^T (C^(-1/2) (x) I) g with the pentadiagonal
+   A_m = mu_m I + (B / l0^3) D^T D: two matrix products (float32 BLAS, ranks split the layers)
+   around N_f banded Cholesky solves along the filaments (ranks split the modes; an all-to-all
+   turns one split into the other).
 
    Vectors live in layer blocks: rank r holds layers [start[r], start[r+1]) of every filament,
    entry (f, l, c) at f * 2 n_r + (l - start[r]) * 2 + c, n_r its layer count, c = 0, 1 for x, y. */
@@ -34,11 +39,13 @@ struct LayerBlocks {
 
 class StraightBundlePreconditioner {
  public:
-  // nbr_start, nbr_list: the pair graph in CSR form (each pair in both rows)
+  // nbr_start, nbr_list: the pair graph in CSR form (each pair in both rows); weight: C's
+  // diagonal (N_f entries, > 0; all 1 for the straight bundle)
   StraightBundlePreconditioner(MPI_Comm world, const LayerBlocks &blocks, const std::vector<int> &nbr_start,
-                               const std::vector<int> &nbr_list);
-  // the stiffnesses (a new B along a sweep): factorises the banded systems
-  void set_model(double eps, double B, double l0, double shift);
+                               const std::vector<int> &nbr_list, const std::vector<double> &weight, double eps,
+                               double shift);
+  // the bending stiffness (a new B along a sweep): factorises the banded systems
+  void set_bending(double B, double l0);
   // out = P^-1 g for vectors of this rank's layer block
   void apply(const double *g, double *out);
 
@@ -47,7 +54,8 @@ class StraightBundlePreconditioner {
   LayerBlocks blocks;
   std::vector<int> mode_start;       // nprocs + 1: rank r solves modes [mode_start[r], mode_start[r+1])
   std::vector<float> U;              // N_f x N_f row-major, U[f * N_f + m]: eigenvectors of G
-  std::vector<double> lam;           // eigenvalues of G (>= 0)
+  std::vector<double> mu;            // eigenvalues of H (> 0)
+  std::vector<float> scale;          // C^(-1/2), per filament
   std::vector<double> M0, M1, M2;    // D^T D: diagonal, first and second superdiagonal
   std::vector<double> d, l1, l2;     // per local mode, N_v each: 1 / L_ii, L_{i,i-1}, L_{i,i-2}
   std::vector<float> gf, modes;      // N_f x 2 n (this block): g, then U^T g, then the solution
