@@ -1,7 +1,8 @@
 """Benchmark driver: every benchmark of lmpbundle in one run, JSON and a markdown table.
 
     python benchmarks/run_all.py [--out benchmarks/results] [--minimize-size small|medium|paper|none]
-    python benchmarks/run_all.py --time-to-minimum SIZE --case 5-fold|7-fold [--scipy-wall S] [--maxiter --maxeval]
+    python benchmarks/run_all.py --time-to-minimum SIZE --case 5-fold|7-fold \
+        [--scipy-wall S] [--maxiter --maxeval]
 
 Writes ``<out>/bench_<size>.json`` for the force evaluation at the three sizes (the scaling
 series with the paper size, the time-to-minimum comparison with ``--minimize-size``, default
@@ -27,7 +28,9 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     ap.add_argument("--minimize-size", choices=("small", "medium", "paper", "none"), default="small",
                     help="size of the time-to-minimum comparison (none: skip it)")
-    ap.add_argument("--time-to-minimum", choices=("small", "medium", "paper"), help="one time-to-minimum case only")
+    ap.add_argument(
+        "--time-to-minimum", choices=("small", "medium", "paper"), help="one time-to-minimum case only"
+    )
     ap.add_argument("--case", choices=("5-fold", "7-fold"), default="5-fold")
     ap.add_argument("--scipy-wall", type=float, default=None, help="wall-time cap of the scipy arm (s)")
     ap.add_argument("--maxiter", type=int, default=30000, help="iteration cap of every arm")

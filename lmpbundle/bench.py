@@ -64,7 +64,9 @@ class Case:
 
     def build(self) -> tuple[Bundle, Model]:
         b = extrude(disclination(self.R, self.defect), self.R, self.length_ratio, self.l0)
-        return apply_seed(b, self.R, self.seed, self.amplitude), Model.from_gamma(self.gamma, self.R, l0=self.l0)
+        return apply_seed(b, self.R, self.seed, self.amplitude), Model.from_gamma(
+            self.gamma, self.R, l0=self.l0
+        )
 
 
 def contacts(b: Bundle) -> int:
@@ -102,8 +104,14 @@ def plugin_eval(b: Bundle, m: Model, workdir: Path, np_ranks: int = 1, steps: in
     """ms per evaluation of the plugin path (and peak memory for one rank)."""
     workdir.mkdir(parents=True, exist_ok=True)
     data, topo = write_bundle(b, workdir / "bench.data")
-    deck = render_deck(data_file=data.name, topology_file=topo.name, model=m, comm_cutoff=communication_cutoff(b),
-                       mode="energy", title="benchmark: force evaluation")
+    deck = render_deck(
+        data_file=data.name,
+        topology_file=topo.name,
+        model=m,
+        comm_cutoff=communication_cutoff(b),
+        mode="energy",
+        title="benchmark: force evaluation",
+    )
     (workdir / "bench.in").write_text(deck + f"thermo {steps}\nrun {steps}\n")
     cmd = lammps_command(np_ranks) + ["-in", "bench.in", "-log", "bench.log", "-screen", "none", "-nocite"]
     _, rss = _run_measured(cmd, workdir, lammps_environment())
@@ -173,13 +181,16 @@ def best_plugin_evals(b: Bundle, m: Model, workdir: Path, steps: int, repeats: i
     (1, 2, 1, 2, ...): on a machine whose speed drifts (a VM) the minimum is the code's cost, the
     slower runs also measure the neighbours. Every run's time is kept (``ms_per_eval_runs``), the
     peak memory is the largest of the runs."""
-    runs = {k: [] for k in ranks}
+    runs: dict[int, list] = {k: [] for k in ranks}
     for _ in range(repeats):
         for k in ranks:
             runs[k].append(plugin_eval(b, m, workdir / f"plugin_np{k}", k, steps))
     out = {}
     for k, rs in runs.items():
-        out[k] = {"ms_per_eval": min(r["ms_per_eval"] for r in rs), "ms_per_eval_runs": [r["ms_per_eval"] for r in rs]}
+        out[k] = {
+            "ms_per_eval": min(r["ms_per_eval"] for r in rs),
+            "ms_per_eval_runs": [r["ms_per_eval"] for r in rs],
+        }
         if k == 1:
             out[k]["peak_memory_MB"] = max(r["peak_memory_MB"] for r in rs)
     return out
@@ -212,8 +223,12 @@ def scaling(workdir: Path, radii=(3.0, 4.0, 5.0, 7.0, 10.0), steps: int = 100, r
     points = []
     for R in radii:
         b, m = Case(R=R).build()
-        ms = best_plugin_evals(b, m, workdir / f"scaling_R{R:g}", steps, repeats, ranks=(1,))[1]["ms_per_eval"]
-        points.append({"R": R, "vertices": b.n_filaments * b.n_layers, "contacts": contacts(b), "ms_per_eval": ms})
+        ms = best_plugin_evals(b, m, workdir / f"scaling_R{R:g}", steps, repeats, ranks=(1,))[1][
+            "ms_per_eval"
+        ]
+        points.append(
+            {"R": R, "vertices": b.n_filaments * b.n_layers, "contacts": contacts(b), "ms_per_eval": ms}
+        )
     law = fit_power_law([p["vertices"] for p in points], [p["ms_per_eval"] for p in points])
     return {"points": points, "exponent": law.exponent, "exponent_err": law.exponent_err}
 
@@ -225,11 +240,20 @@ def _lammps_minimum(b: Bundle, m: Model, style: str, workdir: Path, minimizer: M
                     timestep: float = 0.005) -> dict:
     workdir.mkdir(parents=True, exist_ok=True)
     data, topo = write_bundle(b, workdir / "start.data")
-    deck = render_deck(data_file=data.name, topology_file=topo.name, model=m, comm_cutoff=communication_cutoff(b),
-                       mode="energy", title=f"benchmark: time to minimum, {style}")
-    deck += ("thermo_style custom step pe fnorm cpu\nthermo_modify norm no format float %.17g\nthermo 1\n"
-             f"reset_timestep 0\ntimestep {timestep!r}\nmin_style {style}\nminimize {minimizer.etol!r} {minimizer.ftol!r} {minimizer.maxiter} {minimizer.maxeval}\n"
-             "write_dump all custom minimum.dump id mol type x y z modify sort id format float %.17g\n")
+    deck = render_deck(
+        data_file=data.name,
+        topology_file=topo.name,
+        model=m,
+        comm_cutoff=communication_cutoff(b),
+        mode="energy",
+        title=f"benchmark: time to minimum, {style}",
+    )
+    deck += (
+        "thermo_style custom step pe fnorm cpu\nthermo_modify norm no format float %.17g\nthermo 1\n"
+        f"reset_timestep 0\ntimestep {timestep!r}\nmin_style {style}\n"
+        f"minimize {minimizer.etol!r} {minimizer.ftol!r} {minimizer.maxiter} {minimizer.maxeval}\n"
+        "write_dump all custom minimum.dump id mol type x y z modify sort id format float %.17g\n"
+    )
     (workdir / "min.in").write_text(deck)
     cmd = lammps_command(1) + ["-in", "min.in", "-log", "min.log", "-screen", "none", "-nocite"]
     t = time.perf_counter()
@@ -266,7 +290,7 @@ def _scipy_minimum(b: Bundle, m: Model, minimizer: Minimizer, max_wall_s: float 
     from scipy.optimize import minimize
 
     count = [0]
-    trace = {"iteration": [], "E": [], "time": [], "evals": []}
+    trace: dict[str, list] = {"iteration": [], "E": [], "time": [], "evals": []}
     energy = fun or _reference_function(b, m)
 
     def counted(x):
@@ -283,21 +307,40 @@ def _scipy_minimum(b: Bundle, m: Model, minimizer: Minimizer, max_wall_s: float 
 
     t0 = time.perf_counter()
     with threadpool_limits(1, user_api="blas"):       # as for lmpbundle's L-BFGS (see lmpbundle.session)
-        res = minimize(counted, b.xy.ravel(), jac=True, method="L-BFGS-B", callback=callback,
-                       options=dict(ftol=max(minimizer.etol, 1e-15), gtol=minimizer.ftol, maxiter=minimizer.maxiter,
-                                    maxfun=minimizer.maxeval, maxcor=20))
+        res = minimize(
+            counted,
+            b.xy.ravel(),
+            jac=True,
+            method="L-BFGS-B",
+            callback=callback,
+            options=dict(
+                ftol=max(minimizer.etol, 1e-15),
+                gtol=minimizer.ftol,
+                maxiter=minimizer.maxiter,
+                maxfun=minimizer.maxeval,
+                maxcor=20,
+            ),
+        )
     wall = time.perf_counter() - t0
     stop = str(res.message)
     if max_wall_s is not None and trace["time"] and trace["time"][-1] > max_wall_s:
         stop = f"wall-time cap of {max_wall_s:g} s ({stop})"
-    return {"method": method, "E": float(res.fun), "iterations": int(res.nit),
-            "evaluations": int(res.nfev), "wall_s": wall, "loop_s": wall, "stop_criterion": stop,
-            "mean_tilt": mean_tilt(res.x.reshape(b.xy.shape), b.l0), "trace": {k: np.array(v) for k, v in trace.items()}}
+    return {
+        "method": method,
+        "E": float(res.fun),
+        "iterations": int(res.nit),
+        "evaluations": int(res.nfev),
+        "wall_s": wall,
+        "loop_s": wall,
+        "stop_criterion": stop,
+        "mean_tilt": mean_tilt(res.x.reshape(b.xy.shape), b.l0),
+        "trace": {k: np.array(v) for k, v in trace.items()},
+    }
 
 
 def _lbfgs_minimum(b: Bundle, m: Model, minimizer: Minimizer, fun, method: str) -> dict:
     """lmpbundle's preconditioned L-BFGS (:mod:`lmpbundle.lbfgs`) from ``b.xy`` on ``fun``."""
-    trace = {"iteration": [], "E": [], "time": [], "evals": []}
+    trace: dict[str, list] = {"iteration": [], "E": [], "time": [], "evals": []}
 
     def callback(it, E, evals):
         for k, v in zip(trace, (it, E, time.perf_counter() - t0, evals)):
@@ -306,14 +349,30 @@ def _lbfgs_minimum(b: Bundle, m: Model, minimizer: Minimizer, fun, method: str) 
     t0 = time.perf_counter()
     res = minimize_function(fun, b.xy, minimizer, BundlePreconditioner.for_bundle(b, m), callback)
     wall = time.perf_counter() - t0
-    return {"method": method, "E": res.E, "iterations": res.iterations, "evaluations": res.evaluations,
-            "wall_s": wall, "loop_s": wall, "stop_criterion": res.stop_criterion,
-            "mean_tilt": mean_tilt(res.x.reshape(b.xy.shape), b.l0), "trace": {k: np.array(v) for k, v in trace.items()}}
+    return {
+        "method": method,
+        "E": res.E,
+        "iterations": res.iterations,
+        "evaluations": res.evaluations,
+        "wall_s": wall,
+        "loop_s": wall,
+        "stop_criterion": res.stop_criterion,
+        "mean_tilt": mean_tilt(res.x.reshape(b.xy.shape), b.l0),
+        "trace": {k: np.array(v) for k, v in trace.items()},
+    }
 
 
-def time_to_minimum(case: Case, workdir: Path, styles=("cg", "fire", "hftn"), scipy: bool = True,
-                    minimizer: Minimizer | None = None, rel_energy: float = 1e-6,
-                    scipy_wall_s: float | None = None, scipy_plugin: bool = True, lbfgs_arms: bool = True) -> dict:
+def time_to_minimum(
+    case: Case,
+    workdir: Path,
+    styles=("cg", "fire", "hftn"),
+    scipy: bool = True,
+    minimizer: Minimizer | None = None,
+    rel_energy: float = 1e-6,
+    scipy_wall_s: float | None = None,
+    scipy_plugin: bool = True,
+    lbfgs_arms: bool = True,
+) -> dict:
     """Each method from the same seed; evaluations and time to within ``rel_energy`` of the
     lowest energy any of them found (module docstring): LAMMPS ``styles``; lmpbundle's
     preconditioned L-BFGS on the plugin and on the reference (``lbfgs_arms``); scipy L-BFGS-B
@@ -326,13 +385,25 @@ def time_to_minimum(case: Case, workdir: Path, styles=("cg", "fire", "hftn"), sc
         with LammpsSession(b, m, workdir / "session") as session:
             if lbfgs_arms:
                 session.reset()
-                runs.append(_lbfgs_minimum(b, m, minimizer, session.energy_gradient, "lmpbundle L-BFGS (plugin)"))
+                runs.append(
+                    _lbfgs_minimum(b, m, minimizer, session.energy_gradient, "lmpbundle L-BFGS (plugin)")
+                )
             if scipy_plugin:
                 session.reset()
-                runs.append(_scipy_minimum(b, m, minimizer, max_wall_s=scipy_wall_s, fun=session.energy_gradient,
-                                           method="scipy L-BFGS-B (plugin)"))
+                runs.append(
+                    _scipy_minimum(
+                        b,
+                        m,
+                        minimizer,
+                        max_wall_s=scipy_wall_s,
+                        fun=session.energy_gradient,
+                        method="scipy L-BFGS-B (plugin)",
+                    )
+                )
     if lbfgs_arms:
-        runs.append(_lbfgs_minimum(b, m, minimizer, _reference_function(b, m), "lmpbundle L-BFGS (reference)"))
+        runs.append(
+            _lbfgs_minimum(b, m, minimizer, _reference_function(b, m), "lmpbundle L-BFGS (reference)")
+        )
     if scipy:
         runs.append(_scipy_minimum(b, m, minimizer, max_wall_s=scipy_wall_s))
     return {"case": case.__dict__, "vertices": b.n_filaments * b.n_layers, "minimizer": minimizer.__dict__,
@@ -354,14 +425,22 @@ def compare_runs(runs: list[dict], rel_energy: float = 1e-6) -> dict:
         tr = r.pop("trace")
         upto = np.flatnonzero(np.asarray(tr["evals"]) <= common)
         r["E_at_common_evals"] = float(tr["E"][upto[-1]]) if len(upto) else None
-        hit = np.flatnonzero(np.abs(tr["E"] - best) <= rel_energy * abs(best)) if len(tr["E"]) else []
+        hit: np.ndarray | list = []
+        if len(tr["E"]):
+            hit = np.flatnonzero(np.abs(tr["E"] - best) <= rel_energy * abs(best))
         r["reached"] = bool(len(hit))
         r["evals_to_target"] = float(tr["evals"][hit[0]]) if len(hit) else None
         r["time_to_target_s"] = float(tr["time"][hit[0]]) if len(hit) else None
         r["tilt_difference_deg"] = float(np.degrees(abs(r["mean_tilt"] - best_tilt)))
     reached = [r for r in runs if r["reached"]]
     fastest = min(reached, key=lambda r: r["time_to_target_s"])["method"] if reached else None
-    return {"E_best": best, "rel_energy": rel_energy, "common_evals": common, "runs": runs, "fastest": fastest}
+    return {
+        "E_best": best,
+        "rel_energy": rel_energy,
+        "common_evals": common,
+        "runs": runs,
+        "fastest": fastest,
+    }
 
 
 def analysis_benchmark(size: str) -> dict:
@@ -393,8 +472,10 @@ def run(size: str, workdir: Path | None = None, minimize: bool = False, scale: b
         if scale:
             out["scaling"] = scaling(w / "scaling")
         if minimize:
-            out["time_to_minimum"] = [time_to_minimum(c, w / f"ttm_{name}_{size}", minimizer=minimizer,
-                                                      scipy_wall_s=scipy_wall_s) for name, c in ttm_cases(size).items()]
+            out["time_to_minimum"] = [
+                time_to_minimum(c, w / f"ttm_{name}_{size}", minimizer=minimizer, scipy_wall_s=scipy_wall_s)
+                for name, c in ttm_cases(size).items()
+            ]
     return out
 
 
@@ -409,10 +490,15 @@ def ttm_cases(size: str) -> dict[str, Case]:
 def markdown(result: dict) -> str:
     """The README table of one :func:`run` result."""
     e = result["engines"]
-    lines = [f"Machine: {result['machine']}. Bundle: {result['case']['defect']}-fold R = {result['case']['R']:g}, "
-             f"L/R = {result['case']['length_ratio']:g}, l0 = {result['case']['l0']:g}: {result['N_f']} filaments x "
-             f"{result['N_v']} layers = {result['vertices']:,} vertices, {result['contacts']:,} contacts.", "",
-             "| engine | ms per evaluation | ns per contact | peak memory (MB) |", "|---|---|---|---|"]
+    case = result["case"]
+    lines = [
+        f"Machine: {result['machine']}. Bundle: {case['defect']}-fold R = {case['R']:g}, "
+        f"L/R = {case['length_ratio']:g}, l0 = {case['l0']:g}: {result['N_f']} filaments x "
+        f"{result['N_v']} layers = {result['vertices']:,} vertices, {result['contacts']:,} contacts.",
+        "",
+        "| engine | ms per evaluation | ns per contact | peak memory (MB) |",
+        "|---|---|---|---|",
+    ]
     names = {"lammps": "LAMMPS + plugin, 1 rank", "external": "LAMMPS + fix external (numpy callback)",
              "reference": "numpy reference alone"}
     for k in ("lammps", "external", "reference"):
@@ -421,14 +507,21 @@ def markdown(result: dict) -> str:
     r = result["ratios"]
     lines.append(f"| LAMMPS + plugin, 2 ranks | {result['mpi']['2']:.2f} | "
                  f"{1e6 * result['mpi']['2'] / result['contacts']:.1f} | |")
-    lines += ["", f"Plugin vs reference {r['reference/lammps']:.1f}x, vs fix external {r['external/lammps']:.1f}x; "
-              f"2 ranks vs 1: {r['mpi_speedup_2']:.2f}x (efficiency {r['mpi_efficiency_2']:.0%}). Plugin rows: "
-              f"best of {result.get('repeats', 1)} runs taken in turn (1 rank: "
-              + ", ".join(f"{v:.2f}" for v in e["lammps"].get("ms_per_eval_runs", [])) + " ms)."]
+    lines += [
+        "",
+        f"Plugin vs reference {r['reference/lammps']:.1f}x, vs fix external {r['external/lammps']:.1f}x; "
+        f"2 ranks vs 1: {r['mpi_speedup_2']:.2f}x (efficiency {r['mpi_efficiency_2']:.0%}). Plugin rows: "
+        f"best of {result.get('repeats', 1)} runs taken in turn (1 rank: "
+        + ", ".join(f"{v:.2f}" for v in e["lammps"].get("ms_per_eval_runs", []))
+        + " ms).",
+    ]
     if "analysis" in result:
         a = result["analysis"]
-        lines += ["", f"Analysis of one configuration: every observable {a['observables_s']:.2f} s; the whole "
-                  f"/analysis row with the equivalent surface {a['row_with_surface_s']:.2f} s."]
+        lines += [
+            "",
+            f"Analysis of one configuration: every observable {a['observables_s']:.2f} s; the whole "
+            f"/analysis row with the equivalent surface {a['row_with_surface_s']:.2f} s.",
+        ]
     if "scaling" in result:
         s = result["scaling"]
         lines += ["", "| R | vertices | ms per evaluation |", "|---|---|---|"]
@@ -453,8 +546,11 @@ def ttm_markdown(t: dict) -> str:
         ts = "-" if not r["reached"] else f"{r['time_to_target_s']:.1f}"
         ec = r.get("E_at_common_evals")
         ec = "-" if ec is None else f"{ec:.8g}"
-        lines.append(f"| {r['method']} | {r['E']:.10g} | {r['evaluations']} | {r['wall_s']:.1f} | {ec} | {tt} | {ts} | "
-                     f"{r['tilt_difference_deg']:.2g} | {r['stop_criterion']} |")
+        lines.append(
+            f"| {r['method']} | {r['E']:.10g} | {r['evaluations']} | {r['wall_s']:.1f} | {ec} | {tt} | "
+            f"{ts} | "
+            f"{r['tilt_difference_deg']:.2g} | {r['stop_criterion']} |"
+        )
     lines += ["", f"Fastest to the target: {t['fastest']}."]
     return "\n".join(lines)
 

@@ -50,19 +50,27 @@ class BundleInfo:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict, source: str) -> "BundleInfo":
+    def from_dict(cls, d: dict, source: str) -> BundleInfo:
         """The info recorded in a file (``source`` names it in errors)."""
         try:
             defects = d["defects"]
-            defects = defects if isinstance(defects, str) else tuple((float(x), float(y), int(q)) for x, y, q in defects)
+            defects = (
+                defects
+                if isinstance(defects, str)
+                else tuple((float(x), float(y), int(q)) for x, y, q in defects)
+            )
             info = cls(defects, float(d["R"]), float(d["length_ratio"]), float(d["l0"]), float(d["r_d"]),
                        None if d["seed_n"] is None else int(d["seed_n"]),
                        None if d["seed_A"] is None else float(d["seed_A"]))
         except (KeyError, TypeError, ValueError):
             raise InputError(f"{source}: the lmpbundle bundle record {d} is garbled; allowed the keys "
                              "defects, R, length_ratio, l0, r_d, seed_n, seed_A") from None
-        require(isinstance(info.defects, tuple) or info.defects in DEFECTS + ("points",),
-                f"{source}: bundle defects", info.defects, ", ".join(DEFECTS) + ", points or [[x, y, q], ...]")
+        require(
+            isinstance(info.defects, tuple) or info.defects in DEFECTS + ("points",),
+            f"{source}: bundle defects",
+            info.defects,
+            ", ".join(DEFECTS) + ", points or [[x, y, q], ...]",
+        )
         return info
 
 
@@ -97,7 +105,7 @@ class Bundle:
         z = np.broadcast_to(self.z[None, :, None], self.xy.shape[:2] + (1,))
         return np.concatenate([self.xy, z], axis=-1)
 
-    def with_xy(self, xy: np.ndarray) -> "Bundle":
+    def with_xy(self, xy: np.ndarray) -> Bundle:
         return Bundle(np.asarray(xy, float).reshape(self.xy.shape), self.pairs, self.l0, self.info)
 
     def radius(self, R: float | None = None, source: str = "the bundle") -> float:
@@ -139,8 +147,13 @@ def validate_seed(n: int, A: float) -> None:
     lo, hi = SEED_MODES
     require(isinstance(n, (int, np.integer)) and not isinstance(n, bool) and lo <= n <= hi, "seed n", n,
             f"integer {lo} <= n <= {hi}")
-    lo, hi = SEED_AMPLITUDES
-    require(np.isfinite(A) and lo <= A <= hi, "seed A", A, f"{lo:g} <= A <= {hi:g} (azimuthal tilt slope at the rim)")
+    a_lo, a_hi = SEED_AMPLITUDES
+    require(
+        np.isfinite(A) and a_lo <= A <= a_hi,
+        "seed A",
+        A,
+        f"{a_lo:g} <= A <= {a_hi:g} (azimuthal tilt slope at the rim)",
+    )
 
 
 def seed_angle(z: np.ndarray, length: float, R: float, n: int, A: float) -> np.ndarray:

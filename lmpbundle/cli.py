@@ -13,7 +13,15 @@ import click
 import numpy as np
 
 from . import __version__
-from .bundle import SEED_AMPLITUDE, SEED_AMPLITUDES, SEED_MODES, apply_seed, extrude, validate_length_ratio, validate_seed
+from .bundle import (
+    SEED_AMPLITUDE,
+    SEED_AMPLITUDES,
+    SEED_MODES,
+    apply_seed,
+    extrude,
+    validate_length_ratio,
+    validate_seed,
+)
 from .crosssection import DEFECTS, disclination, validate_geometry
 from .errors import InputError, require
 from .lammps_io import read_bundle, require_writable, topology_path, write_bundle
@@ -33,6 +41,7 @@ def _model(bundle, data, gamma, R, B, eps, bending) -> tuple[Model, float | None
     source = f"the files of {data}"
     radius = bundle.radius(R, source) if gamma is not None or R is not None or bundle.info else None
     if B is None:
+        assert gamma is not None and radius is not None
         return Model.from_gamma(gamma, radius, eps=eps, l0=bundle.l0, bending=bending), radius
     return Model(B=B, eps=eps, l0=bundle.l0, bending=bending), radius
 
@@ -77,8 +86,15 @@ def main():
 @click.option("--rd", type=float, default=0.0, show_default=True, help="Defect distance from the axis.")
 @click.option("--seed-n", type=int, default=None,
               help=f"Twist seed: number of handedness reversals n, {SEED_MODES[0]}..{SEED_MODES[1]}.")
-@click.option("--seed-A", "seed_A", type=float, default=SEED_AMPLITUDE, show_default=True,
-              help=f"Twist seed amplitude A (azimuthal tilt slope at the rim), {SEED_AMPLITUDES[0]:g}..{SEED_AMPLITUDES[1]:g}.")
+@click.option(
+    "--seed-A",
+    "seed_A",
+    type=float,
+    default=SEED_AMPLITUDE,
+    show_default=True,
+    help="Twist seed amplitude A (azimuthal tilt slope at the rim), "
+    f"{SEED_AMPLITUDES[0]:g}..{SEED_AMPLITUDES[1]:g}.",
+)
 @click.option("-o", "output", type=click.Path(path_type=Path), required=True, help="PATH.data")
 def build(defect, R, length_ratio, l0, rd, seed_n, seed_A, output):
     """Write PATH.data and PATH.topology: the unrelaxed (Volterra-mapped) bundle. Refused before
@@ -136,8 +152,12 @@ def energy(data, topology, gamma, R, B, eps, bending, np_ranks, as_json, engine)
 @main.command()
 @click.argument("data", type=click.Path(path_type=Path))
 @_model_options
-@click.option("--min-style", default="lbfgs", show_default=True,
-              help="lbfgs (lmpbundle's preconditioned L-BFGS, one rank) or a LAMMPS min style (cg, fire, hftn, ...).")
+@click.option(
+    "--min-style",
+    default="lbfgs",
+    show_default=True,
+    help="lbfgs (lmpbundle's preconditioned L-BFGS, one rank) or a LAMMPS min style (cg, fire, hftn, ...).",
+)
 @click.option("--etol", type=float, default=1e-12, show_default=True)
 @click.option("--ftol", type=float, default=1e-8, show_default=True)
 @click.option("--maxiter", type=int, default=20000, show_default=True)
@@ -200,7 +220,9 @@ def run(config, out, force, quiet, scheduler):
     try:
         cfg = load_config(config)
         if scheduler is not None:
-            cfg = replace(cfg, cluster=ClusterSpec("scheduler", address=scheduler_address("--scheduler", scheduler)))
+            cfg = replace(
+                cfg, cluster=ClusterSpec("scheduler", address=scheduler_address("--scheduler", scheduler))
+            )
         _execute(cfg, out or Path("runs") / cfg.name, force, quiet)
     except InputError as exc:
         _fail(exc)
@@ -256,12 +278,11 @@ def demo(out, quiet):
     """The built-in demo, with every figure: a small 5-fold sweep (two seeds), a tiny 7-fold
     sweep, a rigid-filament L/R scan and an off-centre r_d scan. Running it again on the same
     directory resumes or does nothing."""
+    import tomllib
     from importlib import resources
 
     from .config import parse_config
     from .plots import plot_run
-
-    import tomllib
 
     try:
         for name in DEMO_RUNS:
@@ -292,11 +313,16 @@ def analyze(path, topology, as_json, quiet):
             click.echo(f"{path}: analysed {s.analysed_steps} new minima into {path / 'results.h5'} /analysis")
             for name, fit in s.fits.items():
                 if fit["ok"]:
-                    click.echo(f"  {name}: theta0 = {np.degrees(fit['theta0']):.4g} +- {np.degrees(fit['theta0_err']):.2g} deg, "
-                               f"zeta = {fit['zeta']:.4g} +- {fit['zeta_err']:.2g}, "
-                               f"gamma_c = {fit['gamma_c']:.4g} +- {fit['gamma_c_err']:.2g}")
+                    click.echo(
+                        f"  {name}: theta0 = {np.degrees(fit['theta0']):.4g} "
+                        f"+- {np.degrees(fit['theta0_err']):.2g} deg, "
+                        f"zeta = {fit['zeta']:.4g} +- {fit['zeta_err']:.2g}, "
+                        f"gamma_c = {fit['gamma_c']:.4g} +- {fit['gamma_c_err']:.2g}"
+                    )
                 else:
-                    click.echo(f"  {name}: no {'reliable ' if 'theta0' in fit else ''}tilt fit ({fit['reason']})")
+                    click.echo(
+                        f"  {name}: no {'reliable ' if 'theta0' in fit else ''}tilt fit ({fit['reason']})"
+                    )
             return
         from .analysis import summary
 
@@ -313,15 +339,29 @@ def analyze(path, topology, as_json, quiet):
 
 @main.command()
 @click.argument("run_dir", type=click.Path(path_type=Path, file_okay=False))
-@click.option("--out", type=click.Path(path_type=Path), default=None, help="Figure directory (default RUN_DIR/figures).")
+@click.option(
+    "--out", type=click.Path(path_type=Path), default=None, help="Figure directory (default RUN_DIR/figures)."
+)
 @click.option("--step", type=int, default=-1, show_default=True,
               help="Stored minimum of each task shown in maps, renderings, surfaces (-1: the last).")
-@click.option("--trim", type=float, default=0.0, show_default=True, help="Fraction of L cut off each end in 3D renderings.")
-@click.option("--highlight", type=int, default=6, show_default=True, help="Outer filaments drawn thick in renderings.")
+@click.option(
+    "--trim",
+    type=float,
+    default=0.0,
+    show_default=True,
+    help="Fraction of L cut off each end in 3D renderings.",
+)
+@click.option(
+    "--highlight", type=int, default=6, show_default=True, help="Outer filaments drawn thick in renderings."
+)
 @click.option("--colour", type=click.Choice(["tilt", "keff"]), default="tilt", show_default=True,
               help="Colour of the filaments in 3D renderings.")
-@click.option("--heights", default=None,
-              help="Map heights z in Delta0, comma-separated (default: the analysis's quarter, middle, three quarters).")
+@click.option(
+    "--heights",
+    default=None,
+    help="Map heights z in Delta0, comma-separated "
+    "(default: the analysis's quarter, middle, three quarters).",
+)
 @click.option("--quiet", is_flag=True, help="No progress bar while analysing.")
 def plot(run_dir, out, step, trim, highlight, colour, heights, quiet):
     """Every figure of RUN_DIR (PNG and PDF): tilt vs gamma with fits, energies, theta(r),
@@ -345,10 +385,21 @@ def plot(run_dir, out, step, trim, highlight, colour, heights, quiet):
 @main.command()
 @click.argument("path", type=click.Path(path_type=Path))
 @click.option("--task", default=None, help="RUN_DIR: the task shown (default: the first with stored minima).")
-@click.option("--step", type=int, default=None,
-              help="RUN_DIR: show this stored step only (negative: from the end; default: every step, at most 30).")
-@click.option("--color", "--colour", "colour", type=click.Choice(["tilt", "keff"]), default="tilt", show_default=True,
-              help="Filament colour: local tilt (degrees) or K_eff.")
+@click.option(
+    "--step",
+    type=int,
+    default=None,
+    help="RUN_DIR: show this stored step only (negative: from the end; default: every step, at most 30).",
+)
+@click.option(
+    "--color",
+    "--colour",
+    "colour",
+    type=click.Choice(["tilt", "keff"]),
+    default="tilt",
+    show_default=True,
+    help="Filament colour: local tilt (degrees) or K_eff.",
+)
 @click.option("--trim", type=float, default=0.0, show_default=True,
               help="Fraction of L hidden at each end at first (the page's buttons change it).")
 @click.option("-o", "output", type=click.Path(path_type=Path), required=True, help="bundle.html")
@@ -374,8 +425,13 @@ def view(path, task, step, colour, trim, output):
 @main.command()
 @click.option("--size", type=click.Choice(["small", "medium", "paper"]), default="small", show_default=True,
               help="5-fold bundle, L/R = 8, l0 = 0.2, R = 5 / 7 / 10.")
-@click.option("--minimize", "with_minimize", is_flag=True,
-              help="Also time LAMMPS cg, fire, hftn, lmpbundle's L-BFGS and scipy L-BFGS-B to a minimum (5-fold gamma = 100, 7-fold gamma = 3000).")
+@click.option(
+    "--minimize",
+    "with_minimize",
+    is_flag=True,
+    help="Also time LAMMPS cg, fire, hftn, lmpbundle's L-BFGS and scipy L-BFGS-B to a minimum "
+    "(5-fold gamma = 100, 7-fold gamma = 3000).",
+)
 @click.option("--maxiter", type=click.IntRange(min=1), default=30000, show_default=True,
               help="With --minimize: iteration cap of every method.")
 @click.option("--maxeval", type=click.IntRange(min=1), default=60000, show_default=True,
@@ -383,23 +439,35 @@ def view(path, task, step, colour, trim, output):
 @click.option("--scipy-wall", type=click.FloatRange(min=0, min_open=True), default=None,
               help="With --minimize: wall-time cap of the scipy arm in seconds.")
 @click.option("--scaling", is_flag=True, help="Also measure cost against vertex count (R = 3 ... 10).")
-@click.option("--workdir", type=click.Path(path_type=Path), default=None, help="Keep the benchmark's files here.")
-@click.option("--markdown", "md_path", type=click.Path(path_type=Path), default=None, help="Also write the table here.")
+@click.option(
+    "--workdir", type=click.Path(path_type=Path), default=None, help="Keep the benchmark's files here."
+)
+@click.option(
+    "--markdown", "md_path", type=click.Path(path_type=Path), default=None, help="Also write the table here."
+)
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def bench(size, with_minimize, maxiter, maxeval, scipy_wall, scaling, workdir, md_path, as_json):
     """Force evaluation (plugin, fix external + numpy, numpy reference), MPI 1 vs 2 ranks, peak
     memory; optionally time to a minimum and scaling. All measured in this one call."""
     from .bench import markdown, run, ttm_minimizer
 
-    result = run(size, workdir, minimize=with_minimize, scale=scaling, minimizer=ttm_minimizer(maxiter, maxeval),
-                 scipy_wall_s=scipy_wall)
+    result = run(
+        size,
+        workdir,
+        minimize=with_minimize,
+        scale=scaling,
+        minimizer=ttm_minimizer(maxiter, maxeval),
+        scipy_wall_s=scipy_wall,
+    )
     if md_path is not None:
         md_path.write_text(markdown(result))
     click.echo(json.dumps(result, indent=None if as_json else 2) if as_json else markdown(result))
 
 
 @main.command()
-@click.option("--defect", type=click.Choice(["5", "7"]), required=True, help="Disclination: s = +pi/3 or -pi/3.")
+@click.option(
+    "--defect", type=click.Choice(["5", "7"]), required=True, help="Disclination: s = +pi/3 or -pi/3."
+)
 @click.option("--mode", type=str, required=True, help="splay (radial) or torsion (azimuthal).")
 @click.option("--kR-min", "kR_min", type=float, default=0.05, show_default=True)
 @click.option("--kR-max", "kR_max", type=float, default=60.0, show_default=True)
@@ -420,8 +488,11 @@ def stability(defect, mode, kR_min, kR_max, points, nu, resolution, as_json, plo
         if plot is not None:
             from .plots import plot_stability_map
 
-            curves = [curve if (m, d) == (mode, defect) else stability_curve(m, d, kR_min, kR_max, points, nu, grid)
-                      for m in MODES for d in ("5", "7")]
+            curves = [
+                curve if (m, d) == (mode, defect) else stability_curve(m, d, kR_min, kR_max, points, nu, grid)
+                for m in MODES
+                for d in ("5", "7")
+            ]
             plot_stability_map(curves, plot)
     except InputError as exc:
         _fail(exc)
@@ -430,8 +501,14 @@ def stability(defect, mode, kR_min, kR_max, points, nu, resolution, as_json, plo
         click.echo(json.dumps(out))
     else:
         m = out["min"]
-        click.echo(f"{defect}-fold {mode}, nu = {nu:.4g}: " + (
-            f"minimum gamma_c = {m['gamma_c']:.6g} at kR = {m['kR']:.6g}" if m else "never unstable in this kR range"))
+        click.echo(
+            f"{defect}-fold {mode}, nu = {nu:.4g}: "
+            + (
+                f"minimum gamma_c = {m['gamma_c']:.6g} at kR = {m['kR']:.6g}"
+                if m
+                else "never unstable in this kR range"
+            )
+        )
         for a, b in out["stable_ranges"]:
             click.echo(f"  no instability for {a:.4g} <= kR <= {b:.4g}")
 
@@ -448,12 +525,15 @@ def filvk(diameter, radius, bending, cohesion, range_, as_json):
     from rich.console import Console
     from rich.table import Table
 
-    from .materials import MACROSCOPIC_NOTE, MATERIALS, filvk as estimate
+    from .materials import MACROSCOPIC_NOTE, MATERIALS
+    from .materials import filvk as estimate
 
     given = [diameter, radius, bending, cohesion, range_]
     try:
         if any(v is not None for v in given) and not all(v is not None for v in given):
-            raise InputError("give all of --diameter --radius --bending --cohesion --range, or none (table only)")
+            raise InputError(
+                "give all of --diameter --radius --bending --cohesion --range, or none (table only)"
+            )
         gamma = estimate(*given) if diameter is not None else None
         table = [{"class": m.name, "gamma_min": m.gamma_range()[0], "gamma_max": m.gamma_range()[1],
                   "diameter": m.diameter, "radius": m.radius, "bending": m.bending, "cohesion": m.cohesion,
@@ -481,8 +561,14 @@ def filvk(diameter, radius, bending, cohesion, range_, as_json):
               help="reduced: the same protocol in minutes; paper: the paper's sizes (hours).")
 @click.option("--out", type=click.Path(path_type=Path, file_okay=False), default=Path("runs/reproduce"),
               show_default=True, help="Where reproduction.md, its figures and compact data go.")
-@click.option("--runs", "runs_dir", type=click.Path(path_type=Path, file_okay=False), default=Path("runs/reproduce"),
-              show_default=True, help="Where the run directories go (resumable).")
+@click.option(
+    "--runs",
+    "runs_dir",
+    type=click.Path(path_type=Path, file_okay=False),
+    default=Path("runs/reproduce"),
+    show_default=True,
+    help="Where the run directories go (resumable).",
+)
 @click.option("--from-results", is_flag=True,
               help="Run nothing: panels and report from the compact data already in OUT/reproduction/data.")
 @click.option("--quiet", is_flag=True, help="No progress bars.")

@@ -42,8 +42,12 @@ _EXPECTED_DURATION = {"distributed.scheduler.default-task-durations": {TASK_PREF
 def _jobqueue_class(kind: str):
     import dask_jobqueue
 
-    return {"slurm": dask_jobqueue.SLURMCluster, "pbs": dask_jobqueue.PBSCluster, "sge": dask_jobqueue.SGECluster,
-            "lsf": dask_jobqueue.LSFCluster}[kind]
+    return {
+        "slurm": dask_jobqueue.SLURMCluster,
+        "pbs": dask_jobqueue.PBSCluster,
+        "sge": dask_jobqueue.SGECluster,
+        "lsf": dask_jobqueue.LSFCluster,
+    }[kind]
 
 
 def jobqueue_cluster(spec: ClusterSpec, resources: Resources, log_directory: Path):
@@ -51,10 +55,19 @@ def jobqueue_cluster(spec: ClusterSpec, resources: Resources, log_directory: Pat
     process per job with ``spec.cores`` threads and the resource ``cores = spec.cores``; the
     jobs' output goes to ``log_directory``."""
     cls = _jobqueue_class(spec.kind)
-    opts = {"cores": spec.cores, "memory": spec.memory, "processes": 1, "walltime": spec.walltime,
-            "queue": spec.queue, "job_extra_directives": list(spec.job_extra),
-            "worker_extra_args": ["--resources", f"{RESOURCE}={spec.cores}"], "log_directory": str(log_directory),
-            "job_name": "lmpbundle", "scheduler_options": {"dashboard_address": ":0"}, "silence_logs": "error"}
+    opts = {
+        "cores": spec.cores,
+        "memory": spec.memory,
+        "processes": 1,
+        "walltime": spec.walltime,
+        "queue": spec.queue,
+        "job_extra_directives": list(spec.job_extra),
+        "worker_extra_args": ["--resources", f"{RESOURCE}={spec.cores}"],
+        "log_directory": str(log_directory),
+        "job_name": "lmpbundle",
+        "scheduler_options": {"dashboard_address": ":0"},
+        "silence_logs": "error",
+    }
     opts["account" if spec.kind in ("slurm", "pbs") else "project"] = spec.account
     return cls(**{k: v for k, v in opts.items() if v is not None})
 
@@ -69,9 +82,11 @@ def connect(spec: ClusterSpec, resources: Resources, n_tasks: int, log_directory
         try:
             client = Client(spec.address, timeout=CONNECT_TIMEOUT_S, set_as_default=False)
         except (OSError, TimeoutError) as exc:
-            raise InputError(f"cluster.address (--scheduler) = {spec.address!r} is invalid: no Dask scheduler "
-                             f"answered within {CONNECT_TIMEOUT_S} s ({exc}); allowed: the address of a running "
-                             "scheduler") from None
+            raise InputError(
+                f"cluster.address (--scheduler) = {spec.address!r} is invalid: no Dask scheduler "
+                f"answered within {CONNECT_TIMEOUT_S} s ({exc}); allowed: the address of a running "
+                "scheduler"
+            ) from None
         with client:
             yield client, f"scheduler {spec.address}"
         return
@@ -84,13 +99,18 @@ def connect(spec: ClusterSpec, resources: Resources, n_tasks: int, log_directory
     else:
         submit = _jobqueue_class(spec.kind).job_cls.submit_command
         if shutil.which(submit) is None:
-            raise InputError(f"cluster.kind = {spec.kind!r} is invalid here: its submit command {submit!r} is not "
-                             f"on PATH; allowed: a batch system this machine submits to, or kind = 'local'")
+            raise InputError(
+                f"cluster.kind = {spec.kind!r} is invalid here: its submit command {submit!r} is not "
+                f"on PATH; allowed: a batch system this machine submits to, or kind = 'local'"
+            )
         cluster = jobqueue_cluster(spec, resources, log_directory)
+        assert spec.cores is not None    # required for a jobqueue kind (config.py)
         per_job = spec.cores // resources.ranks_per_run
         jobs = spec.adapt_max or max(1, math.ceil(n_tasks / per_job))
         cluster.adapt(minimum_jobs=spec.adapt_min, maximum_jobs=jobs)
-        what = f"{spec.kind} jobs of {spec.cores} cores ({per_job} tasks each), {spec.adapt_min} to {jobs} jobs"
+        what = (
+            f"{spec.kind} jobs of {spec.cores} cores ({per_job} tasks each), {spec.adapt_min} to {jobs} jobs"
+        )
     with dask.config.set(_EXPECTED_DURATION), cluster, Client(cluster, set_as_default=False) as client:
         yield client, what
 
@@ -113,9 +133,11 @@ def check_resources(client: Client, ranks: int) -> None:
     """InputError if the scheduler has workers but none offers ``ranks`` units of :data:`RESOURCE`."""
     workers = client.scheduler_info(n_workers=-1)["workers"].values()
     if workers and not any(w.get("resources", {}).get(RESOURCE, 0) >= ranks for w in workers):
-        raise InputError(f"no worker of this scheduler offers the resource {RESOURCE} >= {ranks} "
-                         f"(resources.ranks_per_run); allowed: workers started with --resources {RESOURCE}=N, "
-                         f"N >= {ranks}")
+        raise InputError(
+            f"no worker of this scheduler offers the resource {RESOURCE} >= {ranks} "
+            f"(resources.ranks_per_run); allowed: workers started with --resources {RESOURCE}=N, "
+            f"N >= {ranks}"
+        )
 
 
 def _write_marker(path: str) -> str:
@@ -139,14 +161,18 @@ def check_shared(client: Client, root: Path, ranks: int, stopped) -> None:
     try:
         host = future.result()
     except OSError as exc:
-        raise InputError(f"run directory {root} is not on a filesystem the Dask workers see (a worker failed to "
-                         f"write into it: {exc}); allowed: a directory every worker and this process share") from None
+        raise InputError(
+            f"run directory {root} is not on a filesystem the Dask workers see (a worker failed to "
+            f"write into it: {exc}); allowed: a directory every worker and this process share"
+        ) from None
     try:
         seen = marker.read_text().split()[0] == host
         marker.unlink()
     except (OSError, IndexError):
         seen = False
     if not seen:
-        raise InputError(f"run directory {root} is not on a filesystem the Dask workers see (worker host {host} "
-                         f"wrote {marker.name}, this process on {socket.gethostname()} does not find it); "
-                         "allowed: a directory every worker and this process share")
+        raise InputError(
+            f"run directory {root} is not on a filesystem the Dask workers see (worker host {host} "
+            f"wrote {marker.name}, this process on {socket.gethostname()} does not find it); "
+            "allowed: a directory every worker and this process share"
+        )

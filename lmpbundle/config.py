@@ -150,14 +150,24 @@ class RunConfig:
 
     def resolved(self) -> dict:
         """The configuration with every default filled in (JSON-serialisable)."""
-        d = {"name": self.name, "bundle": asdict(self.bundle), "model": asdict(self.model),
-             "protocol": {"kind": self.protocol.kind, "seeds": list(self.protocol.seeds),
-                          "amplitude": self.protocol.amplitude,
-                          "pattern": self.protocol.pattern, "counter_amplitude": self.protocol.counter_amplitude,
-                          "restarts": self.protocol.restarts,
-                          "gamma": list(self.protocol.gamma.values)},
-             "minimizer": asdict(self.minimizer), "resources": asdict(self.resources),
-             "cluster": asdict(self.cluster), "tasks": [asdict(t) for t in self.tasks()]}
+        d = {
+            "name": self.name,
+            "bundle": asdict(self.bundle),
+            "model": asdict(self.model),
+            "protocol": {
+                "kind": self.protocol.kind,
+                "seeds": list(self.protocol.seeds),
+                "amplitude": self.protocol.amplitude,
+                "pattern": self.protocol.pattern,
+                "counter_amplitude": self.protocol.counter_amplitude,
+                "restarts": self.protocol.restarts,
+                "gamma": list(self.protocol.gamma.values),
+            },
+            "minimizer": asdict(self.minimizer),
+            "resources": asdict(self.resources),
+            "cluster": asdict(self.cluster),
+            "tasks": [asdict(t) for t in self.tasks()],
+        }
         return json.loads(json.dumps(d))
 
 
@@ -169,8 +179,18 @@ _SCHEMA = {
     "protocol.gamma": {"start", "stop", "steps", "spacing", "direction", "values"},
     "minimizer": {"style", "polish", "etol", "ftol", "maxiter", "maxeval"},
     "resources": {"ranks_per_run", "parallel_runs"},
-    "cluster": {"kind", "address", "cores", "memory", "walltime", "queue", "account", "job_extra", "adapt_min",
-                "adapt_max"},
+    "cluster": {
+        "kind",
+        "address",
+        "cores",
+        "memory",
+        "walltime",
+        "queue",
+        "account",
+        "job_extra",
+        "adapt_min",
+        "adapt_max",
+    },
 }
 _CLUSTER_KEYS = {"local": {"kind"}, "scheduler": {"kind", "address"},
                  **{k: _SCHEMA["cluster"] - {"address"} for k in JOBQUEUE_KINDS}}
@@ -181,7 +201,9 @@ def _check_keys(section: str, table) -> dict:
     unknown = sorted(set(table) - _SCHEMA[section])
     if unknown:
         where = f"[{section}]" if section else "the top level"
-        raise InputError(f"unknown key {unknown[0]!r} in {where}: allowed {', '.join(sorted(_SCHEMA[section]))}")
+        raise InputError(
+            f"unknown key {unknown[0]!r} in {where}: allowed {', '.join(sorted(_SCHEMA[section]))}"
+        )
     return table
 
 
@@ -200,7 +222,9 @@ def _numbers(field_name: str, v, allowed: str, ok) -> tuple[float, ...]:
     values = v if isinstance(v, list) else [v]
     require(len(values) >= 1, field_name, v, "a number or a non-empty list of numbers")
     out = tuple(_number(field_name, x, allowed, ok) for x in values)
-    require(len(set(out)) == len(out), field_name, v, "a list of distinct values (a scan visits each value once)")
+    require(
+        len(set(out)) == len(out), field_name, v, "a list of distinct values (a scan visits each value once)"
+    )
     return out
 
 
@@ -208,16 +232,27 @@ def _defects(v):
     if isinstance(v, str):
         require(v in DEFECTS, "bundle.defects", v, ", ".join(DEFECTS) + " or a list of [x, y, q]")
         return v
-    ok = isinstance(v, list) and len(v) >= 1 and all(
-        isinstance(d, list) and len(d) == 3 and all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in d)
-        and d[2] in (1, -1) for d in v)
+    ok = (
+        isinstance(v, list)
+        and len(v) >= 1
+        and all(
+            isinstance(d, list)
+            and len(d) == 3
+            and all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in d)
+            and d[2] in (1, -1)
+            for d in v
+        )
+    )
     require(ok, "bundle.defects", v, '"none", "5", "7" or a list of [x, y, q] with q = +1 or -1')
     return tuple((float(x), float(y), int(q)) for x, y, q in v)
 
 
 def _gamma_path(t: dict) -> GammaPath:
     t = _check_keys("protocol.gamma", t)
-    pos = lambda x: x > 0  # noqa: E731
+
+    def pos(x):
+        return x > 0
+
     if "values" in t:
         extra = sorted(set(t) & {"start", "stop", "steps", "spacing"})
         require(not extra, f"protocol.gamma.{extra[0]}" if extra else "", "given with values",
@@ -245,8 +280,12 @@ def parse_config(data: dict, default_name: str = "run", source_text: str = "") -
     """Validate a configuration dictionary (as read from TOML)."""
     data = _check_keys("", data)
     name = data.get("name", default_name)
-    require(isinstance(name, str) and name and all(c.isalnum() or c in "-_." for c in name) and name[0] != ".",
-            "name", name, "a non-empty run name of letters, digits, '-', '_' and '.'")
+    require(
+        isinstance(name, str) and name and all(c.isalnum() or c in "-_." for c in name) and name[0] != ".",
+        "name",
+        name,
+        "a non-empty run name of letters, digits, '-', '_' and '.'",
+    )
 
     b = _check_keys("bundle", data.get("bundle", {}))
     defects = _defects(b.get("defects", "5"))
@@ -262,7 +301,9 @@ def parse_config(data: dict, default_name: str = "run", source_text: str = "") -
             require(rd < R, "bundle.r_d", rd, f"0 <= r_d < R = {R:g}")
     require(not isinstance(defects, tuple) or bundle.r_d == (0.0,), "bundle.r_d", list(bundle.r_d),
             "0 when bundle.defects is a list of positioned disclinations")
-    require(defects != "none" or bundle.r_d == (0.0,), "bundle.r_d", list(bundle.r_d), "0 for defects = 'none'")
+    require(
+        defects != "none" or bundle.r_d == (0.0,), "bundle.r_d", list(bundle.r_d), "0 for defects = 'none'"
+    )
     for R in bundle.R:
         for lr in bundle.length_ratio:
             for l0 in bundle.l0:
@@ -282,24 +323,32 @@ def parse_config(data: dict, default_name: str = "run", source_text: str = "") -
     require(len(seeds) >= 1 and len(set(map(str, seeds))) == len(seeds), "protocol.seeds", seeds,
             "a non-empty list of distinct integers n >= 0")
     (n_lo, n_hi), (a_lo, a_hi) = SEED_MODES, SEED_AMPLITUDES
-    seeds = tuple(_integer("protocol.seeds", n, f"integers {n_lo} <= n <= {n_hi}", lambda x: n_lo <= x <= n_hi)
-                  for n in seeds)
+    seeds = tuple(
+        _integer("protocol.seeds", n, f"integers {n_lo} <= n <= {n_hi}", lambda x: n_lo <= x <= n_hi)
+        for n in seeds
+    )
     amplitude = _number("protocol.amplitude", p.get("amplitude", SEED_AMPLITUDE),
                         f"{a_lo:g} <= A <= {a_hi:g} (tilt slope at the rim)", lambda x: a_lo <= x <= a_hi)
     if kind == "rigid":
-        require("gamma" not in p, "protocol.gamma", p.get("gamma"), "absent for the rigid protocol (gamma -> 0)")
+        require(
+            "gamma" not in p, "protocol.gamma", p.get("gamma"), "absent for the rigid protocol (gamma -> 0)"
+        )
         gamma = GammaPath((0.0,))
     else:
         gamma = _gamma_path(p.get("gamma", {}))
     pattern = p.get("pattern", "twist")
     require(pattern in PATTERNS, "protocol.pattern", pattern, " or ".join(PATTERNS))
-    require(pattern == "twist" or kind == "rigid", "protocol.pattern", pattern, "twist for the sweep protocol")
+    require(
+        pattern == "twist" or kind == "rigid", "protocol.pattern", pattern, "twist for the sweep protocol"
+    )
     counter = _number("protocol.counter_amplitude", p.get("counter_amplitude", 0.0),
                       "0 <= dtheta <= 2 (counter-twist slope)", lambda x: 0 <= x <= 2)
     restarts = _integer("protocol.restarts", p.get("restarts", 0), "integer 0 <= restarts <= 100",
                         lambda x: 0 <= x <= 100)
     for key in ("counter_amplitude", "restarts"):
-        require(key not in p or kind == "rigid", f"protocol.{key}", p.get(key), "absent for the sweep protocol")
+        require(
+            key not in p or kind == "rigid", f"protocol.{key}", p.get(key), "absent for the sweep protocol"
+        )
     protocol = ProtocolSpec(kind, seeds, amplitude, gamma, pattern, counter, restarts)
 
     mn = _check_keys("minimizer", data.get("minimizer", {}))
@@ -308,7 +357,9 @@ def parse_config(data: dict, default_name: str = "run", source_text: str = "") -
     polish = mn.get("polish", DEFAULT_POLISH[style] or "none")
     require(polish in LAMMPS_MIN_STYLES + ("none",), "minimizer.polish", polish,
             "none or " + ", ".join(LAMMPS_MIN_STYLES))
-    require(style != "lbfgs" or polish == "none", "minimizer.polish", polish, "none with minimizer.style = lbfgs")
+    require(
+        style != "lbfgs" or polish == "none", "minimizer.polish", polish, "none with minimizer.style = lbfgs"
+    )
     minimizer = Minimizer(
         style=style, polish=None if polish == "none" else polish,
         etol=_number("minimizer.etol", mn.get("etol", 1e-12), "0 <= etol < 1", lambda x: 0 <= x < 1),
@@ -349,7 +400,9 @@ def scheduler_address(field_name: str, v) -> str:
 
 
 def _text(field_name: str, v, allowed: str, ok=lambda s: True) -> str:
-    require(isinstance(v, str) and v.strip() == v and v != "" and "\n" not in v and ok(v), field_name, v, allowed)
+    require(
+        isinstance(v, str) and v.strip() == v and v != "" and "\n" not in v and ok(v), field_name, v, allowed
+    )
     return v
 
 
@@ -365,7 +418,12 @@ def parse_cluster(t: dict, resources: Resources) -> ClusterSpec:
     if kind == "local":
         return ClusterSpec()
     if kind == "scheduler":
-        require("address" in t, "cluster.address", None, "a scheduler address tcp://HOST:PORT with kind = 'scheduler'")
+        require(
+            "address" in t,
+            "cluster.address",
+            None,
+            "a scheduler address tcp://HOST:PORT with kind = 'scheduler'",
+        )
         return ClusterSpec(kind, address=scheduler_address("cluster.address", t["address"]))
     from dask.utils import parse_bytes
 
@@ -394,14 +452,25 @@ def parse_cluster(t: dict, resources: Resources) -> ClusterSpec:
     account = t.get("account")
     account = None if account is None else _text("cluster.account", account, "an account (project) name")
     job_extra = t.get("job_extra", [])
-    require(isinstance(job_extra, list) and all(isinstance(x, str) and x.strip() and "\n" not in x for x in job_extra),
-            "cluster.job_extra", job_extra, 'a list of extra job directives such as ["--constraint=cpu"]')
+    require(
+        isinstance(job_extra, list)
+        and all(isinstance(x, str) and x.strip() and "\n" not in x for x in job_extra),
+        "cluster.job_extra",
+        job_extra,
+        'a list of extra job directives such as ["--constraint=cpu"]',
+    )
     adapt_min = _integer("cluster.adapt_min", t.get("adapt_min", 0), "integer >= 0 (jobs)", lambda x: x >= 0)
     adapt_max = t.get("adapt_max")
     if adapt_max is not None:
-        adapt_max = _integer("cluster.adapt_max", adapt_max,
-                             f"integer >= max(1, cluster.adapt_min = {adapt_min}) (jobs)", lambda x: x >= max(1, adapt_min))
-    return ClusterSpec(kind, None, cores, memory, walltime, queue, account, tuple(job_extra), adapt_min, adapt_max)
+        adapt_max = _integer(
+            "cluster.adapt_max",
+            adapt_max,
+            f"integer >= max(1, cluster.adapt_min = {adapt_min}) (jobs)",
+            lambda x: x >= max(1, adapt_min),
+        )
+    return ClusterSpec(
+        kind, None, cores, memory, walltime, queue, account, tuple(job_extra), adapt_min, adapt_max
+    )
 
 
 def _require_fits(bundle: BundleSpec, n_seeds: int, parallel_runs: int) -> None:

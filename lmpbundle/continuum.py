@@ -168,10 +168,14 @@ class StabilityCurve:
     stable_ranges: list           # [(kR_lo, kR_hi), ...] with no instability (grid resolution)
 
     def as_dict(self) -> dict:
-        return {"defect": self.defect, "mode": self.mode, "nu": self.nu,
-                "curve": [[float(k), None if np.isnan(g) else float(g)] for k, g in zip(self.kR, self.gamma_c)],
-                "min": None if self.minimum is None else {"kR": self.minimum[0], "gamma_c": self.minimum[1]},
-                "stable_ranges": [[float(a), float(b)] for a, b in self.stable_ranges]}
+        return {
+            "defect": self.defect,
+            "mode": self.mode,
+            "nu": self.nu,
+            "curve": [[float(k), None if np.isnan(g) else float(g)] for k, g in zip(self.kR, self.gamma_c)],
+            "min": None if self.minimum is None else {"kR": self.minimum[0], "gamma_c": self.minimum[1]},
+            "stable_ranges": [[float(a), float(b)] for a, b in self.stable_ranges],
+        }
 
 
 def stability_curve(mode: str, defect: str, kR_min: float = 0.05, kR_max: float = 30.0, points: int = 200,
@@ -190,8 +194,12 @@ def stability_curve(mode: str, defect: str, kR_min: float = 0.05, kR_max: float 
         i = int(np.nanargmin(g))
         lo, hi = ks[max(i - 1, 0)], ks[min(i + 1, len(ks) - 1)]
         if 0 < i < len(ks) - 1 and np.isfinite(g[i - 1]) and np.isfinite(g[i + 1]):
-            f = lambda k: gamma_c(mode, defect, k, nu, grid) or np.inf  # noqa: E731
-            res = optimize.minimize_scalar(f, bounds=(lo, hi), method="bounded", options={"xatol": 1e-10 * hi})
+            def f(k):
+                return gamma_c(mode, defect, k, nu, grid) or np.inf
+
+            res = optimize.minimize_scalar(
+                f, bounds=(lo, hi), method="bounded", options={"xatol": 1e-10 * hi}
+            )
             minimum = (float(res.x), float(res.fun))
         else:
             minimum = (float(ks[i]), float(g[i]))            # at the edge of the range

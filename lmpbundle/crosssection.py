@@ -149,8 +149,8 @@ def multi_disclination(R: float, defects) -> CrossSection:
 
 
 @functools.lru_cache(maxsize=16)
-def _multi_disclination(R: float, defects: tuple) -> CrossSection:
-    defects = list(defects)
+def _multi_disclination(R: float, defects_key: tuple) -> CrossSection:
+    defects = list(defects_key)
     require(len(defects) >= 1, "defects", defects, "at least one (x, y, charge)")
     for x, y, c in defects:
         require(c in (-1, 1), "defect charge", c, "+1 (5-fold) or -1 (7-fold)")
@@ -315,7 +315,9 @@ def _covering_pairs(keys, index, centres, spans, turns, ext_angle, extended, K):
                 # the centre of an inserted wedge also sees the copies on sheet 1
                 for k in range(K):
                     if not (pab - centres[k]).any() and spans[k] > 6:
-                        if (qab - centres[k]).any() and ext_angle(qab, k) < spans[k] * np.pi / 3 - 2 * np.pi - _TOL:
+                        if (qab - centres[k]).any() and ext_angle(qab, k) < spans[
+                            k
+                        ] * np.pi / 3 - 2 * np.pi - _TOL:
                             alt = list(qsheets)
                             alt[k] = 1
                             m2 = index.get((int(qab[0]), int(qab[1]), *alt))

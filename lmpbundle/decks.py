@@ -43,8 +43,12 @@ class Minimizer:
                 "none with min style lbfgs")
         require(0 <= self.etol < 1, "etol", self.etol, "0 <= etol < 1")
         require(self.ftol >= 0, "ftol", self.ftol, "ftol >= 0")
-        require(int(self.maxiter) == self.maxiter and self.maxiter >= 1, "maxiter", self.maxiter, "integer >= 1")
-        require(int(self.maxeval) == self.maxeval and self.maxeval >= 1, "maxeval", self.maxeval, "integer >= 1")
+        require(
+            int(self.maxiter) == self.maxiter and self.maxiter >= 1, "maxiter", self.maxiter, "integer >= 1"
+        )
+        require(
+            int(self.maxeval) == self.maxeval and self.maxeval >= 1, "maxeval", self.maxeval, "integer >= 1"
+        )
 
     @property
     def in_process(self) -> bool:
@@ -86,10 +90,20 @@ def _system_vars(data_file: str, topology_file: str, model: Model, comm_cutoff: 
                 skin=0.3, thermo_every=100)
 
 
-def render_deck(*, data_file: str, topology_file: str, model: Model, comm_cutoff: float,
-                mode: str = "minimize", minimizer: Minimizer | None = None,
-                output_data: str | None = None, dump_file: str | None = None,
-                forces_file: str | None = None, title: str = "lmpbundle run", comment: tuple[str, ...] = ()) -> str:
+def render_deck(
+    *,
+    data_file: str,
+    topology_file: str,
+    model: Model,
+    comm_cutoff: float,
+    mode: str = "minimize",
+    minimizer: Minimizer | None = None,
+    output_data: str | None = None,
+    dump_file: str | None = None,
+    forces_file: str | None = None,
+    title: str = "lmpbundle run",
+    comment: tuple[str, ...] = (),
+) -> str:
     """Text of a deck that reads ``data_file``, applies the model and minimises (``mode =
     "minimize"``) or just evaluates (``mode = "energy"``: ``run 0``); ``comment``: lines said
     at the top, after the title."""
@@ -129,5 +143,14 @@ def render_external_deck(*, data_file: str, comm_cutoff: float, thermo_every: in
     """Text of a deck whose only forces come from ``fix ext`` (``external pf/callback``): the
     caller registers a Python callback (used by the benchmarks to run the numpy reference
     inside LAMMPS)."""
-    return _environment().get_template("external.in.j2").render(
-        title=title, version=__version__, data_file=data_file, comm_cutoff=comm_cutoff, thermo_every=thermo_every)
+    return (
+        _environment()
+        .get_template("external.in.j2")
+        .render(
+            title=title,
+            version=__version__,
+            data_file=data_file,
+            comm_cutoff=comm_cutoff,
+            thermo_every=thermo_every,
+        )
+    )

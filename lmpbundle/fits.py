@@ -66,8 +66,17 @@ def fit_tilt(gamma, theta, sigma=None) -> TiltFit:
         above = gs[gs > gc0]
         zeta0 = float(np.median(above - gc0)) if len(above) else 1.0
         try:
-            p, cov = curve_fit(tilt_model, g, t, p0=[theta0, zeta0, gc0], sigma=s, absolute_sigma=s is not None,
-                               bounds=bounds, x_scale=[theta0, zeta0, max(abs(gs[-1] - gs[0]), 1.0)], maxfev=5000)
+            p, cov = curve_fit(
+                tilt_model,
+                g,
+                t,
+                p0=[theta0, zeta0, gc0],
+                sigma=s,
+                absolute_sigma=s is not None,
+                bounds=bounds,
+                x_scale=[theta0, zeta0, max(abs(gs[-1] - gs[0]), 1.0)],
+                maxfev=5000,
+            )
         except RuntimeError:
             continue
         resid = (t - tilt_model(g, *p)) / (1.0 if s is None else s)
@@ -79,7 +88,9 @@ def fit_tilt(gamma, theta, sigma=None) -> TiltFit:
     chi2, p, cov = best
     err = np.sqrt(np.diag(cov))
     ok, reason = tilt_fit_verdict(p, err, gs[-1] - gs[0])
-    return TiltFit(*map(float, p), *map(float, err), chi2 / max(len(g) - 3, 1), int(len(g)), ok, reason)
+    (theta0, zeta, gamma_c), (theta0_err, zeta_err, gamma_c_err) = map(float, p), map(float, err)
+    return TiltFit(theta0, zeta, gamma_c, theta0_err, zeta_err, gamma_c_err, chi2 / max(len(g) - 3, 1),
+                   int(len(g)), ok, reason)
 
 
 def tilt_fit_verdict(params, errors, gamma_span: float) -> tuple[bool, str]:

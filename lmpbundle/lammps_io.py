@@ -77,7 +77,9 @@ def _records(lines, source: str) -> tuple[BundleInfo | None, str | None]:
     return info, fingerprint
 
 
-def format_topology(n_filaments: int, n_layers: int, pairs: np.ndarray, info: BundleInfo | None = None) -> str:
+def format_topology(
+    n_filaments: int, n_layers: int, pairs: np.ndarray, info: BundleInfo | None = None
+) -> str:
     lines = ["# lmpbundle neighbour topology: N_f N_v, then 1-based filament pairs i < j",
              *_record_lines(info, topology_fingerprint(n_filaments, n_layers, pairs)),
              f"{n_filaments} {n_layers}"]
@@ -120,8 +122,10 @@ def _read_topology(path: Path) -> Topology:
     info, recorded = _records((ln for ln in lines if ln.lstrip().startswith("#")), f"topology file {path}")
     fingerprint = topology_fingerprint(nf, nv, pairs - 1)
     if recorded is not None and recorded != fingerprint:
-        raise InputError(f"topology file {path}: its pairs have fingerprint {fingerprint}, not the recorded "
-                         f"{recorded} (edited after it was written); allowed: the topology as lmpbundle wrote it")
+        raise InputError(
+            f"topology file {path}: its pairs have fingerprint {fingerprint}, not the recorded "
+            f"{recorded} (edited after it was written); allowed: the topology as lmpbundle wrote it"
+        )
     return Topology(nf, nv, pairs - 1, info, fingerprint)
 
 
@@ -232,7 +236,9 @@ def read_data(data_path: str | Path) -> DataFile:
                 counts[parts[1]] = int(parts[0])
             except ValueError:
                 raise InputError(f"data file {data_path}: header line '{ln.strip()}' is garbled") from None
-    starts = {ln.split()[0]: k for k, ln in enumerate(lines) if k and ln.split()[:1] and ln.split()[0] in _SECTIONS}
+    starts = {
+        ln.split()[0]: k for k, ln in enumerate(lines) if k and ln.split()[:1] and ln.split()[0] in _SECTIONS
+    }
     if "atoms" not in counts or "Atoms" not in starts:
         raise InputError(f"data file {data_path} has no atom count or Atoms section")
     for section, fields in (("Atoms", 6), ("Bonds", 4), ("Angles", 5)):
@@ -250,9 +256,11 @@ def read_data(data_path: str | Path) -> DataFile:
     finite = np.isfinite(arr[:, 3:6]).all(axis=1)
     if not finite.all():
         k = int(np.argmin(finite))
-        raise InputError(f"data file {data_path}: atom {int(arr[k, 0])} has coordinates {arr[k, 3:6].tolist()}; "
-                         "allowed: finite numbers")
-    head = [ln for ln in lines[1:starts[min(starts, key=starts.get)]] if ln.lstrip().startswith("#")]
+        raise InputError(
+            f"data file {data_path}: atom {int(arr[k, 0])} has coordinates {arr[k, 3:6].tolist()}; "
+            "allowed: finite numbers"
+        )
+    head = [ln for ln in lines[1:min(starts.values())] if ln.lstrip().startswith("#")]
     info, fingerprint = _records(head, f"data file {data_path}")
     order = np.argsort(arr[:, 0])
     return DataFile(arr[order, 0].astype(np.int64), arr[order, 3:6], info, fingerprint)
@@ -265,7 +273,13 @@ def format_dump_frame(bundle: Bundle, timestep: int = 0) -> str:
     pos = bundle.positions3d().reshape(-1, 3)
     lo = pos.min(axis=0) - [BOX_MARGIN, BOX_MARGIN, 0.5 * bundle.l0]
     hi = pos.max(axis=0) + [BOX_MARGIN, BOX_MARGIN, 0.5 * bundle.l0]
-    head = ["ITEM: TIMESTEP", str(timestep), "ITEM: NUMBER OF ATOMS", str(nf * nv), "ITEM: BOX BOUNDS ss ss ff"]
+    head = [
+        "ITEM: TIMESTEP",
+        str(timestep),
+        "ITEM: NUMBER OF ATOMS",
+        str(nf * nv),
+        "ITEM: BOX BOUNDS ss ss ff",
+    ]
     head += [f"{a:.17g} {b:.17g}" for a, b in zip(lo, hi)] + ["ITEM: ATOMS id mol type x y z"]
     return "\n".join(head + _atom_rows(bundle)) + "\n"
 
@@ -285,7 +299,9 @@ def read_dump_positions(path: str | Path) -> tuple[int, np.ndarray]:
         try:
             use = [cols.index(c) for c in ("id", "x", "y", "z")]
         except ValueError:
-            raise InputError(f"dump file {path} lacks one of the columns id x y z (has {' '.join(cols)})") from None
+            raise InputError(
+                f"dump file {path} lacks one of the columns id x y z (has {' '.join(cols)})"
+            ) from None
         arr = np.loadtxt(fh, usecols=use, max_rows=natoms, ndmin=2)
     if len(arr) != natoms:
         raise InputError(f"dump file {path} is truncated: {len(arr)} of {natoms} atoms")
@@ -295,7 +311,9 @@ def read_dump_positions(path: str | Path) -> tuple[int, np.ndarray]:
 
 def _pair_distances(xy: np.ndarray, pairs: np.ndarray) -> np.ndarray:
     """Each pair's smallest in-plane distance over the layers (Delta0)."""
-    return np.linalg.norm(xy[pairs[:, 0]] - xy[pairs[:, 1]], axis=-1).min(axis=1) if len(pairs) else np.zeros(0)
+    return (
+        np.linalg.norm(xy[pairs[:, 0]] - xy[pairs[:, 1]], axis=-1).min(axis=1) if len(pairs) else np.zeros(0)
+    )
 
 
 def read_bundle(data_path: str | Path, topology: str | Path | None = None) -> Bundle:
@@ -314,9 +332,11 @@ def read_bundle(data_path: str | Path, topology: str | Path | None = None) -> Bu
     if not np.array_equal(ids, np.arange(1, nf * nv + 1)):
         raise InputError(f"data file {data_path}: atom IDs are not 1..{nf * nv}")
     if data.fingerprint is not None and data.fingerprint != topo.fingerprint:
-        raise InputError(f"topology file {topology} does not belong to data file {data_path}: its pairs have "
-                         f"fingerprint {topo.fingerprint}, the data file records {data.fingerprint}; allowed: "
-                         "the topology written with the data file")
+        raise InputError(
+            f"topology file {topology} does not belong to data file {data_path}: its pairs have "
+            f"fingerprint {topo.fingerprint}, the data file records {data.fingerprint}; allowed: "
+            "the topology written with the data file"
+        )
     if data.info is not None and topo.info is not None and data.info != topo.info:
         raise InputError(f"topology file {topology} does not belong to data file {data_path}: it records the "
                          f"bundle {topo.info.as_dict()}, the data file {data.info.as_dict()}")
@@ -335,8 +355,10 @@ def read_bundle(data_path: str | Path, topology: str | Path | None = None) -> Bu
     far = _pair_distances(xy, pairs) > MAX_PAIR_DISTANCE
     if far.any():
         i, j = pairs[np.argmax(far)] + 1
-        raise InputError(f"topology file {topology} does not belong to data file {data_path}: {int(far.sum())} "
-                         f"of its {len(pairs)} neighbour pairs, e.g. filaments {i} and {j}, are farther than "
-                         f"{MAX_PAIR_DISTANCE:g} Delta0 apart at every layer; allowed: neighbours within "
-                         f"{MAX_PAIR_DISTANCE:g} Delta0 (twice the rest distance) somewhere")
+        raise InputError(
+            f"topology file {topology} does not belong to data file {data_path}: {int(far.sum())} "
+            f"of its {len(pairs)} neighbour pairs, e.g. filaments {i} and {j}, are farther than "
+            f"{MAX_PAIR_DISTANCE:g} Delta0 apart at every layer; allowed: neighbours within "
+            f"{MAX_PAIR_DISTANCE:g} Delta0 (twice the rest distance) somewhere"
+        )
     return Bundle(xy, pairs, float(l0), info)

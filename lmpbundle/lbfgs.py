@@ -21,8 +21,8 @@ minimum).
 from __future__ import annotations
 
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 from scipy.linalg.blas import daxpy, ddot

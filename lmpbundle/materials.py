@@ -16,7 +16,7 @@ import pint
 
 from .errors import InputError
 
-ureg = pint.UnitRegistry()
+ureg: pint.UnitRegistry = pint.UnitRegistry()
 _DIMENSIONS = {"diameter": "[length]", "radius": "[length]", "bending": "[energy] * [length]",
                "cohesion": "[energy] / [length]", "range": "[length]"}
 
@@ -25,10 +25,17 @@ def quantity(field: str, value) -> pint.Quantity:
     """Parse ``value`` ("1.4 nm", "4e-26 J*m", a pint Quantity) and check its dimension."""
     try:
         q = ureg.Quantity(value) if isinstance(value, str) else value
-    except (pint.errors.UndefinedUnitError, pint.errors.DefinitionSyntaxError, ValueError, AttributeError) as exc:
+    except (
+        pint.errors.UndefinedUnitError,
+        pint.errors.DefinitionSyntaxError,
+        ValueError,
+        AttributeError,
+    ) as exc:
         raise InputError(f"{field} = {value!r} is invalid: {exc}; allowed a number with units") from None
     if not isinstance(q, pint.Quantity) or not q.check(_DIMENSIONS[field]):
-        raise InputError(f"{field} = {value!r} is invalid: allowed a quantity of dimension {_DIMENSIONS[field]}")
+        raise InputError(
+            f"{field} = {value!r} is invalid: allowed a quantity of dimension {_DIMENSIONS[field]}"
+        )
     if not q.magnitude > 0:
         raise InputError(f"{field} = {value!r} is invalid: allowed > 0")
     return q

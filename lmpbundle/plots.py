@@ -12,8 +12,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import matplotlib.tri as mtri  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .errors import InputError, require  # noqa: E402
 from .analysis import layer_maps  # noqa: E402
+from .errors import InputError, require  # noqa: E402
 from .fits import fit_power_law, tilt_model  # noqa: E402
 from .storage import read_analysis, read_results  # noqa: E402
 

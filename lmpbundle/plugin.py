@@ -57,7 +57,10 @@ def mpi_library_dir() -> Path:
 
 
 def lammps_package_dir() -> Path:
-    return Path(importlib.util.find_spec("lammps").origin).resolve().parent
+    spec = importlib.util.find_spec("lammps")
+    if spec is None or spec.origin is None:
+        raise ModuleNotFoundError("the lammps wheel is not installed: pip install 'lammps[mpi]'")
+    return Path(spec.origin).resolve().parent
 
 
 def lammps_binary() -> Path:
@@ -75,7 +78,9 @@ def lammps_environment(base: dict | None = None) -> dict:
     env = dict(os.environ if base is None else base)
     libdir = str(mpi_library_dir())
     env["LD_LIBRARY_PATH"] = ":".join(p for p in (libdir, env.get("LD_LIBRARY_PATH", "")) if p)
-    env["LAMMPS_PLUGIN_PATH"] = ":".join(p for p in (plugin_directory(), env.get("LAMMPS_PLUGIN_PATH", "")) if p)
+    env["LAMMPS_PLUGIN_PATH"] = ":".join(
+        p for p in (plugin_directory(), env.get("LAMMPS_PLUGIN_PATH", "")) if p
+    )
     env.setdefault("OMP_NUM_THREADS", "1")
     return env
 

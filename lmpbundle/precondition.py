@@ -56,7 +56,7 @@ class BundlePreconditioner:
     inverse: np.ndarray    # (N_f, N_v) 1 / (eps/2 lam_i + B/l0^3 mu_j + shift), float32
 
     @classmethod
-    def for_bundle(cls, bundle: Bundle, model: Model, shift: float | None = None) -> "BundlePreconditioner":
+    def for_bundle(cls, bundle: Bundle, model: Model, shift: float | None = None) -> BundlePreconditioner:
         lam, U = np.linalg.eigh(pair_laplacian(bundle.pairs, bundle.n_filaments))
         D = second_difference(bundle.n_layers)
         mu, V = np.linalg.eigh((D.T @ D).toarray())
@@ -64,7 +64,7 @@ class BundlePreconditioner:
         return cls(U.astype(np.float32), V.astype(np.float32), np.clip(lam, 0, None), np.clip(mu, 0, None),
                    empty).for_model(model, shift)
 
-    def for_model(self, model: Model, shift: float | None = None) -> "BundlePreconditioner":
+    def for_model(self, model: Model, shift: float | None = None) -> BundlePreconditioner:
         """The same bundle with the stiffnesses of ``model`` (a new B along a sweep)."""
         shift = (0.01 * model.eps or 0.01 * model.B / model.l0**3) if shift is None else shift
         require(np.isfinite(shift) and shift > 0, "preconditioner shift", shift, "> 0 (or eps > 0 or B > 0)")

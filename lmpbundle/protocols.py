@@ -53,7 +53,9 @@ def initial_bundle(config: RunConfig, task: Task) -> Bundle:
     return bundle
 
 
-def counter_twist_slopes(points: np.ndarray, R: float, theta_m: float, dtheta: float, angle: float = 0.0) -> np.ndarray:
+def counter_twist_slopes(
+    points: np.ndarray, R: float, theta_m: float, dtheta: float, angle: float = 0.0
+) -> np.ndarray:
     """In-plane slopes dx/dz (N_f, 2) of the counter-twist pattern (the 7-fold buckling mode): a
     mean tilt ``theta_m`` along the direction at ``angle`` plus two double-twist domains of
     opposite handedness centred at +-R/2 across it,
@@ -70,7 +72,9 @@ def counter_twist_slopes(points: np.ndarray, R: float, theta_m: float, dtheta: f
 
 def bending_values(config: RunConfig, task: Task) -> np.ndarray:
     """B for each gamma of the path (gamma = 2 eps R^2 / (B l0))."""
-    return np.array([bending_from_gamma(g, config.model.eps, task.R, task.l0) for g in config.protocol.gamma.values])
+    return np.array(
+        [bending_from_gamma(g, config.model.eps, task.R, task.l0) for g in config.protocol.gamma.values]
+    )
 
 
 def _heights(bundle: Bundle) -> np.ndarray:
@@ -152,25 +156,29 @@ def minimize_rigid_checked(bundle: Bundle, R: float, energy_gradient, minimizer:
     Returns the result and a record of the starts and checks (JSON-serialisable)."""
     rng = np.random.default_rng(seed)
     starts = [bundle]
-    a0 = bundle.xy[:, 0] if restarts else None
+    a0 = bundle.xy[:, 0]
     for _ in range(restarts):
         slopes = counter_twist_slopes(a0, R, rng.uniform(0, 2 * theta_m), rng.uniform(0, 2 * dtheta),
                                       rng.uniform(0, 2 * np.pi))
         starts.append(bundle.with_xy(lines_to_xy(a0, slopes, bundle)))
     results = [minimize_rigid(b, energy_gradient, minimizer) for b in starts]
     best = min(results, key=lambda r: r.E_coh)
-    record = {"start_energies": [r.E_coh for r in results], "kicks": [], "rng_seed": seed}
+    energies = [r.E_coh for r in results]
+    kicks: list[float] = []
+    record: dict = {"start_energies": energies, "kicks": kicks, "rng_seed": seed}
     tries = 0
     while tries < checks:
         a, b = fit_lines(bundle.with_xy(best.xy))
         kicked = bundle.with_xy(lines_to_xy(a, b + kick * rng.standard_normal(b.shape), bundle))
         again = minimize_rigid(kicked, energy_gradient, minimizer)
-        record["kicks"].append(again.E_coh)
+        kicks.append(again.E_coh)
         significant = again.E_coh < best.E_coh - rtol * abs(best.E_coh)
         if again.E_coh < best.E_coh:
             best = again
         tries = 0 if significant else tries + 1
-    record["saddle_escapes"] = sum(1 for e in record["kicks"] if e < min(record["start_energies"]) - rtol * abs(e))
+    record["saddle_escapes"] = sum(
+        1 for e in kicks if e < min(energies) - rtol * abs(e)
+    )
     return best, record
 
 

@@ -35,8 +35,8 @@ from .config import RunConfig, parse_config
 from .continuum import gamma_c as continuum_gamma_c
 from .errors import InputError, require
 from .fits import fit_power_law, fit_tilt
-from .plugin import templates_directory
 from .model import metastable_previous
+from .plugin import templates_directory
 from .storage import read_results
 from .surface import equivalent_surface
 
@@ -45,7 +45,7 @@ SIZES = ("reduced", "paper")
 SIMULATED = ("fivefold", "sevenfold-rigid", "sevenfold", "offcentre")
 PAPER_N0_TILT = {"theta0_deg": 22.1, "zeta": 32.0 / 3.0, "gamma_c": 0.0}    # eq. GammaEstFit, n = 0
 RIGID_EXPONENTS = {"mean_tilt": -1.0 / 3.0, "mean_dtheta": -7.0 / 3.0}       # predicted L/R power laws
-_RTOL_ENERGY = 1e-7          # equal energies (relative) when ranking branches: minima found with etol <= 1e-10
+_RTOL_ENERGY = 1e-7  # equal energies (relative) when ranking branches: minima found with etol <= 1e-10
 
 
 @dataclass(frozen=True)
@@ -102,7 +102,9 @@ def _write_compact(path: Path, attrs: dict, groups: dict) -> Path:
             g = f.create_group(name)
             for k, v in fields.items():
                 if isinstance(v, dict):
-                    g.attrs.update({a: json.dumps(b) if isinstance(b, (list, dict)) else b for a, b in v.items()})
+                    g.attrs.update(
+                        {a: json.dumps(b) if isinstance(b, (list, dict)) else b for a, b in v.items()}
+                    )
                     continue
                 v = np.asarray(v)
                 if v.dtype == object:
@@ -134,10 +136,13 @@ def _attr(v):
 
 
 def _metastable(t: dict) -> list[int]:
-    """Steps whose minimum the next step undercuts at their own B (:func:`lmpbundle.model.metastable_previous`)."""
+    """Steps whose minimum the next step undercuts at their own B
+    (:func:`lmpbundle.model.metastable_previous`)."""
     keys = ("B", "E_total", "E_bend", "E_coh")
     rec = [{k: float(t[k][i]) for k in keys} for i in range(len(t["gamma"]))]
-    return [i for i in range(len(rec) - 1) if np.isfinite(rec[i]["B"]) and metastable_previous(rec[i], rec[i + 1])]
+    return [
+        i for i in range(len(rec) - 1) if np.isfinite(rec[i]["B"]) and metastable_previous(rec[i], rec[i + 1])
+    ]
 
 
 def compact_run(figure: str, size: str, run_dir: Path, out_file: Path) -> Path:
@@ -188,8 +193,11 @@ def _protocol_text(data: dict) -> str:
     seeds = cfg.get("protocol", {}).get("seeds", [0])
     planned, computed = data["attrs"]["minima_planned"], data["attrs"]["minima_computed"]
     done = "" if computed == planned else f"; {computed} of {planned} minima computed so far"
-    return (f"{data['attrs']['size']}: R = {t['R']:g} ({t['n_filaments']} filaments), L/R = {t['length_ratio']:g}, "
-            f"l0 = {t['l0']:g}, seeds n = {', '.join(map(str, seeds))}, rim seed tilt A = {t['amplitude']:g}{done}")
+    return (
+        f"{data['attrs']['size']}: R = {t['R']:g} ({t['n_filaments']} filaments), "
+        f"L/R = {t['length_ratio']:g}, l0 = {t['l0']:g}, seeds n = {', '.join(map(str, seeds))}, "
+        f"rim seed tilt A = {t['amplitude']:g}{done}"
+    )
 
 
 def _by_seed(data: dict) -> dict[int, dict]:
@@ -219,7 +227,7 @@ def _fit_dict(gamma, theta) -> dict:
 def fivefold_analysis(data: dict) -> dict:
     """Branch ranking, reversals, fits, gamma*(n) and the continuum gamma_c(k_n) of a 5-fold run."""
     seeds = _by_seed(data)
-    out = {"seeds": sorted(seeds)}
+    out: dict = {"seeds": sorted(seeds)}
     # energies of every branch on the gamma values they share (by step index)
     steps = min(len(t["gamma"]) for t in seeds.values())
     E = np.array([seeds[n]["E_total"][:steps] for n in out["seeds"]])
@@ -239,8 +247,11 @@ def fivefold_analysis(data: dict) -> dict:
 def _fmt_fit(fit: dict) -> str:
     if not fit["ok"]:
         return f"no fit ({fit['reason']})"
-    return (f"theta0 = {np.degrees(fit['theta0']):.2f} +- {np.degrees(fit['theta0_err']):.2f} deg, "
-            f"zeta = {fit['zeta']:.3g} +- {fit['zeta_err']:.2g}, gamma_c = {fit['gamma_c']:.3g} +- {fit['gamma_c_err']:.2g}")
+    return (
+        f"theta0 = {np.degrees(fit['theta0']):.2f} +- {np.degrees(fit['theta0_err']):.2f} deg, "
+        f"zeta = {fit['zeta']:.3g} +- {fit['zeta_err']:.2g}, "
+        f"gamma_c = {fit['gamma_c']:.3g} +- {fit['gamma_c_err']:.2g}"
+    )
 
 
 def fivefold_claims(data: dict) -> list[Claim]:
@@ -251,66 +262,133 @@ def fivefold_claims(data: dict) -> list[Claim]:
     if 0 in seeds:
         rev = np.asarray(seeds[0]["reversals"])
         bad = np.flatnonzero(rev != 0)
-        rows.append(Claim("fivefold", "n = 0 produces a homogeneously twisted bundle (no reversal of twist handedness)",
-                          f"{len(rev) - len(bad)} of {len(rev)} minima of the n = 0 branch have 0 reversals"
-                          + (f"; reversals at gamma = {', '.join(f'{g:.3g}' for g in seeds[0]['gamma'][bad][:6])}"
-                             if len(bad) else ""),
-                          proto, "agrees" if not len(bad) else "differs",
-                          "" if not len(bad) else "the seed relaxes into a wrinkled state at those gamma"))
+        rows.append(
+            Claim(
+                "fivefold",
+                "n = 0 produces a homogeneously twisted bundle (no reversal of twist handedness)",
+                f"{len(rev) - len(bad)} of {len(rev)} minima of the n = 0 branch have 0 reversals"
+                + (
+                    f"; reversals at gamma = {', '.join(f'{g:.3g}' for g in seeds[0]['gamma'][bad][:6])}"
+                    if len(bad)
+                    else ""
+                ),
+                proto,
+                "agrees" if not len(bad) else "differs",
+                "" if not len(bad) else "the seed relaxes into a wrinkled state at those gamma",
+            )
+        )
         low = a["n0_lowest"]
         others = [n for n in a["seeds"] if n != 0]
-        rows.append(Claim("fivefold", "n = 0 is the lowest energy state for all tested values of gamma",
-                          f"n = 0 lowest (relative tolerance {_RTOL_ENERGY:g}) at {int(low.sum())} of {len(low)} gamma values "
-                          f"against n = {', '.join(map(str, others))}",
-                          proto, "agrees" if low.all() else "differs",
-                          "" if low.all() else "at " + ", ".join(f"{g:.3g}" for g in a["gamma"][~low][:6])))
+        rows.append(
+            Claim(
+                "fivefold",
+                "n = 0 is the lowest energy state for all tested values of gamma",
+                f"n = 0 lowest (relative tolerance {_RTOL_ENERGY:g}) at {int(low.sum())} of {len(low)} "
+                f"gamma values against n = {', '.join(map(str, others))}",
+                proto,
+                "agrees" if low.all() else "differs",
+                "" if low.all() else "at " + ", ".join(f"{g:.3g}" for g in a["gamma"][~low][:6]),
+            )
+        )
         fit = a["fits"][0]
         p = PAPER_N0_TILT
         if fit["ok"]:
-            pulls = [(np.degrees(fit["theta0"]) - p["theta0_deg"]) / max(np.degrees(fit["theta0_err"]), 1e-12),
-                     (fit["zeta"] - p["zeta"]) / max(fit["zeta_err"], 1e-12)]
+            pulls = [
+                (np.degrees(fit["theta0"]) - p["theta0_deg"]) / max(np.degrees(fit["theta0_err"]), 1e-12),
+                (fit["zeta"] - p["zeta"]) / max(fit["zeta_err"], 1e-12),
+            ]
             rel = [abs(np.degrees(fit["theta0"]) / p["theta0_deg"] - 1), abs(fit["zeta"] / p["zeta"] - 1)]
             agree = all(r < 0.1 for r in rel)
-            why = (f"theta0 differs from the paper's by {rel[0]:.1%} ({pulls[0]:+.1f} sigma), zeta by {rel[1]:.1%} "
-                   f"({pulls[1]:+.1f} sigma); verdict: both within 10 %. zeta is in units of gamma, and the "
-                   f"cohesion as implemented has Y R^2 / K = gamma / 2 (docs/model.md, 'Open point (factor 2)'): "
-                   f"zeta / 2 = {fit['zeta'] / 2:.3g} in the continuum's units")
+            why = (
+                f"theta0 differs from the paper's by {rel[0]:.1%} ({pulls[0]:+.1f} sigma), "
+                f"zeta by {rel[1]:.1%} ({pulls[1]:+.1f} sigma); verdict: both within 10 %. "
+                "zeta is in units of gamma, and the cohesion as implemented has Y R^2 / K = gamma / 2 "
+                "(docs/model.md, 'Open point (factor 2)'): "
+                f"zeta / 2 = {fit['zeta'] / 2:.3g} in the continuum's units"
+            )
         else:
             agree, why = False, "the fit failed"
-        rows.append(Claim("fivefold", "n = 0: <theta>(gamma) = theta0 / sqrt(1 + zeta / (gamma - gamma_c)) with "
-                          "theta0 = 22.1 deg, zeta = 32/3, gamma_c = 0 (eq. GammaEstFit, from the continuum theory)",
-                          _fmt_fit(fit), proto, "agrees" if agree else "differs", why))
+        rows.append(
+            Claim(
+                "fivefold",
+                "n = 0: <theta>(gamma) = theta0 / sqrt(1 + zeta / (gamma - gamma_c)) with "
+                "theta0 = 22.1 deg, zeta = 32/3, gamma_c = 0 (eq. GammaEstFit, from the continuum theory)",
+                _fmt_fit(fit),
+                proto,
+                "agrees" if agree else "differs",
+                why,
+            )
+        )
     keeps = {n: (len(t["reversals"]) and int(t["reversals"][0]) == n) for n, t in seeds.items()}
-    rows.append(Claim("fivefold", "a seed with n reversals relaxes at large gamma into a branch with n reversals",
-                      ", ".join(f"n = {n}: {int(t['reversals'][0]) if len(t['reversals']) else '-'}"
-                                for n, t in sorted(seeds.items())) + " reversals at the first gamma",
-                      proto, "agrees" if all(keeps.values()) else "differs"))
+    rows.append(
+        Claim(
+            "fivefold",
+            "a seed with n reversals relaxes at large gamma into a branch with n reversals",
+            ", ".join(
+                f"n = {n}: {int(t['reversals'][0]) if len(t['reversals']) else '-'}"
+                for n, t in sorted(seeds.items())
+            )
+            + " reversals at the first gamma",
+            proto,
+            "agrees" if all(keeps.values()) else "differs",
+        )
+    )
     gs = {n: g for n, g in a["gamma_star"].items() if n > 0 and g is not None}
     if len(gs) >= 2:
         ns = sorted(gs)
         mono = all(gs[b] >= gs[a_] for a_, b in zip(ns, ns[1:]))
-        rows.append(Claim("fivefold", "gamma*(n), the lowest gamma at which the n-branch keeps its n reversals, grows with n",
-                          "; ".join(f"n = {n}: gamma* = {gs[n]:.3g}" + (
-                              f", gamma_c^fit = {a['fits'][n]['gamma_c']:.3g} +- {a['fits'][n]['gamma_c_err']:.2g}"
-                              if a["fits"][n]["ok"] else ", no gamma_c^fit") for n in ns),
-                          proto, "agrees" if mono else "differs",
-                          "gamma* is read on the sweep's gamma grid (resolution one step); gamma_c^fit: eq. "
-                          "GammaEstFit on the branch's own steps (gamma >= gamma*)"))
+        rows.append(
+            Claim(
+                "fivefold",
+                "gamma*(n), the lowest gamma at which the n-branch keeps its n reversals, grows with n",
+                "; ".join(
+                    f"n = {n}: gamma* = {gs[n]:.3g}"
+                    + (
+                        f", gamma_c^fit = {a['fits'][n]['gamma_c']:.3g} +- {a['fits'][n]['gamma_c_err']:.2g}"
+                        if a["fits"][n]["ok"]
+                        else ", no gamma_c^fit"
+                    )
+                    for n in ns
+                ),
+                proto,
+                "agrees" if mono else "differs",
+                "gamma* is read on the sweep's gamma grid (resolution one step); gamma_c^fit: eq. "
+                "GammaEstFit on the branch's own steps (gamma >= gamma*)",
+            )
+        )
         ratio = [gs[n] / a["continuum_gamma_c"][n] for n in ns if a["continuum_gamma_c"][n]]
         close = all(0.5 <= r <= 2 for r in ratio)
-        rows.append(Claim("fivefold", "gamma*(n) is close to the continuum gamma_c(k_n = n pi / L) of the torsional mode",
-                          "; ".join(f"n = {n}: gamma* / gamma_c = {gs[n]:.3g} / {a['continuum_gamma_c'][n]:.3g}" for n in ns),
-                          proto, "agrees" if close else "differs",
-                          "verdict: within a factor 2; the continuum is an infinite bundle in Y R^2 / K (= gamma / 2 "
-                          "for the implemented cohesion), the n-branch loses its reversals where it jumps to a lower branch"))
+        rows.append(
+            Claim(
+                "fivefold",
+                "gamma*(n) is close to the continuum gamma_c(k_n = n pi / L) of the torsional mode",
+                "; ".join(
+                    f"n = {n}: gamma* / gamma_c = {gs[n]:.3g} / {a['continuum_gamma_c'][n]:.3g}" for n in ns
+                ),
+                proto,
+                "agrees" if close else "differs",
+                "verdict: within a factor 2; the continuum is an infinite bundle in Y R^2 / K "
+                "(= gamma / 2 for the implemented cohesion), the n-branch loses its reversals where it "
+                "jumps to a lower branch",
+            )
+        )
     meta = {n: t["attrs"]["metastable_steps"] for n, t in seeds.items() if t["attrs"]["metastable_steps"]}
-    rows.append(Claim("fivefold", "(check, not a claim of the paper) which steps are metastable: the next step's "
-                      "configuration is lower at their B (E_total of a branch of minima cannot fall as B grows)",
-                      "no metastable steps" if not meta else
-                      "; ".join(f"n = {n}: steps {', '.join(map(str, v))}" for n, v in sorted(meta.items())),
-                      proto, "agrees" if not meta else "differs",
-                      "" if not meta else "the flagged steps were metastable: the next step found a lower state at "
-                      "their B (a branch that leaves its n reversals for a lower branch)"))
+    rows.append(
+        Claim(
+            "fivefold",
+            "(check, not a claim of the paper) which steps are metastable: the next step's "
+            "configuration is lower at their B (E_total of a branch of minima cannot fall as B grows)",
+            "no metastable steps"
+            if not meta
+            else "; ".join(f"n = {n}: steps {', '.join(map(str, v))}" for n, v in sorted(meta.items())),
+            proto,
+            "agrees" if not meta else "differs",
+            ""
+            if not meta
+            else "the flagged steps were metastable: the next step found a lower state at "
+            "their B (a branch that leaves its n reversals for a lower branch)",
+        )
+    )
     nonconv = {n: int((~t["converged"].astype(bool)).sum()) for n, t in seeds.items()}
     if any(nonconv.values()):
         rows.append(Claim("fivefold", "(check) every minimisation converged",
@@ -354,8 +432,10 @@ def rigid_claims(data: dict) -> list[Claim]:
     rows = []
     for R, (x, ys) in rigid_scan(data).items():
         n_f = next(t["attrs"]["n_filaments"] for t in tasks if t["attrs"]["R"] == R)
-        proto = (f"{data['attrs']['size']}: R = {R:g} ({n_f} filaments), L/R = {', '.join(f'{v:g}' for v in x)}, "
-                 f"{how}; counter-twist and random starts, kicked")
+        proto = (
+            f"{data['attrs']['size']}: R = {R:g} ({n_f} filaments), L/R = {', '.join(f'{v:g}' for v in x)}, "
+            f"{how}; counter-twist and random starts, kicked"
+        )
         fit = x >= RIGID_FIT_MIN_LR
         for key, label in (("mean_tilt", "<theta>"), ("mean_dtheta", "<delta theta>")):
             try:
@@ -364,14 +444,29 @@ def rigid_claims(data: dict) -> list[Claim]:
                 agree = abs(law.exponent - RIGID_EXPONENTS[key]) <= max(3 * law.exponent_err, 0.1)
             except InputError as exc:
                 ours, agree = f"no fit ({exc})", False
-            rows.append(Claim("sevenfold-rigid", f"{label} ~ (L/R)^({RIGID_EXPONENTS[key]:.3g}) for long bundles",
-                              ours, proto, "agrees" if agree else "differs",
-                              "" if agree else "within 3 sigma or 0.1 of the predicted exponent: no"))
+            rows.append(
+                Claim(
+                    "sevenfold-rigid",
+                    f"{label} ~ (L/R)^({RIGID_EXPONENTS[key]:.3g}) for long bundles",
+                    ours,
+                    proto,
+                    "agrees" if agree else "differs",
+                    "" if agree else "within 3 sigma or 0.1 of the predicted exponent: no",
+                )
+            )
         y = ys["mean_tilt"]
-        rows.append(Claim("sevenfold-rigid", "the rigid 7-fold bundle tilts (mean tilt near 20 deg at L/R ~ 1) and the "
-                          "tilt falls with L/R", ", ".join(f"L/R = {v:g}: {np.degrees(w):.2f} deg" for v, w in zip(x, y)),
-                          proto, "agrees" if (y[0] > np.radians(5) and np.all(np.diff(y[x >= RIGID_FIT_MIN_LR]) <= 0))
-                          else "differs"))
+        rows.append(
+            Claim(
+                "sevenfold-rigid",
+                "the rigid 7-fold bundle tilts (mean tilt near 20 deg at L/R ~ 1) and the "
+                "tilt falls with L/R",
+                ", ".join(f"L/R = {v:g}: {np.degrees(w):.2f} deg" for v, w in zip(x, y)),
+                proto,
+                "agrees"
+                if (y[0] > np.radians(5) and np.all(np.diff(y[x >= RIGID_FIT_MIN_LR]) <= 0))
+                else "differs",
+            )
+        )
     return rows
 
 
@@ -379,10 +474,16 @@ def theory_claims(figure: str) -> list[Claim]:
     if figure == "continuum":
         g1 = continuum_gamma_c("torsion", "5", 0.1)
         g7 = continuum_gamma_c("torsion", "7", 0.1)
-        return [Claim("continuum", "5-fold: the torsional mode is unstable at every kR above gamma_c(kR) -> 0 as kR -> 0; "
-                      "7-fold: stable at small kR (no long-wavelength torsional instability)",
-                      f"gamma_c(kR = 0.1) = {g1:.3g} (5-fold), {'none' if g7 is None else f'{g7:.3g}'} (7-fold)",
-                      "lmpbundle.continuum, Chebyshev collocation", "agrees" if g1 is not None and g7 is None else "differs")]
+        return [
+            Claim(
+                "continuum",
+                "5-fold: the torsional mode is unstable at every kR above gamma_c(kR) -> 0 as kR -> 0; "
+                "7-fold: stable at small kR (no long-wavelength torsional instability)",
+                f"gamma_c(kR = 0.1) = {g1:.3g} (5-fold), {'none' if g7 is None else f'{g7:.3g}'} (7-fold)",
+                "lmpbundle.continuum, Chebyshev collocation",
+                "agrees" if g1 is not None and g7 is None else "differs",
+            )
+        ]
     if figure == "materials":
         from .materials import MATERIALS
 
@@ -397,8 +498,10 @@ def theory_claims(figure: str) -> list[Claim]:
 
 CLAIMS = {"fivefold": fivefold_claims, "sevenfold-rigid": rigid_claims}
 NOT_RUN = {
-    "sevenfold": "<delta theta>(gamma) sharpens near gamma ~ 2,000 (R = 10, L/R up to 17.6), ~1,500 for L -> infinity",
-    "offcentre": "kappa_c is non-monotone in r_d and grows with gamma (R = 10, gamma = 1,580); helical centreline",
+    "sevenfold": "<delta theta>(gamma) sharpens near gamma ~ 2,000 (R = 10, L/R up to 17.6), "
+    "~1,500 for L -> infinity",
+    "offcentre": "kappa_c is non-monotone in r_d and grows with gamma (R = 10, gamma = 1,580); "
+    "helical centreline",
 }
 
 
@@ -427,7 +530,8 @@ def reproduce(figures: list[str], size: str, out: Path, runs_dir: Path, from_res
             if f in CLAIMS:
                 run_dir = run_figure(f, size, runs_dir, quiet=quiet)
                 compact_run(f, size, run_dir, data_dir / f"{f}-{size}.h5")
-    rows, files = [], {}
+    rows: list[Claim] = []
+    files: dict = {}
     for f in FIGURES:
         if f in CLAIMS:
             paths = _data_files(data_dir, f)
@@ -437,9 +541,13 @@ def reproduce(figures: list[str], size: str, out: Path, runs_dir: Path, from_res
             for path in paths:
                 data = read_compact(path)
                 rows += CLAIMS[f](data)
-                files.setdefault(f, []).extend(str(p.relative_to(out)) for p in PANELS[f](data, fig_dir / path.stem))
+                files.setdefault(f, []).extend(
+                    str(p.relative_to(out)) for p in PANELS[f](data, fig_dir / path.stem)
+                )
         elif f in NOT_RUN:
-            rows.append(Claim(f, NOT_RUN[f], "-", "-", "not run", "protocol not yet part of `lmpbundle reproduce`"))
+            rows.append(
+                Claim(f, NOT_RUN[f], "-", "-", "not run", "protocol not yet part of `lmpbundle reproduce`")
+            )
         else:
             rows += theory_claims(f)
             if f in PANELS:
@@ -448,7 +556,10 @@ def reproduce(figures: list[str], size: str, out: Path, runs_dir: Path, from_res
               "figures": files}
     (out / "reproduction").mkdir(parents=True, exist_ok=True)
     (out / "reproduction" / "comparison.json").write_text(json.dumps(report, indent=1) + "\n")
-    template = jinja2.Environment(loader=jinja2.FileSystemLoader(templates_directory()), keep_trailing_newline=True,
-                                  undefined=jinja2.StrictUndefined).get_template("reproduction.md.j2")
+    template = jinja2.Environment(
+        loader=jinja2.FileSystemLoader(templates_directory()),
+        keep_trailing_newline=True,
+        undefined=jinja2.StrictUndefined,
+    ).get_template("reproduction.md.j2")
     (out / "reproduction.md").write_text(template.render(report=report, figures_order=FIGURES))
     return report

@@ -110,10 +110,12 @@ def require_build_fits(fp: Footprint, output: Path, field: str, value, what: str
     where = next(p for p in Path(output).absolute().parents if p.exists())
     disk = shutil.disk_usage(where).free
     if fp.build_memory > memory or fp.file_bytes > disk:
-        raise InputError(f"{field} = {value!r} is invalid: {what}; building it needs ~{_size(fp.build_memory)} "
-                         f"of memory ({_size(memory)} available) and ~{_size(fp.file_bytes)} of disk "
-                         f"({_size(disk)} free in {where}), and would take ~{_duration(fp.build_seconds)}; "
-                         "allowed: a bundle that fits (smaller R, L/R, or a larger l0)")
+        raise InputError(
+            f"{field} = {value!r} is invalid: {what}; building it needs ~{_size(fp.build_memory)} "
+            f"of memory ({_size(memory)} available) and ~{_size(fp.file_bytes)} of disk "
+            f"({_size(disk)} free in {where}), and would take ~{_duration(fp.build_seconds)}; "
+            "allowed: a bundle that fits (smaller R, L/R, or a larger l0)"
+        )
 
 
 def require_run_fits(footprints: list[Footprint], parallel_runs: int, field: str, value, what: str) -> None:
@@ -123,7 +125,9 @@ def require_run_fits(footprints: list[Footprint], parallel_runs: int, field: str
     need = sum(per_task[:parallel_runs])
     memory = available_memory()
     if need > memory:
-        raise InputError(f"{field} = {value!r} is invalid: {what}; running it needs ~{_size(per_task[0])} "
-                         f"of memory per task, ~{_size(need)} for {min(parallel_runs, len(per_task))} task(s) "
-                         f"at once ({_size(memory)} available); allowed: a bundle that fits (smaller R, "
-                         "L/R, a larger l0, or fewer resources.parallel_runs)")
+        raise InputError(
+            f"{field} = {value!r} is invalid: {what}; running it needs ~{_size(per_task[0])} "
+            f"of memory per task, ~{_size(need)} for {min(parallel_runs, len(per_task))} task(s) "
+            f"at once ({_size(memory)} available); allowed: a bundle that fits (smaller R, "
+            "L/R, a larger l0, or fewer resources.parallel_runs)"
+        )

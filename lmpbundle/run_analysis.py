@@ -17,13 +17,20 @@ from pathlib import Path
 import h5py
 import numpy as np
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
 
 from . import analysis as an
 from . import storage
 from .errors import InputError
 from .fits import fit_tilt
-from .surface import equivalent_surface, write_mesh
+from .surface import Surface, equivalent_surface, write_mesh
 from .sweep import RunDirectory
 
 ANALYSIS_VERSION = 1
@@ -42,7 +49,7 @@ def _positions(results: Path, task: str, k: int) -> tuple[np.ndarray, dict]:
         return g["positions"][k], {"gamma": float(g["gamma"][k]), "converged": bool(g["converged"][k])}
 
 
-def step_record(xy: np.ndarray, l0: float, layers: np.ndarray) -> tuple[dict, object]:
+def step_record(xy: np.ndarray, l0: float, layers: np.ndarray) -> tuple[dict, Surface]:
     """The /analysis row of one minimum and its middle-layer equivalent surface."""
     obs = an.observables(xy, l0, layers)
     mid = xy.shape[1] // 2
@@ -84,8 +91,16 @@ def analyze_run(root: str | Path, quiet: bool = False) -> AnalysisSummary:
             todo[name] = (storage.analysed_steps(results, name), len(t["gamma"]))
         total = sum(n - done for done, n in todo.values())
         console = Console(stderr=True, quiet=quiet)
-        progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                            TextColumn("left"), TimeRemainingColumn(), console=console, disable=total == 0)
+        progress = Progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            TextColumn("left"),
+            TimeRemainingColumn(),
+            console=console,
+            disable=total == 0,
+        )
         count = 0
         with progress:
             bar = progress.add_task("analysing minima", total=total)
@@ -95,8 +110,16 @@ def analyze_run(root: str | Path, quiet: bool = False) -> AnalysisSummary:
                 layers = an.map_layers(nv)
                 out_dir = root / "analysis" / name
                 out_dir.mkdir(parents=True, exist_ok=True)
-                storage.set_analysis_attrs(results, name, {"analysis_version": ANALYSIS_VERSION, "map_layers": layers,
-                                                           "surface_layer": nv // 2, "l0": l0})
+                storage.set_analysis_attrs(
+                    results,
+                    name,
+                    {
+                        "analysis_version": ANALYSIS_VERSION,
+                        "map_layers": layers,
+                        "surface_layer": nv // 2,
+                        "l0": l0,
+                    },
+                )
                 for k in range(done, n):
                     xy, meta = _positions(results, name, k)
                     rec, surf = step_record(xy, l0, layers)

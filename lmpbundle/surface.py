@@ -59,7 +59,9 @@ def _stretch_jacobian(x: np.ndarray, edges: np.ndarray, d: np.ndarray) -> csr_ma
 def mesh_curvature(vertices: np.ndarray, faces: np.ndarray, boundary: np.ndarray) -> np.ndarray:
     """Angle-deficit Gaussian curvature K = 3 (2 pi - sum psi) / A of a 3D triangle mesh."""
     i, j, k = faces.T
-    side = lambda p, q: np.linalg.norm(vertices[p] - vertices[q], axis=1)  # noqa: E731
+    def side(p, q):
+        return np.linalg.norm(vertices[p] - vertices[q], axis=1)
+
     K, _ = angle_deficit_curvature(faces, side(j, k), side(k, i), side(i, j), len(vertices), boundary)
     return K
 

@@ -91,7 +91,9 @@ def build_figure(xy: np.ndarray, l0: float, labels: list[str], title: str, colou
         colours = np.concatenate([values[k], np.full((nf, 1), np.nan)], axis=1).ravel().astype(np.float32)
         return [go.Scatter3d(x=x, y=y, line=dict(color=colours)), go.Scatter3d(x=bx, y=by)]
 
-    fig = go.Figure(data=traces(0), frames=[go.Frame(name=str(k), data=traces(k), traces=[0, 1]) for k in range(F)])
+    fig = go.Figure(
+        data=traces(0), frames=[go.Frame(name=str(k), data=traces(k), traces=[0, 1]) for k in range(F)]
+    )
     fig.update_traces(mode="lines")
     fig.update_traces(selector=0, z=_lines(xy[0][:, layers], z)[2], name="filaments",
                       line=dict(colorscale=scale, cmin=cmin, cmax=cmax, width=4,
@@ -146,8 +148,10 @@ def run_figure(run_dir: str | Path, task: str | None = None, step: int | None = 
     run_dir = Path(run_dir)
     path = run_dir / "results.h5"
     if not storage.is_readable(path):
-        raise InputError(f"{run_dir}: no readable results.h5; allowed: a run directory of `lmpbundle run` or a "
-                         "PATH.data file")
+        raise InputError(
+            f"{run_dir}: no readable results.h5; allowed: a run directory of `lmpbundle run` or a "
+            "PATH.data file"
+        )
     res = storage.read_results(path)
     names = [n for n, t in res["tasks"].items() if len(t["gamma"])]
     require(bool(names), "RUN_DIR", str(run_dir), "a run directory with stored minima")
@@ -177,7 +181,9 @@ def data_figure(path: str | Path, colour: str = "tilt", trim: float = 0.0) -> go
     b = read_bundle(path)
     with path.open() as fh:
         header = fh.readline().strip()
-    title = f"{path.name}: {header}<br>N_f = {b.n_filaments}, N_v = {b.n_layers}, L = {b.length:g}, l0 = {b.l0:g}"
+    title = (
+        f"{path.name}: {header}<br>N_f = {b.n_filaments}, N_v = {b.n_layers}, L = {b.length:g}, l0 = {b.l0:g}"
+    )
     return build_figure(b.xy[None], b.l0, [path.name], title, colour, trim)
 
 

@@ -6,14 +6,13 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import wrinkled_bundle
 
 from lmpbundle import reference
 from lmpbundle.bench import Case, external_lammps, time_to_minimum
 from lmpbundle.lammps_io import write_bundle
 from lmpbundle.model import Model
 from lmpbundle.session import LammpsSession
-
-from conftest import wrinkled_bundle
 
 
 def test_fix_external_path_gives_the_reference_energy_and_forces(tmp_path, monkeypatch):
@@ -63,8 +62,21 @@ def test_time_to_minimum_methods_agree_on_the_minimum(tmp_path):
 
 
 def test_bench_cli_json_has_every_engine(tmp_path):
-    proc = subprocess.run([sys.executable, "-c", "from lmpbundle.cli import main; main()", "bench", "--size", "small",
-                           "--json", "--markdown", str(tmp_path / "t.md")], capture_output=True, text=True)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "from lmpbundle.cli import main; main()",
+            "bench",
+            "--size",
+            "small",
+            "--json",
+            "--markdown",
+            str(tmp_path / "t.md"),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
     for engine in ("lammps", "external", "reference"):
@@ -81,8 +93,21 @@ def test_bench_cli_json_has_every_engine(tmp_path):
 
 @pytest.mark.parametrize("option, value", [("--maxeval", "0"), ("--maxiter", "-3"), ("--scipy-wall", "0")])
 def test_bench_cli_rejects_bad_caps_before_running(tmp_path, option, value):
-    proc = subprocess.run([sys.executable, "-c", "from lmpbundle.cli import main; main()", "bench", "--minimize",
-                           option, value, "--workdir", str(tmp_path / "w")], capture_output=True, text=True)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "from lmpbundle.cli import main; main()",
+            "bench",
+            "--minimize",
+            option,
+            value,
+            "--workdir",
+            str(tmp_path / "w"),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 2
     assert option in proc.stderr and "range" in proc.stderr
     assert not (tmp_path / "w").exists()

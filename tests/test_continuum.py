@@ -15,7 +15,9 @@ from lmpbundle.materials import filvk
 
 def _bessel_root(nu):
     """Smallest q > 0 with q J1'(q) + nu J1(q) = 0."""
-    f = lambda q: q * special.jvp(1, q) + nu * special.jv(1, q)  # noqa: E731
+    def f(q):
+        return q * special.jvp(1, q) + nu * special.jv(1, q)
+
     qs = np.linspace(0.05, 6, 600)
     k = np.flatnonzero(np.sign(f(qs[:-1])) != np.sign(f(qs[1:])))[0]
     return optimize.brentq(f, qs[k], qs[k + 1], xtol=1e-15)
@@ -82,8 +84,22 @@ def test_invalid_arguments_give_clear_errors():
         cn.gamma_c("splay", "7", 1.0, nu=1.0)
     with pytest.raises(InputError, match="mode.*splay or torsion"):
         cn.gamma_c("bend", "7", 1.0)
-    proc = subprocess.run([sys.executable, "-c", "from lmpbundle.cli import main; main()", "stability",
-                           "--defect", "7", "--mode", "splay", "--kR-min", "-1"], capture_output=True, text=True)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "from lmpbundle.cli import main; main()",
+            "stability",
+            "--defect",
+            "7",
+            "--mode",
+            "splay",
+            "--kR-min",
+            "-1",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 2 and "kR-min" in proc.stderr
 
 

@@ -87,7 +87,9 @@ def _assert_same_results(a, b):
 def _wait_for(predicate, proc, timeout=300):
     t0 = time.time()
     while not predicate():
-        assert proc.poll() is None, f"lmpbundle run ended (status {proc.returncode}) before the awaited moment"
+        assert proc.poll() is None, (
+            f"lmpbundle run ended (status {proc.returncode}) before the awaited moment"
+        )
         assert time.time() - t0 < timeout
         time.sleep(0.01)
 
@@ -129,14 +131,18 @@ def _alive(pid):
 
 
 def _status(root):
-    proc = subprocess.run(_lmpbundle("status", str(root), "--json"), capture_output=True, text=True, check=True)
+    proc = subprocess.run(
+        _lmpbundle("status", str(root), "--json"), capture_output=True, text=True, check=True
+    )
     return {t["task"]: t for t in json.loads(proc.stdout)["tasks"]}
 
 
 def test_two_local_workers_give_the_numbers_of_one(tmp_path):
     runs = {}
     for n in (1, 2):
-        cfg = load_config(_write(tmp_path, TINY.replace("parallel_runs = 2", f"parallel_runs = {n}"), f"w{n}.toml"))
+        cfg = load_config(
+            _write(tmp_path, TINY.replace("parallel_runs = 2", f"parallel_runs = {n}"), f"w{n}.toml")
+        )
         runs[n] = tmp_path / f"workers{n}"
         assert execute(cfg, runs[n], quiet=True).computed_steps == 6
     _assert_same_results(runs[1], runs[2])
@@ -170,7 +176,10 @@ def test_a_killed_worker_costs_only_the_step_in_progress(tmp_path):
     assert {p: (d / p).stat().st_mtime_ns for p in done} == done
     attempt = json.loads((d / "worker.json").read_text())
     assert attempt["pid"] != worker and attempt["start_step"] == len(done)
-    assert sorted(p.name for p in d.glob("job_*.json")) == ["job_0000.json", f"job_{attempt['start_step']:04d}.json"]
+    assert sorted(p.name for p in d.glob("job_*.json")) == [
+        "job_0000.json",
+        f"job_{attempt['start_step']:04d}.json",
+    ]
     log = (cut / "run.log").read_text()
     attempts = re.findall(r"INFO task n1 running on \S+ \(pid (\d+)\) from step (\d+)", log)
     assert attempts == [(str(worker), "0"), (str(attempt["pid"]), str(len(done)))]
@@ -195,8 +204,12 @@ def test_a_signal_stops_the_run_within_seconds_and_it_resumes(tmp_path, two_task
     # one worker, two tasks: the second is queued while the first runs
     cfg_path = _write(tmp_path, TWO_TASKS)
     out = tmp_path / "run"
-    proc = subprocess.Popen(_lmpbundle("run", str(cfg_path), "--out", str(out)), stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+    proc = subprocess.Popen(
+        _lmpbundle("run", str(cfg_path), "--out", str(out)),
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     _wait_for(lambda: (out / "tasks" / "n0" / "step_0001.done").exists(), proc)
     # the first task's session is paused in its third step while the status is read and the
     # signal is sent (its steps take a fraction of a second)
@@ -234,10 +247,13 @@ def test_force_is_refused_while_another_run_uses_the_directory(tmp_path):
     # the first run's LAMMPS session is paused meanwhile, so that it is still going
     session = next(p for p in _descendants(first.pid) if "lmpbundle.session" in _cmdline(p))
     os.kill(session, signal.SIGSTOP)
-    before = {p: p.stat().st_ino for p in out.rglob("*") if p.is_file() and p.name.startswith(("config", "initial"))}
+    before = {
+        p: p.stat().st_ino for p in out.rglob("*") if p.is_file() and p.name.startswith(("config", "initial"))
+    }
     try:
-        forced = subprocess.run(_lmpbundle("run", str(cfg_path), "--out", str(out), "--force"), capture_output=True,
-                                text=True)
+        forced = subprocess.run(
+            _lmpbundle("run", str(cfg_path), "--out", str(out), "--force"), capture_output=True, text=True
+        )
     finally:
         os.kill(session, signal.SIGCONT)
     assert forced.returncode == 2 and "is in use by another lmpbundle process" in forced.stderr
@@ -249,8 +265,9 @@ def test_force_is_refused_while_another_run_uses_the_directory(tmp_path):
     other = tmp_path / "mine"
     other.mkdir()
     (other / "notes.txt").write_text("keep me")
-    proc = subprocess.run(_lmpbundle("run", str(cfg_path), "--out", str(other), "--force"), capture_output=True,
-                          text=True)
+    proc = subprocess.run(
+        _lmpbundle("run", str(cfg_path), "--out", str(other), "--force"), capture_output=True, text=True
+    )
     assert proc.returncode == 2 and "not an lmpbundle run directory" in proc.stderr
     assert sorted(p.name for p in other.iterdir()) == ["notes.txt"]
 
@@ -282,11 +299,32 @@ def test_external_scheduler_runs_the_sweep_and_a_worker_that_cannot_see_the_dire
     hidden = tmp_path / "hidden"
     hidden.mkdir()
     python_m = [sys.executable, "-m"]
-    procs = [subprocess.Popen(python_m + ["distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port", "0",
-                                      "--no-dashboard", "--scheduler-file", str(sched_file)],
-                              stderr=subprocess.DEVNULL)]
-    worker = python_m + ["distributed.cli.dask_worker", "--scheduler-file", str(sched_file), "--nthreads", "2",
-                     "--resources", "cores=2", "--no-dashboard"]
+    procs = [
+        subprocess.Popen(
+            python_m
+            + [
+                "distributed.cli.dask_scheduler",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                "0",
+                "--no-dashboard",
+                "--scheduler-file",
+                str(sched_file),
+            ],
+            stderr=subprocess.DEVNULL,
+        )
+    ]
+    worker = python_m + [
+        "distributed.cli.dask_worker",
+        "--scheduler-file",
+        str(sched_file),
+        "--nthreads",
+        "2",
+        "--resources",
+        "cores=2",
+        "--no-dashboard",
+    ]
     try:
         while not sched_file.exists():
             time.sleep(0.1)
@@ -307,8 +345,11 @@ def test_external_scheduler_runs_the_sweep_and_a_worker_that_cannot_see_the_dire
         # a worker that shares the filesystem: the sweep runs there
         procs.append(subprocess.Popen(worker, stderr=subprocess.DEVNULL))
         out = tmp_path / "run"
-        proc = subprocess.run(_lmpbundle("run", str(cfg_path), "--out", str(out), "--scheduler", address, "--quiet"),
-                              capture_output=True, text=True)
+        proc = subprocess.run(
+            _lmpbundle("run", str(cfg_path), "--out", str(out), "--scheduler", address, "--quiet"),
+            capture_output=True,
+            text=True,
+        )
         assert proc.returncode == 0, proc.stderr
         assert len(read_results(out)["tasks"]["n1"]["gamma"]) == 3
         assert f"scheduler {address}" in (out / "run.log").read_text()
@@ -338,8 +379,15 @@ def test_slurm_job_script_and_cluster_validation(tmp_path):
         script = cluster.job_script()
     finally:
         cluster.close()
-    for line in ("#SBATCH --cpus-per-task=8", "#SBATCH --mem=15G", "#SBATCH -t 04:00:00", "#SBATCH -p compute",
-                 "#SBATCH -A bundles", "#SBATCH --exclusive", f"#SBATCH -e {tmp_path / 'logs'}/"):
+    for line in (
+        "#SBATCH --cpus-per-task=8",
+        "#SBATCH --mem=15G",
+        "#SBATCH -t 04:00:00",
+        "#SBATCH -p compute",
+        "#SBATCH -A bundles",
+        "#SBATCH --exclusive",
+        f"#SBATCH -e {tmp_path / 'logs'}/",
+    ):
         assert line in script, (line, script)
     command = script.strip().splitlines()[-1]
     assert command.startswith(sys.executable) and "distributed.cli.dask_worker" in command
@@ -347,7 +395,9 @@ def test_slurm_job_script_and_cluster_validation(tmp_path):
     # no sbatch here: a clear error, nothing written
     proc = subprocess.run(_lmpbundle("run", str(tmp_path / "cfg.toml"), "--out", str(tmp_path / "run")),
                           capture_output=True, text=True)
-    assert proc.returncode == 2 and "'sbatch' is not on PATH" in proc.stderr and not (tmp_path / "run").exists()
+    assert (
+        proc.returncode == 2 and "'sbatch' is not on PATH" in proc.stderr and not (tmp_path / "run").exists()
+    )
     # where the tasks run is not part of the configuration a resumed run must match
     root = tmp_path / "resumable"
     root.mkdir()
@@ -355,22 +405,44 @@ def test_slurm_job_script_and_cluster_validation(tmp_path):
     assert check_existing(root, load_config(_write(tmp_path, TINY, "local.toml")))
 
 
-@pytest.mark.parametrize("cluster, field, allowed", [
-    ({"kind": "kubernetes"}, "cluster.kind", "local, scheduler, slurm, pbs, sge, lsf"),
-    ({"kind": "local", "cores": 4}, "cluster.cores", "no other key"),
-    ({"kind": "scheduler"}, "cluster.address", "tcp://HOST:PORT"),
-    ({"kind": "scheduler", "address": "tcp://host:70000"}, "cluster.address", "1 <= PORT <= 65535"),
-    ({"kind": "slurm", "memory": "4GB"}, "cluster.cores", "given with cluster.kind = 'slurm'"),
-    ({"kind": "slurm", "cores": 3, "memory": "4GB"}, "cluster.cores", "a multiple of resources.ranks_per_run = 2"),
-    ({"kind": "pbs", "cores": 2, "memory": "lots"}, "cluster.memory", '"16GB"'),
-    ({"kind": "sge", "cores": 2, "memory": "4GB", "walltime": "2h"}, "cluster.walltime", "HH:MM:SS"),
-    ({"kind": "lsf", "cores": 2, "memory": "4GB", "walltime": "02:00:00"}, "cluster.walltime", "HH:MM (LSF)"),
-    ({"kind": "slurm", "cores": 2, "memory": "4GB", "queue": ""}, "cluster.queue", "a queue"),
-    ({"kind": "slurm", "cores": 2, "memory": "4GB", "job_extra": "--exclusive"}, "cluster.job_extra", "a list"),
-    ({"kind": "slurm", "cores": 2, "memory": "4GB", "adapt_min": -1}, "cluster.adapt_min", "integer >= 0"),
-    ({"kind": "slurm", "cores": 2, "memory": "4GB", "adapt_min": 4, "adapt_max": 2}, "cluster.adapt_max",
-     "integer >= max(1, cluster.adapt_min = 4)"),
-])
+@pytest.mark.parametrize(
+    "cluster, field, allowed",
+    [
+        ({"kind": "kubernetes"}, "cluster.kind", "local, scheduler, slurm, pbs, sge, lsf"),
+        ({"kind": "local", "cores": 4}, "cluster.cores", "no other key"),
+        ({"kind": "scheduler"}, "cluster.address", "tcp://HOST:PORT"),
+        ({"kind": "scheduler", "address": "tcp://host:70000"}, "cluster.address", "1 <= PORT <= 65535"),
+        ({"kind": "slurm", "memory": "4GB"}, "cluster.cores", "given with cluster.kind = 'slurm'"),
+        (
+            {"kind": "slurm", "cores": 3, "memory": "4GB"},
+            "cluster.cores",
+            "a multiple of resources.ranks_per_run = 2",
+        ),
+        ({"kind": "pbs", "cores": 2, "memory": "lots"}, "cluster.memory", '"16GB"'),
+        ({"kind": "sge", "cores": 2, "memory": "4GB", "walltime": "2h"}, "cluster.walltime", "HH:MM:SS"),
+        (
+            {"kind": "lsf", "cores": 2, "memory": "4GB", "walltime": "02:00:00"},
+            "cluster.walltime",
+            "HH:MM (LSF)",
+        ),
+        ({"kind": "slurm", "cores": 2, "memory": "4GB", "queue": ""}, "cluster.queue", "a queue"),
+        (
+            {"kind": "slurm", "cores": 2, "memory": "4GB", "job_extra": "--exclusive"},
+            "cluster.job_extra",
+            "a list",
+        ),
+        (
+            {"kind": "slurm", "cores": 2, "memory": "4GB", "adapt_min": -1},
+            "cluster.adapt_min",
+            "integer >= 0",
+        ),
+        (
+            {"kind": "slurm", "cores": 2, "memory": "4GB", "adapt_min": 4, "adapt_max": 2},
+            "cluster.adapt_max",
+            "integer >= max(1, cluster.adapt_min = 4)",
+        ),
+    ],
+)
 def test_cluster_values_are_checked(cluster, field, allowed):
     with pytest.raises(InputError, match=re.escape(field) + ".*" + re.escape(allowed)):
         parse_config({"minimizer": {"style": "cg"}, "resources": {"ranks_per_run": 2}, "cluster": cluster})
@@ -381,15 +453,18 @@ def test_run_log_and_plain_progress_lines(tmp_path):
     text = TINY.replace("seeds = [0, 1]", "seeds = [1]").replace(
         "etol = 1e-10", "etol = 0.0\nftol = 0.0\nmaxeval = 5")
     out = tmp_path / "run"
-    proc = subprocess.run(_lmpbundle("run", str(_write(tmp_path, text)), "--out", str(out)), capture_output=True,
-                          text=True)
+    proc = subprocess.run(
+        _lmpbundle("run", str(_write(tmp_path, text)), "--out", str(out)), capture_output=True, text=True
+    )
     assert proc.returncode == 0, proc.stderr
     err = proc.stderr
     assert "all steps" not in err and "\x1b[" not in err        # no progress bar, no colour codes
     for k, gamma in ((1, "1000"), (2, "316.228"), (3, "100")):
         assert re.search(rf"^\d\d:\d\d:\d\d INFO task n1 step {k - 1} \({k}/3\): gamma={gamma} E_total=\S+ "
                          r"E_coh=\S+ evaluations=\d+ stop='max [a-z ]+' wall=[\d.]+s$", err, re.M), err
-    assert re.search(r"WARNING task n1 step 2 \(gamma=100\) not converged: max (force evaluations|iterations)", err)
+    assert re.search(
+        r"WARNING task n1 step 2 \(gamma=100\) not converged: max (force evaluations|iterations)", err
+    )
     E = read_results(out)["tasks"]["n1"]["E_total"][-1]
     row = next(ln for ln in err.splitlines() if ln.startswith("│ n1"))
     assert f"{E:.8g}" in row and "steps 0, 1, 2" in row and "…" not in err

@@ -7,6 +7,7 @@ import json
 import re
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import h5py
@@ -25,8 +26,6 @@ from lmpbundle.plots import tilt_fit_notes
 from lmpbundle.resources import available_cores, footprint
 from lmpbundle.run_analysis import analyze_run
 from lmpbundle.sweep import execute
-
-import tomllib
 
 
 def _cli(*args, cwd):
@@ -125,8 +124,12 @@ def test_topology_of_another_bundle_is_refused_everywhere(tmp_path, case):
         topo.write_text("".join(text))
         words = ["other.topology", "edited"]
     before = _listing(tmp_path)
-    for args in (["energy", data.name, "--gamma", "100"], ["energy", data.name, "--gamma", "100", "--engine", "lammps"],
-                 ["minimize", data.name, "--gamma", "100", "-o", "never.data"], ["analyze", data.name, "--json"]):
+    for args in (
+        ["energy", data.name, "--gamma", "100"],
+        ["energy", data.name, "--gamma", "100", "--engine", "lammps"],
+        ["minimize", data.name, "--gamma", "100", "-o", "never.data"],
+        ["analyze", data.name, "--json"],
+    ):
         _refused(_cli(*args, "--topology", topo.name, cwd=tmp_path), *words)
     assert _listing(tmp_path) == before
 
@@ -142,8 +145,13 @@ def test_nan_coordinate_is_refused(built, engine):
     (built / "n.data").write_text("".join(lines))
     (built / "n.topology").write_text((built / "b.topology").read_text())
     before = _listing(built)
-    _refused(_cli("energy", "n.data", "--gamma", "100", "--engine", engine, cwd=built), "n.data", "atom 41", "nan",
-             "allowed: finite")
+    _refused(
+        _cli("energy", "n.data", "--gamma", "100", "--engine", engine, cwd=built),
+        "n.data",
+        "atom 41",
+        "nan",
+        "allowed: finite",
+    )
     _refused(_cli("minimize", "n.data", "--gamma", "100", "-o", "m.data", cwd=built), "n.data", "atom 41")
     assert _listing(built) == before
 
@@ -159,14 +167,21 @@ def test_truncated_data_file_is_refused(built):
 
 
 def test_missing_data_file_is_named(built):
-    _refused(_cli("energy", "missing.data", "--gamma", "100", cwd=built), "data file missing.data does not exist")
+    _refused(
+        _cli("energy", "missing.data", "--gamma", "100", cwd=built), "data file missing.data does not exist"
+    )
 
 
 # ---- output paths -----------------------------------------------------------------------
 
-@pytest.mark.parametrize("output, words", [("b.data/x.data", ["-o", "b.data is a file"]),
-                                           ("/proc/lmpbundle-x.data", ["-o", "no file can be written in /proc"]),
-                                           (".", ["-o", "not a directory"])])
+@pytest.mark.parametrize(
+    "output, words",
+    [
+        ("b.data/x.data", ["-o", "b.data is a file"]),
+        ("/proc/lmpbundle-x.data", ["-o", "no file can be written in /proc"]),
+        (".", ["-o", "not a directory"]),
+    ],
+)
 def test_unwritable_outputs_are_refused_before_any_work(built, output, words):
     before = _listing(built)
     _refused(_cli("build", "--R", "3", "-o", output, cwd=built), *words)
@@ -279,25 +294,37 @@ def test_results_datasets_have_units_and_text_is_str(tiny_run):
     analyze_run(tiny_run, quiet=True)
     missing = []
     with h5py.File(tiny_run / "results.h5", "r") as f:
-        f.visititems(lambda k, v: missing.append(k) if isinstance(v, h5py.Dataset) and "units" not in v.attrs else None)
-        assert f["tasks/n1/E_total"].attrs["units"] == "energy" and f["analysis/n1/keff_mid"].attrs["units"] == "1 / Delta0^2"
+        f.visititems(
+            lambda k, v: missing.append(k) if isinstance(v, h5py.Dataset) and "units" not in v.attrs else None
+        )
+        assert (
+            f["tasks/n1/E_total"].attrs["units"] == "energy"
+            and f["analysis/n1/keff_mid"].attrs["units"] == "1 / Delta0^2"
+        )
     assert missing == []
     t = storage.read_results(tiny_run)["tasks"]["n1"]
-    assert all(type(s) is str for s in t["stop_criterion"]) and all(type(s) is str for s in t["stage_criteria"])
+    assert all(type(s) is str for s in t["stop_criterion"]) and all(
+        type(s) is str for s in t["stage_criteria"]
+    )
     _, last, _ = storage.task_progress(tiny_run / "results.h5", "n1")
     assert type(last["stop_criterion"]) is str
 
 
 def test_session_deck_says_python_drives_the_minimisation(tiny_run):
     head = (tiny_run / "tasks" / "n1" / "session_0000.in").read_text().splitlines()[:8]
-    assert any("Python drives the minimisation" in ln for ln in head) and all(ln.startswith("#") for ln in head[:7])
+    assert any("Python drives the minimisation" in ln for ln in head) and all(
+        ln.startswith("#") for ln in head[:7]
+    )
 
 
 def test_an_unreliable_tilt_fit_is_not_ok_and_the_figure_says_so(tiny_run):
     # the 7-fold fit: gamma_c = 949 +- 18,112 over gamma 300 .. 3000
     ok, reason = tilt_fit_verdict([0.2, 100.0, 949.0], [0.01, 10.0, 18112.0], 2700.0)
     assert not ok and "gamma_c = 949" in reason and "exceeds" in reason
-    assert tilt_fit_verdict([0.42, 20.6, 8e-24], [0.004, 6.8, 8.6], 24975.0) == (True, "")   # gamma_c at its bound 0
+    assert tilt_fit_verdict([0.42, 20.6, 8e-24], [0.004, 6.8, 8.6], 24975.0) == (
+        True,
+        "",
+    )  # gamma_c at its bound 0
     # a saturated tilt (no onset in the range): zeta and gamma_c are not determined
     gamma = np.geomspace(300, 3000, 6)
     fit = fit_tilt(gamma, np.array([0.1, 0.12, 0.11, 0.13, 0.12, 0.125]))
@@ -347,17 +374,25 @@ def test_minimize_writes_the_title_records_and_box_margin(built, style):
     assert r.returncode == 0, r.stderr
     lines = (built / "out" / "m.data").read_text().splitlines()
     assert lines[0].startswith(f"lmpbundle minimum ({style}") and "b.data" in lines[0]
-    assert lines[1].startswith("# lmpbundle bundle:") and lines[2].startswith("# lmpbundle topology fingerprint:")
+    assert lines[1].startswith("# lmpbundle bundle:") and lines[2].startswith(
+        "# lmpbundle topology fingerprint:"
+    )
     m = read_bundle(built / "out" / "m.data")
     assert m.info == read_bundle(built / "b.data").info
-    box = {ln.split()[-1]: [float(v) for v in ln.split()[:2]] for ln in lines if ln.endswith(("xhi", "yhi", "zhi"))}
+    box = {
+        ln.split()[-1]: [float(v) for v in ln.split()[:2]]
+        for ln in lines
+        if ln.endswith(("xhi", "yhi", "zhi"))
+    }
     np.testing.assert_allclose(box["xhi"], [m.xy[..., 0].min() - 5, m.xy[..., 0].max() + 5], rtol=1e-14)
     np.testing.assert_allclose(box["yhi"], [m.xy[..., 1].min() - 5, m.xy[..., 1].max() + 5], rtol=1e-14)
     np.testing.assert_allclose(box["zhi"], [-0.1, m.length + 0.1], rtol=1e-14)
 
 
 def test_data_and_dump_files_open_in_ovito(tiny_run):
-    ovito_io = pytest.importorskip("ovito.io", reason="OVITO's Python module (pip install ovito) is not installed")
+    ovito_io = pytest.importorskip(
+        "ovito.io", reason="OVITO's Python module (pip install ovito) is not installed"
+    )
     d = tiny_run / "tasks" / "n1"
     b = read_bundle(d / "initial.data")
     nf, nv = b.n_filaments, b.n_layers
@@ -365,7 +400,9 @@ def test_data_and_dump_files_open_in_ovito(tiny_run):
     assert data.particles.count == nf * nv
     assert data.particles.bonds.count == nf * (nv - 1) and data.particles.angles.count == nf * (nv - 2)
     assert len(np.unique(data.particles["Molecule Identifier"])) == nf
-    np.testing.assert_allclose(np.asarray(data.particles.positions), b.positions3d().reshape(-1, 3), atol=1e-12)
+    np.testing.assert_allclose(
+        np.asarray(data.particles.positions), b.positions3d().reshape(-1, 3), atol=1e-12
+    )
     dump = ovito_io.import_file(str(d / "step_0002.dump")).compute()
     assert dump.particles.count == nf * nv
     assert len(np.unique(dump.particles["Molecule Identifier"])) == nf

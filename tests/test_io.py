@@ -5,11 +5,10 @@ import sys
 import MDAnalysis as mda
 import numpy as np
 import pytest
+from conftest import wrinkled_bundle
 
 from lmpbundle.errors import InputError
 from lmpbundle.lammps_io import read_bundle, read_topology, write_bundle
-
-from conftest import wrinkled_bundle
 
 
 def test_data_file_round_trips_through_mdanalysis(tmp_path):
@@ -58,7 +57,9 @@ def test_hand_written_topology_and_mismatch(tmp_path):
 
 
 def _cli(*args, cwd):
-    return subprocess.run([sys.executable, "-m", "lmpbundle.cli", *args], cwd=cwd, capture_output=True, text=True)
+    return subprocess.run(
+        [sys.executable, "-m", "lmpbundle.cli", *args], cwd=cwd, capture_output=True, text=True
+    )
 
 
 def test_cli_build_and_reference_energy(tmp_path):

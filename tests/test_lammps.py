@@ -7,6 +7,7 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import wrinkled_bundle
 from scipy.optimize import minimize
 
 from lmpbundle import reference
@@ -14,8 +15,6 @@ from lmpbundle.decks import Minimizer, communication_cutoff, render_deck
 from lmpbundle.lammps_io import read_bundle, write_bundle
 from lmpbundle.model import Model
 from lmpbundle.runner import LammpsError, lammps_energy, lammps_minimize, parse_result, read_forces, run_deck
-
-from conftest import wrinkled_bundle
 
 
 @pytest.mark.parametrize("defect", ["5", "7"])
@@ -53,8 +52,15 @@ def test_adapted_windows_stay_exact(tmp_path, A, wrinkle, most_searched):
     m = Model.from_gamma(100, 3, l0=b.l0)
     ref = reference.energy(b.xy, b.pairs, m, exhaustive=True)
     data, topo = write_bundle(b, tmp_path / "bundle.data")
-    deck = render_deck(data_file=data.name, topology_file=topo.name, model=m, comm_cutoff=communication_cutoff(b),
-                       mode="energy", forces_file="forces.dump", title="adapted windows")
+    deck = render_deck(
+        data_file=data.name,
+        topology_file=topo.name,
+        model=m,
+        comm_cutoff=communication_cutoff(b),
+        mode="energy",
+        forces_file="forces.dump",
+        title="adapted windows",
+    )
     deck = deck.replace("run             0\n", "run             70\n", 1)    # results after the 71st
     deck += 'print "WINDOWS $(f_coh[1]:%.6f) $(f_coh[3]:%.6f)"\n'
     (tmp_path / "energy.in").write_text(deck)
@@ -114,8 +120,16 @@ def test_two_rank_minimisation_through_reneighbouring(tmp_path):
     m = Model.from_gamma(100, 3, l0=b.l0)
     data, topo = write_bundle(b, tmp_path / "bundle.data")
     mz = Minimizer("cg", etol=1e-12, ftol=1e-9, maxiter=400, maxeval=800, polish=None)
-    deck = render_deck(data_file=data.name, topology_file=topo.name, model=m, comm_cutoff=communication_cutoff(b),
-                       mode="minimize", minimizer=mz, output_data="minimum.data", title="2 ranks")
+    deck = render_deck(
+        data_file=data.name,
+        topology_file=topo.name,
+        model=m,
+        comm_cutoff=communication_cutoff(b),
+        mode="minimize",
+        minimizer=mz,
+        output_data="minimum.data",
+        title="2 ranks",
+    )
     deck = re.sub(r"^thermo\s+\d+$", "thermo          5", deck, flags=re.M).replace(
         "min_style", "dump d all custom 5 traj.dump id x y z fx fy fz\n"
         "dump_modify d sort id format float %.17g\nmin_style", 1)
@@ -124,7 +138,9 @@ def test_two_rank_minimisation_through_reneighbouring(tmp_path):
     assert "1 by 1 by 2 MPI processor grid" in log
     builds = [int(v) for v in re.findall(r"^Neighbor list builds = (\d+)", log, re.M)]
     assert max(builds) >= 2
-    pe = {int(r[0]): float(r[1]) for r in re.findall(r"^\s+(\d+)\s+(\S+)\s+\S+\s+\S+\s+\S+\s+\S+$", log, re.M)}
+    pe = {
+        int(r[0]): float(r[1]) for r in re.findall(r"^\s+(\d+)\s+(\S+)\s+\S+\s+\S+\s+\S+\s+\S+$", log, re.M)
+    }
     frames = 0
     for step, xy, f in _dump_frames(tmp_path / "traj.dump"):
         ref = reference.energy(xy.reshape(b.xy.shape), b.pairs, m)
@@ -133,7 +149,9 @@ def test_two_rank_minimisation_through_reneighbouring(tmp_path):
         frames += 1
     assert frames > 20
     back = read_bundle(tmp_path / "minimum.data", topology=topo)
-    assert reference.energy(back.xy, back.pairs, m).E_total == pytest.approx(parse_result(log)["E_total"], rel=1e-12)
+    assert reference.energy(back.xy, back.pairs, m).E_total == pytest.approx(
+        parse_result(log)["E_total"], rel=1e-12
+    )
 
 
 @pytest.mark.parametrize("np_ranks", [1, 2])
@@ -144,11 +162,21 @@ def test_angle_virial_and_per_atom_energies(tmp_path, np_ranks):
     b = wrinkled_bundle("7", R=2, length_ratio=10, seed_n=1, A=0.4, wrinkle=0.1)
     m = Model.from_gamma(100, 2, l0=b.l0)
     data, topo = write_bundle(b, tmp_path / "bundle.data")
-    deck = render_deck(data_file=data.name, topology_file=topo.name, model=m, comm_cutoff=communication_cutoff(b),
-                       mode="energy", title="angle tallies")
-    deck = deck.replace("run             0\n", "compute pang all pressure NULL angle\ncompute pa all pe/atom angle\n"
-                        "run             0\nprint \"TALLY $(3*vol*c_pang:%.17g)\"\n"
-                        "write_dump all custom peratom.dump id c_pa modify sort id format float %.17g\n", 1)
+    deck = render_deck(
+        data_file=data.name,
+        topology_file=topo.name,
+        model=m,
+        comm_cutoff=communication_cutoff(b),
+        mode="energy",
+        title="angle tallies",
+    )
+    deck = deck.replace(
+        "run             0\n",
+        "compute pang all pressure NULL angle\ncompute pa all pe/atom angle\n"
+        'run             0\nprint "TALLY $(3*vol*c_pang:%.17g)"\n'
+        "write_dump all custom peratom.dump id c_pa modify sort id format float %.17g\n",
+        1,
+    )
     (tmp_path / "energy.in").write_text(deck)
     log = run_deck(tmp_path / "energy.in", tmp_path, np_ranks)
     virial = float(re.search(r"^TALLY (\S+)", log, re.M).group(1))
@@ -229,7 +257,9 @@ def test_bad_topology_gives_clear_lammps_error(tmp_path, text, message):
 
 
 def _cli(*args, cwd):
-    return subprocess.run([sys.executable, "-m", "lmpbundle.cli", *args], cwd=cwd, capture_output=True, text=True)
+    return subprocess.run(
+        [sys.executable, "-m", "lmpbundle.cli", *args], cwd=cwd, capture_output=True, text=True
+    )
 
 
 def test_cli_lammps_energy_and_minimize(tmp_path):
@@ -244,12 +274,26 @@ def test_cli_lammps_energy_and_minimize(tmp_path):
     r = _cli("minimize", "b.data", "--gamma", "80", "--R", "2", "--json", "-o", "out/m.data", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
-    for k in ("E_total", "E_bend", "E_coh", "stop_criterion", "converged", "fnorm", "fmax", "iterations", "evaluations"):
+    for k in (
+        "E_total",
+        "E_bend",
+        "E_coh",
+        "stop_criterion",
+        "converged",
+        "fnorm",
+        "fmax",
+        "iterations",
+        "evaluations",
+    ):
         assert k in out
-    again = json.loads(_cli("energy", "out/m.data", "--gamma", "80", "--R", "2", "--json", cwd=tmp_path).stdout)
+    again = json.loads(
+        _cli("energy", "out/m.data", "--gamma", "80", "--R", "2", "--json", cwd=tmp_path).stdout
+    )
     assert again["E_total"] == pytest.approx(out["E_total"], rel=1e-12)
     assert out["E_total"] < ref["E_total"] and out["converged"]
     # the default lbfgs runs LAMMPS in process: one rank, said before anything is written
-    bad = _cli("minimize", "b.data", "--gamma", "80", "--R", "2", "--np", "2", "-o", "never/m.data", cwd=tmp_path)
+    bad = _cli(
+        "minimize", "b.data", "--gamma", "80", "--R", "2", "--np", "2", "-o", "never/m.data", cwd=tmp_path
+    )
     assert bad.returncode == 2 and "np" in bad.stderr and "1 with min style lbfgs" in bad.stderr
     assert not (tmp_path / "never").exists()

@@ -43,7 +43,10 @@ def test_bending_part_is_the_reference_hessian_of_a_straight_filament(bending):
     shift = 0.01 * m.B / m.l0**3
     v = np.random.default_rng(2).standard_normal(b.xy.shape)
     h = 1e-6
-    Hv = (reference.energy(b.xy + h * v, b.pairs, m).gradient - reference.energy(b.xy - h * v, b.pairs, m).gradient) / (2 * h)
+    Hv = (
+        reference.energy(b.xy + h * v, b.pairs, m).gradient
+        - reference.energy(b.xy - h * v, b.pairs, m).gradient
+    ) / (2 * h)
     np.testing.assert_allclose(pre.apply(Hv + shift * v), v, atol=1e-4 * np.abs(v).max())
 
 
@@ -70,14 +73,22 @@ def test_lbfgs_with_the_exact_preconditioner_solves_a_quadratic_in_one_step():
 def test_lbfgs_rosenbrock_and_its_caps():
     def fun(x):
         a, b = x
-        return (1 - a) ** 2 + 100 * (b - a * a) ** 2, np.array([-2 * (1 - a) - 400 * a * (b - a * a), 200 * (b - a * a)])
+        return (1 - a) ** 2 + 100 * (b - a * a) ** 2, np.array(
+            [-2 * (1 - a) - 400 * a * (b - a * a), 200 * (b - a * a)]
+        )
 
-    res = lbfgs.minimize(fun, np.array([-1.2, 1.0]), lambda g: g, etol=0.0, ftol=1e-9, maxiter=1000, maxeval=5000)
+    res = lbfgs.minimize(
+        fun, np.array([-1.2, 1.0]), lambda g: g, etol=0.0, ftol=1e-9, maxiter=1000, maxeval=5000
+    )
     assert res.converged and res.E_initial == pytest.approx(24.2)
     np.testing.assert_allclose(res.x, [1.0, 1.0], atol=1e-7)
-    capped = lbfgs.minimize(fun, np.array([-1.2, 1.0]), lambda g: g, etol=0.0, ftol=1e-9, maxiter=3, maxeval=5000)
+    capped = lbfgs.minimize(
+        fun, np.array([-1.2, 1.0]), lambda g: g, etol=0.0, ftol=1e-9, maxiter=3, maxeval=5000
+    )
     assert capped.stop_criterion == "max iterations" and not capped.converged and capped.iterations == 3
-    capped = lbfgs.minimize(fun, np.array([-1.2, 1.0]), lambda g: g, etol=0.0, ftol=1e-9, maxiter=1000, maxeval=4)
+    capped = lbfgs.minimize(
+        fun, np.array([-1.2, 1.0]), lambda g: g, etol=0.0, ftol=1e-9, maxiter=1000, maxeval=4
+    )
     assert capped.stop_criterion == "max force evaluations" and not capped.converged
 
 

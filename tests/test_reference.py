@@ -1,12 +1,11 @@
 import numpy as np
 import pytest
+from conftest import wrinkled_bundle
 
 from lmpbundle import reference
 from lmpbundle.bundle import extrude
 from lmpbundle.crosssection import hexagonal_disk
 from lmpbundle.model import Model
-
-from conftest import wrinkled_bundle
 
 
 def test_parallel_perfect_bundle_has_zero_energy():

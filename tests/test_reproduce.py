@@ -41,13 +41,13 @@ def test_fivefold_branches_at_reduced_size(reduced):
     E0 = seeds[0]["E_total"]
     assert np.all(np.diff(seeds[0]["B"]) > 0)                                # gamma falls, B grows
     assert np.all(np.diff(E0) > 0) and seeds[0]["attrs"]["metastable_steps"] == []   # the ground state
-    for n, t in seeds.items():
-        falls = np.flatnonzero(np.diff(t["E_total"]) < 0)                   # only a metastable branch may fall,
+    for t in seeds.values():
+        falls = np.flatnonzero(np.diff(t["E_total"]) < 0)  # only a metastable branch may fall,
         assert set(falls) <= set(t["attrs"]["metastable_steps"])             # and each fall is flagged
         for k in falls:                                                      # onto the n = 0 branch
             assert t["E_total"][k + 1] == pytest.approx(E0[k + 1], rel=1e-7)
             assert int(t["reversals"][k + 1]) == 0
-    assert np.degrees(seeds[0]["mean_tilt"][0]) > 15.0                       # strongly twisted at gamma = 25,000
+    assert np.degrees(seeds[0]["mean_tilt"][0]) > 15.0  # strongly twisted at gamma = 25,000
 
 
 def test_rigid_sevenfold_tilts_and_the_tilt_falls_with_length(reduced):
@@ -55,7 +55,7 @@ def test_rigid_sevenfold_tilts_and_the_tilt_falls_with_length(reduced):
     tasks = sorted(_data(root, "sevenfold-rigid")["tasks"].values(), key=lambda t: t["attrs"]["length_ratio"])
     lr = np.array([t["attrs"]["length_ratio"] for t in tasks])
     tilt = np.degrees([t["mean_tilt"][0] for t in tasks])
-    assert (tilt > 10.0).all()                                               # not the untilted stationary state
+    assert (tilt > 10.0).all()  # not the untilted stationary state
     assert np.all(np.diff(tilt[lr >= 1.0]) < 0)
 
 
@@ -84,8 +84,22 @@ def test_report_rows_figures_and_regeneration_from_compact_data(reduced):
 
 
 def test_unknown_figure_is_refused_before_anything(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "lmpbundle", "reproduce", "sixfold", "--out", str(tmp_path / "o"),
-                           "--runs", str(tmp_path / "r")], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "lmpbundle",
+            "reproduce",
+            "sixfold",
+            "--out",
+            str(tmp_path / "o"),
+            "--runs",
+            str(tmp_path / "r"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 2
     assert "FIGURE = 'sixfold' is invalid: allowed fivefold, sevenfold-rigid" in proc.stderr
     assert not (tmp_path / "o").exists() and not (tmp_path / "r").exists()

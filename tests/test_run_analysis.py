@@ -3,6 +3,7 @@
 
 import subprocess
 import sys
+import tomllib
 
 import h5py
 import numpy as np
@@ -15,8 +16,6 @@ from lmpbundle.run_analysis import analyze_run
 from lmpbundle.storage import read_analysis, read_results
 from lmpbundle.sweep import execute
 from lmpbundle.universe import CentrelineCurvature, EffectiveCurvature, Tilt, TwistSplay, load
-
-import tomllib
 
 SWEEP = """
 name = "tiny-sweep"
@@ -127,8 +126,18 @@ def test_load_refuses_tasks_with_different_bundles(rigid_run):
 
 
 def test_analyze_run_is_complete_and_resumes_where_it_stopped(sweep_run, tmp_path):
-    proc = subprocess.run([sys.executable, "-c", "from lmpbundle.cli import main; main()", "analyze", str(sweep_run),
-                           "--quiet"], capture_output=True, text=True)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "from lmpbundle.cli import main; main()",
+            "analyze",
+            str(sweep_run),
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 0, proc.stderr
     res = read_results(sweep_run, positions=True)
     full = read_analysis(sweep_run)
@@ -152,21 +161,58 @@ def test_analyze_run_is_complete_and_resumes_where_it_stopped(sweep_run, tmp_pat
 
 
 def test_plot_run_draws_every_figure(sweep_run, rigid_run, tmp_path):
-    for run, expected in ((sweep_run, ["energy_tilt_vs_gamma", "tilt_fit", "tilt_profile", "maps_n0", "bundle3d_n1",
-                                       "surface_n1"]),
-                          (rigid_run, ["tilt_vs_length_ratio", "tilt_profile", "maps_LR1-n0", "surface_LR3-n0"])):
-        proc = subprocess.run([sys.executable, "-c", "from lmpbundle.cli import main; main()", "plot", str(run),
-                               "--quiet", "--trim", "0.1"], capture_output=True, text=True)
+    for run, expected in (
+        (
+            sweep_run,
+            ["energy_tilt_vs_gamma", "tilt_fit", "tilt_profile", "maps_n0", "bundle3d_n1", "surface_n1"],
+        ),
+        (rigid_run, ["tilt_vs_length_ratio", "tilt_profile", "maps_LR1-n0", "surface_LR3-n0"]),
+    ):
+        proc = subprocess.run(
+            [
+                sys.executable,
+                "-c",
+                "from lmpbundle.cli import main; main()",
+                "plot",
+                str(run),
+                "--quiet",
+                "--trim",
+                "0.1",
+            ],
+            capture_output=True,
+            text=True,
+        )
         assert proc.returncode == 0, proc.stderr
         for stem in expected:
             for suffix in (".png", ".pdf"):
                 assert (run / "figures" / f"{stem}{suffix}").stat().st_size > 1000
-    chosen = subprocess.run([sys.executable, "-c", "from lmpbundle.cli import main; main()", "plot", str(sweep_run),
-                             "--quiet", "--heights", "0.5,2.5", "--colour", "keff", "--out", str(tmp_path / "f")],
-                            capture_output=True, text=True)
+    chosen = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "from lmpbundle.cli import main; main()",
+            "plot",
+            str(sweep_run),
+            "--quiet",
+            "--heights",
+            "0.5,2.5",
+            "--colour",
+            "keff",
+            "--out",
+            str(tmp_path / "f"),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert chosen.returncode == 0, chosen.stderr
     assert (tmp_path / "f" / "maps_n0.png").stat().st_size > 1000
-    for args, words in ((["--trim", "0.7"], ["--trim", "0.5"]), (["--heights", "1,99"], ["--heights", "L = 5"])):
-        bad = subprocess.run([sys.executable, "-c", "from lmpbundle.cli import main; main()", "plot", str(sweep_run),
-                              *args], capture_output=True, text=True)
+    for args, words in (
+        (["--trim", "0.7"], ["--trim", "0.5"]),
+        (["--heights", "1,99"], ["--heights", "L = 5"]),
+    ):
+        bad = subprocess.run(
+            [sys.executable, "-c", "from lmpbundle.cli import main; main()", "plot", str(sweep_run), *args],
+            capture_output=True,
+            text=True,
+        )
         assert bad.returncode == 2 and all(w in bad.stderr for w in words), bad.stderr

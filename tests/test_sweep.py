@@ -201,10 +201,19 @@ def test_sigkill_then_resume_is_bitwise_identical(tmp_path, style, inputs):
     ("parallel_runs = 2", "resources.parallel_runs"),
 ])
 def test_invalid_values_name_the_field_and_write_nothing(tmp_path, edit, field):
-    bad = {"R = 2.0": "R = -1.0", "defects = \"5\"": "defects = \"6\"", "length_ratio = 2.0": "length_ratio = 0",
-           "l0 = 0.2": "l0 = 2.0", "seeds = [0, 1]": "seeds = [-1]", "amplitude = 0.2": "amplitude = \"big\"",
-           "start = 1000.0": "start = -5.0", "steps = 2": "steps = 2.5", "spacing = \"log\"": "spacing = \"cubic\"",
-           "etol = 1e-10": "etol = 2.0", "parallel_runs = 2": "parallel_runs = 0"}[edit]
+    bad = {
+        "R = 2.0": "R = -1.0",
+        'defects = "5"': 'defects = "6"',
+        "length_ratio = 2.0": "length_ratio = 0",
+        "l0 = 0.2": "l0 = 2.0",
+        "seeds = [0, 1]": "seeds = [-1]",
+        "amplitude = 0.2": 'amplitude = "big"',
+        "start = 1000.0": "start = -5.0",
+        "steps = 2": "steps = 2.5",
+        'spacing = "log"': 'spacing = "cubic"',
+        "etol = 1e-10": "etol = 2.0",
+        "parallel_runs = 2": "parallel_runs = 0",
+    }[edit]
     p = tmp_path / "bad.toml"
     p.write_text(TINY.replace(edit, bad))
     out = tmp_path / "never"
@@ -331,7 +340,9 @@ def test_seed_amplitude_default_and_rigid_only_keys():
         parse_config(tomllib.loads(base + 'pattern = "counter-twist"\n'))
     with pytest.raises(InputError, match="protocol.restarts"):
         parse_config(tomllib.loads(base + "restarts = 2\n"))
-    with pytest.raises(InputError, match=r"protocol.counter_amplitude = 3.0 is invalid: allowed 0 <= dtheta <= 2"):
+    with pytest.raises(
+        InputError, match=r"protocol.counter_amplitude = 3.0 is invalid: allowed 0 <= dtheta <= 2"
+    ):
         parse_config(tomllib.loads(base + 'kind = "rigid"\ncounter_amplitude = 3.0\n'))
 
 
@@ -339,6 +350,12 @@ def test_metastable_steps_are_flagged_from_the_records():
     """dE_min/dB = E_bend / B >= 0: step k-1 is metastable if step k's configuration, evaluated
     at B_{k-1} (E_coh + (B_{k-1} / B_k) E_bend), is below E_{k-1}."""
     prev = {"B": 1.0, "E_total": 10.0, "E_bend": 2.0, "E_coh": 8.0}
-    assert metastable_previous(prev, {"B": 2.0, "E_total": 9.9, "E_bend": 1.0, "E_coh": 8.9})       # fell as B grew
-    assert metastable_previous(prev, {"B": 2.0, "E_total": 10.5, "E_bend": 2.0, "E_coh": 8.5})      # rose, but 9.5 < 10
-    assert not metastable_previous(prev, {"B": 2.0, "E_total": 10.8, "E_bend": 1.0, "E_coh": 9.8})  # 10.3 > 10
+    assert metastable_previous(
+        prev, {"B": 2.0, "E_total": 9.9, "E_bend": 1.0, "E_coh": 8.9}
+    )  # fell as B grew
+    assert metastable_previous(
+        prev, {"B": 2.0, "E_total": 10.5, "E_bend": 2.0, "E_coh": 8.5}
+    )  # rose, but 9.5 < 10
+    assert not metastable_previous(
+        prev, {"B": 2.0, "E_total": 10.8, "E_bend": 1.0, "E_coh": 9.8}
+    )  # 10.3 > 10

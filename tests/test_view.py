@@ -3,15 +3,15 @@ headless Chromium with the network off (console, pixels, buttons, slider)."""
 
 import io
 import shutil
+import tomllib
 
 import numpy as np
 import pytest
-import tomllib
 from click.testing import CliRunner
+from conftest import wrinkled_bundle
 from PIL import Image
 from scipy.spatial import ConvexHull
 
-from conftest import wrinkled_bundle
 from lmpbundle import analysis as an
 from lmpbundle.cli import main
 from lmpbundle.config import parse_config
@@ -88,8 +88,9 @@ def test_figure_has_a_frame_per_step_two_traces_and_the_tilt_colour_range():
         for trace, filaments in ((0, slice(None)), (1, hull)):
             lines = _polylines({"x": frame.data[trace].x, "y": frame.data[trace].y, "z": fig.data[trace].z})
             np.testing.assert_allclose(np.stack(lines)[..., :2], xy[k][filaments], atol=1e-6)
-            np.testing.assert_allclose(np.stack(lines)[..., 2], np.broadcast_to(np.arange(nv) * L0, (len(lines), nv)),
-                                       atol=1e-6)
+            np.testing.assert_allclose(
+                np.stack(lines)[..., 2], np.broadcast_to(np.arange(nv) * L0, (len(lines), nv)), atol=1e-6
+            )
     assert fig.data[1].visible is False
     toggle = fig.layout.updatemenus[1].buttons[0]
     assert (toggle.args, toggle.args2) == (({"visible": True}, (1,)), ({"visible": False}, (1,)))
@@ -149,7 +150,9 @@ def test_view_refuses_a_missing_task_or_step_naming_the_allowed_values(sweep_run
         result = _view(sweep_run, *args, "-o", tmp_path / "x.html")
         assert result.exit_code == 2 and all(w in result.output for w in words), result.output
     result = _view(sweep_run / "tasks" / "n1" / "step_0000.data", "--step", "0", "-o", tmp_path / "x.html")
-    assert result.exit_code == 2 and "--task/--step" in result.output and "only with a RUN_DIR" in result.output
+    assert (
+        result.exit_code == 2 and "--task/--step" in result.output and "only with a RUN_DIR" in result.output
+    )
     assert not (tmp_path / "x.html").exists()
 
 
@@ -187,7 +190,9 @@ class Page:
 
     def settle(self):
         """Wait for plotly's 3D scene and two animation frames (WebGL draws in them)."""
-        self.page.wait_for_function("() => document.querySelector('.js-plotly-plot')?._fullLayout?.scene?._scene")
+        self.page.wait_for_function(
+            "() => document.querySelector('.js-plotly-plot')?._fullLayout?.scene?._scene"
+        )
         self.page.evaluate("() => new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)))")
         self.page.wait_for_timeout(300)
 
@@ -196,7 +201,9 @@ class Page:
         return np.asarray(Image.open(io.BytesIO(self.page.screenshot())).convert("RGB"), int)
 
     def js(self, expr):
-        return self.page.evaluate(f"() => {{ const gd = document.querySelector('.js-plotly-plot'); return {expr}; }}")
+        return self.page.evaluate(
+            f"() => {{ const gd = document.querySelector('.js-plotly-plot'); return {expr}; }}"
+        )
 
 
 def _changed(a, b, threshold=60):
@@ -240,8 +247,10 @@ def test_page_renders_offline_with_buttons_and_slider(sweep_run, tmp_path, brows
     assert p.js("gd.data[1].visible") is False
     # trimming the ends: the z range shown shrinks and fewer filament pixels are drawn
     p.page.get_by_text("trim 30%").click()
-    length = 6.0                                   # R L/R of SWEEP
-    assert p.js("gd.layout.scene.zaxis.range") == pytest.approx([0.3 * length - L0 / 2, 0.7 * length + L0 / 2])
+    length = 6.0  # R L/R of SWEEP
+    assert p.js("gd.layout.scene.zaxis.range") == pytest.approx(
+        [0.3 * length - L0 / 2, 0.7 * length + L0 / 2]
+    )
     trimmed = _changed(p.pixels(), no_filaments)
     assert trimmed.sum() < 0.8 * filaments.sum()
     # the slider: a click at its right end shows the last step, labelled with gamma and E_total
