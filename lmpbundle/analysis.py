@@ -1,4 +1,4 @@
-"""Observables of a bundle configuration (SPEC section 5). Angles in radians.
+"""Observables of a bundle configuration (docs/model.md section 5). Angles in radians.
 
 Pure functions of vertex positions ``xy`` (N_f, N_v, 2) on layers z_n = n l0.
 """
@@ -128,7 +128,7 @@ def angle_deficit_curvature(simplices: np.ndarray, a: np.ndarray, b: np.ndarray,
 
 
 def layer_keff(points: np.ndarray, tangents3d: np.ndarray) -> tuple[np.ndarray, float]:
-    """K_eff of one layer (SPEC section 5) and the layer total.
+    """K_eff of one layer (docs/model.md section 5) and the layer total.
 
     Delaunay triangulation of the layer's points; each edge gets its closest-contact length
     (:func:`contact_lengths`: the mean of |Delta_perp| with the tangents of both ends). Triangle

@@ -1,4 +1,4 @@
-"""Continuum linear stability of a parallel bundle with a disclination (SPEC section 6).
+"""Continuum linear stability of a parallel bundle with a disclination (docs/model.md section 6).
 
 Lengths in units of R, r in [0, 1], modes ~ cos(kz); K = kR. The ground state of
 
@@ -40,7 +40,7 @@ from .errors import InputError, require
 
 MODES = ("splay", "torsion")
 CHARGES = {"5": np.pi / 3, "7": -np.pi / 3}
-NU_MODEL = 1.0 / 3.0          # the discrete model's Poisson ratio (SPEC section 2)
+NU_MODEL = 1.0 / 3.0          # the discrete model's Poisson ratio (docs/model.md section 1)
 
 
 def validate(mode: str, nu: float) -> None:

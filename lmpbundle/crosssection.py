@@ -3,7 +3,7 @@
 Lengths are in units of the preferred spacing Delta0 = 1. A cross-section is a set of 2D
 filament positions plus the unordered neighbour pairs ``(i, j)``, ``i < j`` (0-based here;
 files use 1-based IDs). Topological charge is counted in units of pi/3: a 5-fold site has
-charge +1, a 7-fold site -1 (SPEC section 3).
+charge +1, a 7-fold site -1 (docs/model.md section 2).
 
 Disclinations are built by the Volterra construction on the covering space of the lattice:
 the sites of a hexagonal lattice around the defect with extended polar angle in

@@ -1,6 +1,6 @@
 """Fits of observables against control parameters (scipy ``curve_fit``), with 1-sigma errors.
 
-* Tilt onset (SPEC section 5): <theta>(gamma) = theta0 / sqrt(1 + zeta / (gamma - gamma_c)) for
+* Tilt onset (docs/model.md section 5): <theta>(gamma) = theta0 / sqrt(1 + zeta / (gamma - gamma_c)) for
   gamma > gamma_c and 0 below (the untwisted branch), i.e. theta0 sqrt((gamma - gamma_c) /
   (gamma - gamma_c + zeta)). Angles in radians.
 * Power laws y = a x^p (rigid L/R scans), fitted as a straight line in log-log.

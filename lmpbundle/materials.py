@@ -1,4 +1,4 @@
-"""The fil-vK number of real materials (SPEC section 7), with units through pint.
+"""The fil-vK number of real materials (docs/model.md section 7), with units through pint.
 
 gamma ~ (eps / sigma^2) R^2 d^2 / B: cohesion per length eps over the squared cohesive range
 sigma is the inter-filament spring constant per length, d the filament diameter (the spacing

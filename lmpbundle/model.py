@@ -1,4 +1,4 @@
-"""Model parameters of the discrete filament model (SPEC section 2).
+"""Model parameters of the discrete filament model (docs/model.md sections 1 and 3).
 
 Units: Delta0 = 1. ``gamma = 2 eps R^2 Delta0^2 / (B l0)`` is the fil-vK number.
 """

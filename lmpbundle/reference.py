@@ -1,4 +1,4 @@
-"""Reference energy and gradient in numpy, independent of LAMMPS (SPEC section 2).
+"""Reference energy and gradient in numpy, independent of LAMMPS (docs/model.md section 3).
 
 E = E_bend + E_coh with
   E_bend = B sum_i sum_{n=0}^{N_v-3} (1 - T_{i,n}.T_{i,n+1}) / l_{i,n}   (``paper``; ``cosine``: / l0)
@@ -6,8 +6,8 @@ E = E_bend + E_coh with
 where Delta_{n,ij} is the 3D distance from vertex (i, n) to the whole polyline of filament j.
 Gradients are with respect to the x and y of every vertex (z is fixed).
 
-The closest segment is found by a windowed search around layer n certified exact (SPEC
-section 2): with tau_j the largest tilt slope of j and rho the in-plane distance from x_{i,n}
+The closest segment is found by a windowed search around layer n certified exact (docs/model.md
+section 3): with tau_j the largest tilt slope of j and rho the in-plane distance from x_{i,n}
 to x_{j,n}, any point of j at height offset u is at distance >= f(u) = sqrt(max(0, rho -
 tau_j u)^2 + u^2). A window of half-width k layers is accepted when zeta = k l0 >= u* = rho
 tau_j / (1 + tau_j^2) and f(zeta) >= the best distance in the window (or when the window holds

@@ -1,4 +1,4 @@
-"""Equivalent-surface reconstruction of a layer (SPEC section 5).
+"""Equivalent-surface reconstruction of a layer (docs/model.md section 5).
 
 A 3D bead-spring copy of the layer's Delaunay mesh whose rest lengths are the closest-contact
 distances |Delta_perp| (:func:`lmpbundle.analysis.contact_lengths`) is relaxed from a cone,

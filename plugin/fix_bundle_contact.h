@@ -9,7 +9,7 @@
    the same pass: what a fix setforce NULL NULL 0.0 after this fix would do).
 
    Search: per ordered neighbour pair, the owned layers of i run as one vectorised stream over
-   the 2K segments of j around layer n + c, certified at both window edges (SPEC section 2);
+   the 2K segments of j around layer n + c, certified at both window edges (docs/model.md section 3);
    K and c adapt per pair from the previous evaluation. Contacts the stream leaves uncertified,
    and the filament ends, get the general outward window search (window_contact). */
 #ifndef LMPBUNDLE_FIX_BUNDLE_CONTACT_H
