@@ -21,6 +21,7 @@ def _rotated(cs, R, omega, length_ratio=1.0, l0=0.2):
     return b.with_xy(np.stack([c * x - s * y, s * x + c * y], axis=-1))
 
 
+@pytest.mark.fast
 def test_rigid_uniform_tilt_gives_its_angle_and_zero_keff():
     cs = disclination(4, "5")
     b = extrude(cs, 4, 2.0, 0.2)
@@ -34,6 +35,7 @@ def test_rigid_uniform_tilt_gives_its_angle_and_zero_keff():
     np.testing.assert_allclose(totals, 0.0, atol=1e-9)
 
 
+@pytest.mark.fast
 def test_parallel_bundle_has_zero_keff_at_every_interior_vertex():
     cs = hexagonal_disk(5)
     K, totals = an.keff(extrude(cs, 5, 1.0, 0.2).xy, 0.2)
@@ -43,6 +45,7 @@ def test_parallel_bundle_has_zero_keff_at_every_interior_vertex():
     np.testing.assert_allclose(totals, 0.0, atol=1e-10)
 
 
+@pytest.mark.fast
 def test_uniform_double_twist_keff_approaches_three_omega_squared():
     R = 10
     cs = hexagonal_disk(R)
@@ -57,6 +60,7 @@ def test_uniform_double_twist_keff_approaches_three_omega_squared():
     assert errors[0] > errors[1] > errors[2]          # converges as Omega R -> 0
 
 
+@pytest.mark.fast
 def test_counter_twist_pattern_has_negative_keff_between_the_domains():
     R = 10
     cs = hexagonal_disk(R)
@@ -78,12 +82,14 @@ def test_counter_twist_pattern_has_negative_keff_between_the_domains():
     assert mid[centre] == pytest.approx(k0, rel=0.05)
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize("n", [0, 1, 2, 3, 5])
 def test_seeds_with_n_reversals_are_counted_as_n(n):
     b = apply_seed(extrude(disclination(5, "5"), 5, 8.0, 0.2), 5, n, 0.2)
     assert an.twist_reversals(b.xy, b.l0) == n
 
 
+@pytest.mark.fast
 def test_centreline_curvature_of_a_bent_bundle():
     cs = hexagonal_disk(3)
     b = extrude(cs, 3, 4.0, 0.1)
@@ -108,6 +114,7 @@ def test_analyze_cli_json(tmp_path):
     assert all(out["keff_mid"][i] is None for i in np.flatnonzero(boundary))
 
 
+@pytest.mark.fast
 def test_twist_and_splay_of_linear_fields_are_exact():
     p = disclination(6, "5").positions
     omega, a = 0.03, 0.1
@@ -117,6 +124,7 @@ def test_twist_and_splay_of_linear_fields_are_exact():
     np.testing.assert_allclose(spl, 2 * a, atol=1e-12)
 
 
+@pytest.mark.fast
 def test_double_twist_bundle_has_twist_density_two_omega_and_no_splay():
     R, omega = 8, 0.01
     cs = hexagonal_disk(R)
@@ -129,6 +137,7 @@ def test_double_twist_bundle_has_twist_density_two_omega_and_no_splay():
     np.testing.assert_allclose(spl[inner, 0], 0.0, atol=1e-9)
 
 
+@pytest.mark.fast
 def test_equivalent_surface_of_double_twist_is_a_dome_with_the_layer_keff(tmp_path):
     import meshio
 
@@ -176,6 +185,7 @@ def test_tilt_fit_recovers_known_parameters_with_honest_errors():
     assert np.all((pulls.std(axis=0) > 0.6) & (pulls.std(axis=0) < 1.5))   # errors are 1-sigma
 
 
+@pytest.mark.fast
 def test_power_law_fit_recovers_the_exponent():
     from lmpbundle.fits import fit_power_law
 
@@ -186,6 +196,7 @@ def test_power_law_fit_recovers_the_exponent():
     assert law.exponent_err < 1e-10
 
 
+@pytest.mark.fast
 def test_map_layers_include_the_middle_layer():
     assert list(an.map_layers(41)) == [10, 20, 30]
     assert an.map_layers(4).tolist() == [1, 2]

@@ -23,6 +23,7 @@ def _bessel_root(nu):
     return optimize.brentq(f, qs[k], qs[k + 1], xtol=1e-15)
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize("nu", [-0.5, 0.0, 1 / 3, 0.9])
 def test_free_splay_ground_state_is_the_bessel_eigenvalue(nu):
     q = _bessel_root(nu)
@@ -35,12 +36,14 @@ def test_free_splay_ground_state_is_the_bessel_eigenvalue(nu):
     np.testing.assert_allclose(gs.u, ref / ref[np.argmax(np.abs(ref))], atol=1e-8)
 
 
+@pytest.mark.fast
 def test_free_torsion_ground_state_is_the_rigid_rotation():
     gs = cn.ground_state(0.0, 0.0, cn.boundary_beta("torsion", 0.3))
     assert abs(gs.E) < 1e-10
     np.testing.assert_allclose(gs.u, np.exp(gs.t), atol=1e-9)      # u = r
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize("mode, c", [("splay", 0.7), ("torsion", -2.5)])
 def test_constant_potential_shifts_the_eigenvalue(mode, c):
     beta = cn.boundary_beta(mode, 1 / 3)
@@ -57,6 +60,7 @@ def test_resolution_convergence_of_ground_state_and_minimum():
     assert mins[0][0] == pytest.approx(mins[1][0], rel=1e-5)
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize("kR", [0.003, 0.01, 0.03])
 def test_small_kR_torsion_matches_first_order_perturbation_theory(kR):
     s = np.pi / 3
@@ -68,6 +72,7 @@ def test_small_kR_torsion_matches_first_order_perturbation_theory(kR):
         assert cn.gamma_c("torsion", "5", kR, nu=nu) == pytest.approx(approx, rel=2 * kR**2 + 1e-9)
 
 
+@pytest.mark.fast
 def test_charge_signs_decide_which_modes_go_unstable():
     # five-fold: splay potential is repulsive everywhere -> never unstable
     assert all(cn.gamma_c("splay", "5", k) is None for k in (0.1, 1, 10, 50))
@@ -77,6 +82,7 @@ def test_charge_signs_decide_which_modes_go_unstable():
     assert curve.minimum is not None and curve.stable_ranges[0][0] == 1
 
 
+@pytest.mark.fast
 def test_invalid_arguments_give_clear_errors():
     with pytest.raises(InputError, match="kR"):
         cn.gamma_c("splay", "7", 0.0)
@@ -115,6 +121,7 @@ def test_stability_cli_json_and_plot(tmp_path):
     assert (tmp_path / "map.png").stat().st_size > 10000 and (tmp_path / "map.pdf").exists()
 
 
+@pytest.mark.fast
 def test_filvk_units():
     # the same numbers in different units give the same gamma
     a = filvk("1.4 nm", "10 nm", "4e-26 J*m", "0.8 eV/nm", "0.2 nm")

@@ -5,6 +5,7 @@ from lmpbundle.crosssection import disclination, from_points, hexagonal_disk, mu
 from lmpbundle.errors import InputError
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize("defect,charge,z", [("none", 0, None), ("5", 1, 5), ("7", -1, 7)])
 @pytest.mark.parametrize("rd", [0.0, 2.5])
 def test_coordination_and_charge(defect, charge, z, rd):
@@ -25,12 +26,14 @@ def test_coordination_and_charge(defect, charge, z, rd):
     assert coord.max() <= 7
 
 
+@pytest.mark.fast
 def test_perfect_lattice_neighbours_are_unit_distance():
     cs = hexagonal_disk(6)
     d = np.linalg.norm(cs.positions[cs.pairs[:, 0]] - cs.positions[cs.pairs[:, 1]], axis=1)
     np.testing.assert_allclose(d, 1.0, atol=1e-12)
 
 
+@pytest.mark.fast
 def test_disclination_keeps_radius_and_rescales_angle():
     # Volterra map: radius unchanged, so the defect's 5 neighbours sit at distance 1, 72 deg apart
     cs = disclination(5, "5")
@@ -62,6 +65,7 @@ def test_two_disclinations():
     assert sorted(d["coordination"] for d in cs2.defect_content()["defects"]) == [5, 5]
 
 
+@pytest.mark.fast
 def test_from_points_reads_defect_content():
     cs5 = disclination(6, "5")
     cs = from_points(cs5.positions)
@@ -72,11 +76,13 @@ def test_from_points_reads_defect_content():
 @pytest.mark.parametrize("kwargs,field", [
     (dict(R=0.5, defect="5"), "R"), (dict(R=5, defect="6"), "defect"),
     (dict(R=5, defect="5", rd=5), "r_d"), (dict(R=5, defect="5", rd=-1), "r_d")])
+@pytest.mark.fast
 def test_bad_geometry(kwargs, field):
     with pytest.raises(InputError, match=field):
         disclination(**kwargs)
 
 
+@pytest.mark.fast
 def test_duplicate_points_rejected():
     pts = hexagonal_disk(3).positions
     with pytest.raises(InputError, match="duplicate or overlapping"):

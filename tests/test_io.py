@@ -11,6 +11,7 @@ from lmpbundle.errors import InputError
 from lmpbundle.lammps_io import read_bundle, read_topology, write_bundle
 
 
+@pytest.mark.fast
 def test_data_file_round_trips_through_mdanalysis(tmp_path):
     b = wrinkled_bundle("5", R=3)
     data, topo = write_bundle(b, tmp_path / "b.data")
@@ -30,6 +31,7 @@ def test_data_file_round_trips_through_mdanalysis(tmp_path):
     np.testing.assert_array_equal(back.pairs, b.pairs)
 
 
+@pytest.mark.fast
 def test_topology_file_format(tmp_path):
     b = wrinkled_bundle("7", R=2)
     _, topo = write_bundle(b, tmp_path / "b.data")
@@ -41,6 +43,7 @@ def test_topology_file_format(tmp_path):
     assert (nf, nv) == (b.n_filaments, b.n_layers)
 
 
+@pytest.mark.fast
 def test_hand_written_topology_and_mismatch(tmp_path):
     b = wrinkled_bundle("5", R=2)
     data, topo = write_bundle(b, tmp_path / "b.data")

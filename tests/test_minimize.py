@@ -21,6 +21,7 @@ def assembled(b, m, shift):
     return sparse.kron(P, sparse.identity(2)) + shift * sparse.identity(2 * b.n_filaments * b.n_layers)
 
 
+@pytest.mark.fast
 def test_preconditioner_inverts_the_assembled_matrix():
     b, m = Case(defect="7", R=3.0, length_ratio=2.0, gamma=300.0).build()
     pre = BundlePreconditioner.for_bundle(b, m, shift=0.05)
@@ -33,6 +34,7 @@ def test_preconditioner_inverts_the_assembled_matrix():
                                atol=2e-4 * np.abs(v).max())
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize("bending", ["paper", "cosine"])
 def test_bending_part_is_the_reference_hessian_of_a_straight_filament(bending):
     # eps = 0: P - shift is the bending Hessian at the straight bundle; check P^-1 (H v + shift v) = v
@@ -50,6 +52,7 @@ def test_bending_part_is_the_reference_hessian_of_a_straight_filament(bending):
     np.testing.assert_allclose(pre.apply(Hv + shift * v), v, atol=1e-4 * np.abs(v).max())
 
 
+@pytest.mark.fast
 def test_lbfgs_with_the_exact_preconditioner_solves_a_quadratic_in_one_step():
     rng = np.random.default_rng(3)
     Q = rng.standard_normal((30, 30))
@@ -70,6 +73,7 @@ def test_lbfgs_with_the_exact_preconditioner_solves_a_quadratic_in_one_step():
     assert plain.E == pytest.approx(E_star, rel=1e-12)
 
 
+@pytest.mark.fast
 def test_lbfgs_rosenbrock_and_its_caps():
     def fun(x):
         a, b = x

@@ -8,6 +8,7 @@ from lmpbundle.crosssection import hexagonal_disk
 from lmpbundle.model import Model
 
 
+@pytest.mark.fast
 def test_parallel_perfect_bundle_has_zero_energy():
     b = extrude(hexagonal_disk(4), 4, 2, 0.2)
     e = reference.energy(b.xy, b.pairs, Model(B=1.0))
@@ -15,6 +16,7 @@ def test_parallel_perfect_bundle_has_zero_energy():
     assert np.abs(e.gradient).max() < 1e-12
 
 
+@pytest.mark.fast
 def test_dilated_lattice_cohesion_by_hand():
     # spacing a: every contact is at distance a, E_coh = (eps/4) * 2 N_pairs * N_v * (a-1)^2
     a, eps = 1.1, 2.5
@@ -27,6 +29,7 @@ def test_dilated_lattice_cohesion_by_hand():
     assert abs(e.E_bend) < 1e-20
 
 
+@pytest.mark.fast
 def test_rigid_motion_invariance():
     b = wrinkled_bundle("7", R=3)
     m = Model(B=0.8, eps=1.2)
@@ -60,6 +63,7 @@ def test_gradient_matches_finite_differences(defect, bending):
     assert np.abs(fd - e.gradient).max() / np.abs(e.gradient).max() < 1e-6
 
 
+@pytest.mark.fast
 def test_cosine_variant_is_paper_with_l0():
     # for straight segments of equal length l = l0 the two variants agree exactly
     b = wrinkled_bundle("5", R=3, wrinkle=0.0, A=0.0)
@@ -73,6 +77,7 @@ def test_cosine_variant_is_paper_with_l0():
     assert ep != ec and ep == pytest.approx(ec, rel=0.2)
 
 
+@pytest.mark.fast
 def test_windowed_search_equals_exhaustive():
     b = wrinkled_bundle("7", R=3, length_ratio=3, seed_n=3, A=0.4, wrinkle=0.1)
     w = reference.closest_contacts(b.xy, b.pairs, b.l0)
@@ -81,6 +86,7 @@ def test_windowed_search_equals_exhaustive():
     np.testing.assert_array_equal(w.seg, x.seg)
 
 
+@pytest.mark.fast
 def test_window_certificate_defeats_naive_window():
     # filament 1 runs far from filament 0 except for a sharp excursion two layers away: the
     # closest point of j lies outside a naive +-1 layer window

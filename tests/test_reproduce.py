@@ -17,6 +17,8 @@ import pytest
 from lmpbundle.reproduce import fivefold_analysis, read_compact, reproduce
 
 
+# the reduced campaign (real sweeps of 33 minima and a rigid scan) takes minutes: marked slow,
+# run by `make test-slow` and by CI
 @pytest.fixture(scope="module")
 def reduced(tmp_path_factory):
     root = tmp_path_factory.mktemp("reproduce")
@@ -28,6 +30,7 @@ def _data(root, name):
     return read_compact(root / "out" / "reproduction" / "data" / f"{name}-reduced.h5")
 
 
+@pytest.mark.slow
 def test_fivefold_branches_at_reduced_size(reduced):
     root, _ = reduced
     data = _data(root, "fivefold")
@@ -50,6 +53,7 @@ def test_fivefold_branches_at_reduced_size(reduced):
     assert np.degrees(seeds[0]["mean_tilt"][0]) > 15.0  # strongly twisted at gamma = 25,000
 
 
+@pytest.mark.slow
 def test_rigid_sevenfold_tilts_and_the_tilt_falls_with_length(reduced):
     root, _ = reduced
     tasks = sorted(_data(root, "sevenfold-rigid")["tasks"].values(), key=lambda t: t["attrs"]["length_ratio"])
@@ -59,6 +63,7 @@ def test_rigid_sevenfold_tilts_and_the_tilt_falls_with_length(reduced):
     assert np.all(np.diff(tilt[lr >= 1.0]) < 0)
 
 
+@pytest.mark.slow
 def test_report_rows_figures_and_regeneration_from_compact_data(reduced):
     root, report = reduced
     out = root / "out"
