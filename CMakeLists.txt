@@ -21,6 +21,8 @@ set(LAMMPS_INCLUDE_DIR "${LAMMPS_PKG_DIR}/include/lammps")
 if(NOT EXISTS "${LAMMPS_INCLUDE_DIR}/fix.h")
   message(FATAL_ERROR "lammps wheel headers not found under ${LAMMPS_INCLUDE_DIR}")
 endif()
+# the plugin's LAMMPS version string ("22 Jul 2025"; LAMMPS notes at load time if it differs): the wheel
+# ships no version.h (LAMMPS_VERSION) nor lammpsplugin.h, so it is formed from the wheel's version
 execute_process(
   COMMAND "${Python_EXECUTABLE}" -c
           "import importlib.metadata as m; v = m.version('lammps').split('.'); import datetime; d = datetime.date(int(v[0]), int(v[1]), int(v[2])); print(d.strftime('%-d %b %Y'))"

@@ -105,6 +105,10 @@ FixBundleContact::FixBundleContact(LAMMPS *lmp, int narg, char **arg) :
   extscalar = 1;
   extvector = 0;
   energy_global_flag = 1;
+  // the global virial of the cohesion forces (compute pressure), on by default as for the other
+  // parts of the force field; per-atom virials are not tallied (compute stress/atom omits the fix)
+  virial_global_flag = 1;
+  thermo_virial = 1;
   comm_reverse = 2;
   dynamic_group_allow = 0;
   tau_local.assign(nfil, 0.0);
@@ -251,8 +255,9 @@ void FixBundleContact::min_post_force(int vflag)
   post_force(vflag);
 }
 
-void FixBundleContact::post_force(int /*vflag*/)
+void FixBundleContact::post_force(int vflag)
 {
+  v_init(vflag);
   compute_contacts();
   double *f = atom->f[0];
   for (const Run &r : runs)
@@ -581,6 +586,7 @@ void FixBundleContact::compute_contacts()
       halfwidth[q] = (signed char) (16 * nflag > owned ? std::min(K + 1, 3) : K);
     }
   }
+  if (vflag_global) tally_virial();
   // forces on ghost segment ends go back to their owners
   comm->reverse_comm(this);
   energy_local = e;
@@ -588,6 +594,27 @@ void FixBundleContact::compute_contacts()
   stats_local[1] = widened;
   stats_local[2] = searched;
   energy_valid = false;
+}
+
+// The virial sum_k x_k (x) f_k of this rank's contacts, over its local and ghost vertices
+// before the ghosts' forces go to their owners: each contact's forces (on vertex (i, n) and the
+// two ends of its closest segment) sum to zero, so this is the sum over the contacts of
+// -d (x) g, with d the vertex minus its closest point and g the force on the segment; with no
+// periodic boundary every vertex appears once on a rank. The forces are in-plane (E_coh does
+// not depend on z: heights are n l0), so the zz, xz and yz components are 0.
+void FixBundleContact::tally_virial()
+{
+  double wxx = 0.0, wyy = 0.0, wxy = 0.0;
+  for (const Run &r : runs)
+    for (int k = 0; k < r.count; ++k) {
+      const tagint t = r.vertex + k;
+      wxx += X[t] * FX[t];
+      wyy += Y[t] * FY[t];
+      wxy += X[t] * FY[t];
+    }
+  virial[0] += wxx;
+  virial[1] += wyy;
+  virial[3] += wxy;
 }
 
 double FixBundleContact::compute_scalar()

@@ -8,10 +8,13 @@
    zero_fz yes also zeroes the z force of every atom after adding them (the fixed z-layers, in
    the same pass: what a fix setforce NULL NULL 0.0 after this fix would do).
 
+   Virial: the global virial of these forces is tallied (fix_modify virial, default yes), so
+   compute pressure includes it; no per-atom virial. Reference: docs/plugin.md.
+
    Search: per ordered neighbour pair, the owned layers of i run as one vectorised stream over
-   the 2K segments of j around layer n + c, certified at both window edges (docs/model.md section 3);
-   K and c adapt per pair from the previous evaluation. Contacts the stream leaves uncertified,
-   and the filament ends, get the general outward window search (window_contact). */
+   the 2K segments of j around layer n + c, certified at both window edges (docs/model.md
+   section 3); K and c adapt per pair from the previous evaluation. Contacts the stream leaves
+   uncertified, and the filament ends, get the general outward window search (window_contact). */
 #ifndef LMPBUNDLE_FIX_BUNDLE_CONTACT_H
 #define LMPBUNDLE_FIX_BUNDLE_CONTACT_H
 
@@ -42,6 +45,7 @@ class FixBundleContact : public Fix {
   void gather();
   void reset_windows();
   void compute_contacts();
+  void tally_virial();
   double window_contact(int i, int n, int j, double &e, double &tested, double &widened);
   void missing(int filament, int layer, tagint needed_by);
 

@@ -195,6 +195,56 @@ def test_angle_virial_and_per_atom_energies(tmp_path, np_ranks):
     assert np.abs(per_atom - expected).max() < 1e-10 * np.abs(expected).max()    # (1 - cos) cancels digits
 
 
+@pytest.mark.parametrize("np_ranks", [1, 2])
+def test_contact_virial_is_the_strain_derivative_of_the_cohesion(tmp_path, np_ranks):
+    # fix bundle/contact tallies the global virial W_ab = sum_k x_ka f_kb of its forces (here a
+    # compute pressure of the fixes alone: W = vol * P). E_coh depends on the x, y of the vertices
+    # only, so under the in-plane strain x_a -> x_a + e x_b it changes by dE/de = -W_ba: central
+    # differences of the numpy reference. The z components are 0; fix_modify virial no drops it.
+    b = wrinkled_bundle("5", R=3, length_ratio=4, seed_n=1, A=0.3, wrinkle=0.08)
+    m = Model.from_gamma(200, 3, eps=1.3, l0=b.l0)
+    data, topo = write_bundle(b, tmp_path / "bundle.data")
+    deck = render_deck(
+        data_file=data.name,
+        topology_file=topo.name,
+        model=m,
+        comm_cutoff=communication_cutoff(b),
+        mode="energy",
+        title="contact virial",
+    )
+    components = " ".join(f"$(vol*c_pcoh[{k}]:%.17g)" for k in range(1, 7))
+    deck = deck.replace(
+        "run             0\n",
+        "compute pcoh all pressure NULL fix\n"
+        f'run             0\nprint "VIRIAL {components}"\n'
+        f'fix_modify coh virial no\nrun 0\nprint "VIRIAL_OFF {components}"\n',
+        1,
+    )
+    (tmp_path / "virial.in").write_text(deck)
+    log = run_deck(tmp_path / "virial.in", tmp_path, np_ranks)
+    W = np.array(re.search(r"^VIRIAL (.+)$", log, re.M).group(1).split(), float)   # xx yy zz xy xz yz
+    off = np.array(re.search(r"^VIRIAL_OFF (.+)$", log, re.M).group(1).split(), float)
+
+    def e_coh(xy):
+        return reference.cohesion(xy, b.pairs, b.l0, m.eps)[0]
+
+    def strained(a, c, e):
+        xy = b.xy.copy()
+        xy[..., a] += e * b.xy[..., c]
+        return xy
+
+    h = 1e-6
+    expected = {}
+    for a, c, k in ((0, 0, 0), (1, 1, 1), (0, 1, 3)):    # xx, yy and xy (= yx: the forces are central)
+        expected[k] = -(e_coh(strained(a, c, h)) - e_coh(strained(a, c, -h))) / (2 * h)
+    scale = np.abs(W).max()
+    assert scale > 1.0
+    for k, value in expected.items():
+        assert W[k] == pytest.approx(value, abs=1e-6 * scale)
+    assert W[2] == W[4] == W[5] == 0.0
+    assert np.all(off == 0.0)
+
+
 @pytest.mark.parametrize("style", ["cg", "lbfgs"])
 def test_minimum_matches_scipy_lbfgs_on_reference(tmp_path, style):
     b = wrinkled_bundle("5", R=2, length_ratio=2, seed_n=0, A=0.2, wrinkle=0.0)
