@@ -6,10 +6,9 @@
 
 Writes ``<out>/bench_<size>.json`` for the force evaluation at the three sizes (the scaling
 series with the paper size, the time-to-minimum comparison with ``--minimize-size``, default
-small) and ``<out>/RESULTS.md`` with the tables the README shows. About 20 minutes with the
-default; the time to a minimum at paper size takes hours (the arms on the numpy reference are
-the slow part: the preconditioned L-BFGS on the reference ran for more than 45 minutes on the
-7-fold case). Run it on an idle machine. The second form runs one
+small) and ``<out>/RESULTS.md`` with the tables docs/benchmarks.md shows. The time to a minimum
+at paper size is the long part (the arms on the numpy reference are the slowest). Run it on an
+idle machine. The second form runs one
 time-to-minimum case alone (``<out>/time_to_minimum_<size>_<case>.json`` and its table), so that
 the two cases can run side by side, one per core; ``--scipy-wall`` caps the scipy arm.
 """

@@ -558,7 +558,7 @@ def filvk(diameter, radius, bending, cohesion, range_, as_json):
 @main.command()
 @click.argument("figures", nargs=-1, required=True)
 @click.option("--size", type=click.Choice(["reduced", "paper"]), default="reduced", show_default=True,
-              help="reduced: the same protocol in minutes; paper: the paper's sizes (hours).")
+              help="reduced: the same protocol at a small size; paper: the paper's sizes.")
 @click.option("--out", type=click.Path(path_type=Path, file_okay=False), default=Path("runs/reproduce"),
               show_default=True, help="Where reproduction.md, its figures and compact data go.")
 @click.option(

@@ -3,8 +3,8 @@
 The minimiser of ``minimizer.style = "lbfgs"`` (the default): energies and forces from LAMMPS
 with the plugin (:class:`lmpbundle.session.LammpsSession`) or from the numpy reference, the
 preconditioner of :mod:`lmpbundle.precondition`. Written here rather than taken from scipy:
-``scipy.optimize.minimize(method="L-BFGS-B")`` has no preconditioner and spends ~90 ms of its
-own per iteration on 2.5e5 variables (the paper-size bundle), eight times a force evaluation;
+``scipy.optimize.minimize(method="L-BFGS-B")`` has no preconditioner, and its own work per
+iteration on the paper-size bundle exceeds a force evaluation several times over (docs/benchmarks.md);
 this loop costs a few vector operations per stored pair. The line search is scipy's
 (``scipy.optimize.line_search``, strong Wolfe conditions).
 

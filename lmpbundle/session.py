@@ -115,8 +115,8 @@ def minimize_lbfgs(session: LammpsSession, start: np.ndarray, minimizer: Minimiz
                    preconditioner: BundlePreconditioner, callback=None) -> lbfgs.LbfgsResult:
     """Preconditioned L-BFGS from ``start`` (N_f, N_v, 2) on the session's forces, after a
     :meth:`~LammpsSession.reset`; ``preconditioner`` for the session's model. BLAS runs on one
-    thread meanwhile: its idle threads spin on the core LAMMPS computes on (measured at paper
-    size: the preconditioner 8 -> 18 ms per call, the L-BFGS vector updates 5 -> 39 ms)."""
+    thread meanwhile: its idle threads spin on the core LAMMPS computes on and slow down both the
+    preconditioner and the L-BFGS vector updates."""
     session.reset()
     return minimize_function(session.energy_gradient, start, minimizer, preconditioner, callback)
 
