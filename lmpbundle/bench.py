@@ -488,7 +488,7 @@ def ttm_cases(size: str) -> dict[str, Case]:
 
 
 def markdown(result: dict) -> str:
-    """The README table of one :func:`run` result."""
+    """The markdown table of one :func:`run` result (RESULTS.md, docs/benchmarks.md)."""
     e = result["engines"]
     case = result["case"]
     lines = [

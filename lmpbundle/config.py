@@ -1,4 +1,4 @@
-"""Run configurations: a TOML file validated into frozen dataclasses (schema in the README).
+"""Run configurations: a TOML file validated into frozen dataclasses (schema in docs/config.md).
 
 Every value is checked before anything is written; an :class:`~lmpbundle.errors.InputError`
 names the field (``section.key``), the value and the allowed range. Unknown keys are errors

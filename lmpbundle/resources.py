@@ -4,8 +4,8 @@ built, against what this machine has (cores, memory, disk).
 Size: N_f ~ (2 pi / sqrt 3) (1 - Q / 6) R^2 + 2 R filaments (the hexagonal lattice has
 2 / sqrt 3 sites per Delta0^2; disclinations of total charge Q remove (Q > 0) or insert
 (Q < 0) Q sixths of the disk; 2 R for the boundary sites; within 10 % from R = 3 on), and
-N_v = round(L / l0) + 1 layers, N_f N_v vertices. Costs per unit, measured on the project's
-machine (2-core x86-64 VM; README, "Resources"):
+N_v = round(L / l0) + 1 layers, N_f N_v vertices. Costs per unit, calibrated on a 2-core
+x86-64 machine (docs/conventions.md, "Resources"):
 
 * ``lmpbundle build``: memory 100 MB + 650 B per vertex (the data file's text is formed
   whole before it is written), time 1.2 ms per filament (the Volterra construction) + 20 us

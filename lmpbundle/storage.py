@@ -1,4 +1,4 @@
-"""``results.h5``: every minimum of a run (schema in the README, version ``SCHEMA_VERSION``).
+"""``results.h5``: every minimum of a run (schema in docs/results.md, version ``SCHEMA_VERSION``).
 
 Layout::
 
@@ -18,7 +18,7 @@ Layout::
         positions      (S, N_f, N_v, 2) float64   x, y of each minimum (z_n = n l0)
 
     /analysis/<task>/  written by ``lmpbundle analyze RUN_DIR`` (:mod:`lmpbundle.run_analysis`);
-                       row k analyses stored step ``step[k]``; fields in the README
+                       row k analyses stored step ``step[k]``; fields in docs/results.md
 
 Every dataset has a ``units`` attribute (:data:`UNITS`); text comes back as ``str``
 (:func:`read_results`, :func:`read_task`; with h5py itself use ``dataset.asstr()``).
