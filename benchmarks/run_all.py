@@ -1,7 +1,7 @@
 """Benchmark driver: every benchmark of lmpbundle in one run, JSON and a markdown table.
 
     python benchmarks/run_all.py [--out benchmarks/results] [--minimize-size small|medium|paper|none]
-    python benchmarks/run_all.py --time-to-minimum SIZE --case 5-fold|7-fold \
+    python benchmarks/run_all.py --time-to-minimum SIZE --case 5-fold|7-fold
         [--scipy-wall S] [--maxiter --maxeval]
 
 Writes ``<out>/bench_<size>.json`` for the force evaluation at the three sizes (the scaling
