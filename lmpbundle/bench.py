@@ -178,7 +178,7 @@ def child_eval(engine: str, b: Bundle, m: Model, workdir: Path, steps: int) -> d
 def best_plugin_evals(b: Bundle, m: Model, workdir: Path, steps: int, repeats: int,
                       ranks=(1, 2)) -> dict[int, dict]:
     """The plugin's ms per evaluation on each rank count, best of ``repeats`` runs taken in turn
-    (1, 2, 1, 2, ...): on a machine whose speed drifts (a VM) the minimum is the code's cost, the
+    (1, 2, 1, 2, ...): on a machine whose speed drifts the minimum is the code's cost, the
     slower runs also measure the neighbours. Every run's time is kept (``ms_per_eval_runs``), the
     peak memory is the largest of the runs."""
     runs: dict[int, list] = {k: [] for k in ranks}
