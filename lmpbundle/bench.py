@@ -47,7 +47,7 @@ from .precondition import BundlePreconditioner
 from .runner import LammpsError, lammps_command, parse_minimization
 from .session import LammpsSession, minimize_function
 
-SIZES = {"small": 5.0, "medium": 7.0, "paper": 10.0}          # R; 5-fold, L/R = 8, l0 = 0.2
+SIZES = {"small": 5.0, "medium": 7.0, "paper": 10.0}  # R; 5-fold, L/R = 8, l0 = 0.2
 
 
 @dataclass(frozen=True)
@@ -64,7 +64,9 @@ class Case:
 
     def build(self) -> tuple[Bundle, Model]:
         b = extrude(disclination(self.R, self.defect), self.R, self.length_ratio, self.l0)
-        return apply_seed(b, self.R, self.seed, self.amplitude), Model.from_gamma(self.gamma, self.R, l0=self.l0)
+        return apply_seed(b, self.R, self.seed, self.amplitude), Model.from_gamma(
+            self.gamma, self.R, l0=self.l0
+        )
 
 
 def contacts(b: Bundle) -> int:
@@ -89,8 +91,10 @@ def _run_measured(cmd: list[str], cwd: Path, env: dict) -> tuple[str, float]:
         p.returncode = os.waitstatus_to_exitcode(status)
     text = (cwd / "child.out").read_text()
     if p.returncode != 0:
-        raise LammpsError(f"benchmark child {' '.join(cmd[:3])} failed ({p.returncode}):\n"
-                          f"{(cwd / 'child.err').read_text()[-2000:]}")
+        raise LammpsError(
+            f"benchmark child {' '.join(cmd[:3])} failed ({p.returncode}):\n"
+            f"{(cwd / 'child.err').read_text()[-2000:]}"
+        )
     return text, usage.ru_maxrss / 1024.0
 
 
@@ -102,8 +106,14 @@ def plugin_eval(b: Bundle, m: Model, workdir: Path, np_ranks: int = 1, steps: in
     """ms per evaluation of the plugin path (and peak memory for one rank)."""
     workdir.mkdir(parents=True, exist_ok=True)
     data, topo = write_bundle(b, workdir / "bench.data")
-    deck = render_deck(data_file=data.name, topology_file=topo.name, model=m, comm_cutoff=communication_cutoff(b),
-                       mode="energy", title="benchmark: force evaluation")
+    deck = render_deck(
+        data_file=data.name,
+        topology_file=topo.name,
+        model=m,
+        comm_cutoff=communication_cutoff(b),
+        mode="energy",
+        title="benchmark: force evaluation",
+    )
     (workdir / "bench.in").write_text(deck + f"thermo {steps}\nrun {steps}\n")
     cmd = lammps_command(np_ranks) + ["-in", "bench.in", "-log", "bench.log", "-screen", "none", "-nocite"]
     _, rss = _run_measured(cmd, workdir, lammps_environment())
@@ -140,8 +150,9 @@ def external_lammps(b: Bundle, m: Model, data_file: str, thermo_every: int = 100
     from lammps import lammps
 
     lmp = lammps(cmdargs=["-screen", "none", "-log", log, "-nocite"])
-    for line in render_external_deck(data_file=data_file, comm_cutoff=communication_cutoff(b),
-                                     thermo_every=thermo_every).splitlines():
+    for line in render_external_deck(
+        data_file=data_file, comm_cutoff=communication_cutoff(b), thermo_every=thermo_every
+    ).splitlines():
         lmp.command(line)
     shape = b.xy.shape
 
@@ -161,25 +172,39 @@ def child_eval(engine: str, b: Bundle, m: Model, workdir: Path, steps: int) -> d
     """ms per evaluation and peak memory of the ``reference`` or ``external`` engine."""
     workdir.mkdir(parents=True, exist_ok=True)
     data, _ = write_bundle(b, workdir / "bench.data")
-    cmd = [sys.executable, "-m", "lmpbundle.bench", engine, data.name, repr(m.B), repr(m.eps), repr(m.l0),
-           m.bending, str(steps)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "lmpbundle.bench",
+        engine,
+        data.name,
+        repr(m.B),
+        repr(m.eps),
+        repr(m.l0),
+        m.bending,
+        str(steps),
+    ]
     text, rss = _run_measured(cmd, workdir, lammps_environment())
     return {**json.loads(text.strip().splitlines()[-1]), "peak_memory_MB": rss}
 
 
-def best_plugin_evals(b: Bundle, m: Model, workdir: Path, steps: int, repeats: int,
-                      ranks=(1, 2)) -> dict[int, dict]:
+def best_plugin_evals(
+    b: Bundle, m: Model, workdir: Path, steps: int, repeats: int, ranks=(1, 2)
+) -> dict[int, dict]:
     """The plugin's ms per evaluation on each rank count, best of ``repeats`` runs taken in turn
-    (1, 2, 1, 2, ...): on a machine whose speed drifts (a VM) the minimum is the code's cost, the
+    (1, 2, 1, 2, ...): on a machine whose speed drifts the minimum is the code's cost, the
     slower runs also measure the neighbours. Every run's time is kept (``ms_per_eval_runs``), the
     peak memory is the largest of the runs."""
-    runs = {k: [] for k in ranks}
+    runs: dict[int, list] = {k: [] for k in ranks}
     for _ in range(repeats):
         for k in ranks:
             runs[k].append(plugin_eval(b, m, workdir / f"plugin_np{k}", k, steps))
     out = {}
     for k, rs in runs.items():
-        out[k] = {"ms_per_eval": min(r["ms_per_eval"] for r in rs), "ms_per_eval_runs": [r["ms_per_eval"] for r in rs]}
+        out[k] = {
+            "ms_per_eval": min(r["ms_per_eval"] for r in rs),
+            "ms_per_eval_runs": [r["ms_per_eval"] for r in rs],
+        }
         if k == 1:
             out[k]["peak_memory_MB"] = max(r["peak_memory_MB"] for r in rs)
     return out
@@ -197,13 +222,24 @@ def force_benchmark(size: str, workdir: Path, steps: int = 100, repeats: int = 5
     engines = {"lammps": lam, "external": ext, "reference": ref}
     for v in engines.values():
         v["ns_per_contact"] = 1e6 * v["ms_per_eval"] / nc
-    return {"size": size, "case": case.__dict__, "N_f": b.n_filaments, "N_v": b.n_layers,
-            "vertices": b.n_filaments * b.n_layers, "contacts": nc, "machine": machine(), "repeats": repeats,
-            "engines": engines, "mpi": {"1": lam["ms_per_eval"], "2": lam2["ms_per_eval"]},
-            "ratios": {"reference/lammps": ref["ms_per_eval"] / lam["ms_per_eval"],
-                       "external/lammps": ext["ms_per_eval"] / lam["ms_per_eval"],
-                       "mpi_speedup_2": lam["ms_per_eval"] / lam2["ms_per_eval"],
-                       "mpi_efficiency_2": lam["ms_per_eval"] / lam2["ms_per_eval"] / 2}}
+    return {
+        "size": size,
+        "case": case.__dict__,
+        "N_f": b.n_filaments,
+        "N_v": b.n_layers,
+        "vertices": b.n_filaments * b.n_layers,
+        "contacts": nc,
+        "machine": machine(),
+        "repeats": repeats,
+        "engines": engines,
+        "mpi": {"1": lam["ms_per_eval"], "2": lam2["ms_per_eval"]},
+        "ratios": {
+            "reference/lammps": ref["ms_per_eval"] / lam["ms_per_eval"],
+            "external/lammps": ext["ms_per_eval"] / lam["ms_per_eval"],
+            "mpi_speedup_2": lam["ms_per_eval"] / lam2["ms_per_eval"],
+            "mpi_efficiency_2": lam["ms_per_eval"] / lam2["ms_per_eval"] / 2,
+        },
+    }
 
 
 def scaling(workdir: Path, radii=(3.0, 4.0, 5.0, 7.0, 10.0), steps: int = 100, repeats: int = 3) -> dict:
@@ -212,8 +248,12 @@ def scaling(workdir: Path, radii=(3.0, 4.0, 5.0, 7.0, 10.0), steps: int = 100, r
     points = []
     for R in radii:
         b, m = Case(R=R).build()
-        ms = best_plugin_evals(b, m, workdir / f"scaling_R{R:g}", steps, repeats, ranks=(1,))[1]["ms_per_eval"]
-        points.append({"R": R, "vertices": b.n_filaments * b.n_layers, "contacts": contacts(b), "ms_per_eval": ms})
+        ms = best_plugin_evals(b, m, workdir / f"scaling_R{R:g}", steps, repeats, ranks=(1,))[1][
+            "ms_per_eval"
+        ]
+        points.append(
+            {"R": R, "vertices": b.n_filaments * b.n_layers, "contacts": contacts(b), "ms_per_eval": ms}
+        )
     law = fit_power_law([p["vertices"] for p in points], [p["ms_per_eval"] for p in points])
     return {"points": points, "exponent": law.exponent, "exponent_err": law.exponent_err}
 
@@ -221,15 +261,25 @@ def scaling(workdir: Path, radii=(3.0, 4.0, 5.0, 7.0, 10.0), steps: int = 100, r
 _THERMO = re.compile(r"^\s*(\d+)\s+([-+0-9.eE]+)\s+([-+0-9.eE]+)\s+([-+0-9.eE]+)\s*$")
 
 
-def _lammps_minimum(b: Bundle, m: Model, style: str, workdir: Path, minimizer: Minimizer,
-                    timestep: float = 0.005) -> dict:
+def _lammps_minimum(
+    b: Bundle, m: Model, style: str, workdir: Path, minimizer: Minimizer, timestep: float = 0.005
+) -> dict:
     workdir.mkdir(parents=True, exist_ok=True)
     data, topo = write_bundle(b, workdir / "start.data")
-    deck = render_deck(data_file=data.name, topology_file=topo.name, model=m, comm_cutoff=communication_cutoff(b),
-                       mode="energy", title=f"benchmark: time to minimum, {style}")
-    deck += ("thermo_style custom step pe fnorm cpu\nthermo_modify norm no format float %.17g\nthermo 1\n"
-             f"reset_timestep 0\ntimestep {timestep!r}\nmin_style {style}\nminimize {minimizer.etol!r} {minimizer.ftol!r} {minimizer.maxiter} {minimizer.maxeval}\n"
-             "write_dump all custom minimum.dump id mol type x y z modify sort id format float %.17g\n")
+    deck = render_deck(
+        data_file=data.name,
+        topology_file=topo.name,
+        model=m,
+        comm_cutoff=communication_cutoff(b),
+        mode="energy",
+        title=f"benchmark: time to minimum, {style}",
+    )
+    deck += (
+        "thermo_style custom step pe fnorm cpu\nthermo_modify norm no format float %.17g\nthermo 1\n"
+        f"reset_timestep 0\ntimestep {timestep!r}\nmin_style {style}\n"
+        f"minimize {minimizer.etol!r} {minimizer.ftol!r} {minimizer.maxiter} {minimizer.maxeval}\n"
+        "write_dump all custom minimum.dump id mol type x y z modify sort id format float %.17g\n"
+    )
     (workdir / "min.in").write_text(deck)
     cmd = lammps_command(1) + ["-in", "min.in", "-log", "min.log", "-screen", "none", "-nocite"]
     t = time.perf_counter()
@@ -241,19 +291,32 @@ def read_lammps_minimum(workdir: Path, b: Bundle, style: str) -> dict:
     """The record of a finished time-to-minimum run in ``workdir`` (its ``min.log`` and
     ``minimum.dump``); ``wall_s`` is LAMMPS's own loop time here."""
     log = (workdir / "min.log").read_text()
-    body = log[log.rindex("Step") if "Step" in log else 0:]
+    body = log[log.rindex("Step") if "Step" in log else 0 :]
     rows = np.array([[float(v) for v in mt.groups()] for mt in map(_THERMO.match, body.splitlines()) if mt])
     stats = parse_minimization(log)
     _, pos = read_dump_positions(workdir / "minimum.dump")
     xy = pos[:, :2].reshape(b.xy.shape)
-    return {"method": f"lammps {style}", "E": float(rows[-1, 1]), "iterations": stats["iterations"],
-            "evaluations": stats["evaluations"], "wall_s": float(rows[-1, 3]), "loop_s": float(rows[-1, 3]),
-            "stop_criterion": stats["stop_criterion"], "mean_tilt": mean_tilt(xy, b.l0),
-            "trace": {"iteration": rows[:, 0], "E": rows[:, 1], "time": rows[:, 3],
-                      "evals": rows[:, 0] * stats["evaluations"] / max(stats["iterations"], 1)}}
+    return {
+        "method": f"lammps {style}",
+        "E": float(rows[-1, 1]),
+        "iterations": stats["iterations"],
+        "evaluations": stats["evaluations"],
+        "wall_s": float(rows[-1, 3]),
+        "loop_s": float(rows[-1, 3]),
+        "stop_criterion": stats["stop_criterion"],
+        "mean_tilt": mean_tilt(xy, b.l0),
+        "trace": {
+            "iteration": rows[:, 0],
+            "E": rows[:, 1],
+            "time": rows[:, 3],
+            "evals": rows[:, 0] * stats["evaluations"] / max(stats["iterations"], 1),
+        },
+    }
 
 
-_BUNDLE_PROGRESS = re.compile(r"\s+bundle/minimize: iteration (\d+) E (\S+) fnorm \S+ evaluations (\d+) time (\S+)")
+_BUNDLE_PROGRESS = re.compile(
+    r"\s+bundle/minimize: iteration (\d+) E (\S+) fnorm \S+ evaluations (\d+) time (\S+)"
+)
 
 
 def _bundle_minimum(b: Bundle, m: Model, workdir: Path, minimizer: Minimizer, ranks: int = 1) -> dict:
@@ -261,11 +324,19 @@ def _bundle_minimum(b: Bundle, m: Model, workdir: Path, minimizer: Minimizer, ra
     progress line per iteration (``thermo 1``); ``loop_s`` is the command's own wall time."""
     workdir.mkdir(parents=True, exist_ok=True)
     data, topo = write_bundle(b, workdir / "start.data")
-    deck = render_deck(data_file=data.name, topology_file=topo.name, model=m, comm_cutoff=communication_cutoff(b),
-                       mode="energy", title=f"benchmark: time to minimum, bundle/lbfgs on {ranks} ranks")
-    deck += (f"thermo 1\nreset_timestep 0\nbundle/minimize {minimizer.etol!r} {minimizer.ftol!r} {minimizer.maxiter} "
-             f"{minimizer.maxeval}\n"
-             "write_dump all custom minimum.dump id mol type x y z modify sort id format float %.17g\n")
+    deck = render_deck(
+        data_file=data.name,
+        topology_file=topo.name,
+        model=m,
+        comm_cutoff=communication_cutoff(b),
+        mode="energy",
+        title=f"benchmark: time to minimum, bundle/lbfgs on {ranks} ranks",
+    )
+    deck += (
+        "thermo 1\nreset_timestep 0\n"
+        f"bundle/minimize {minimizer.etol!r} {minimizer.ftol!r} {minimizer.maxiter} {minimizer.maxeval}\n"
+        "write_dump all custom minimum.dump id mol type x y z modify sort id format float %.17g\n"
+    )
     (workdir / "min.in").write_text(deck)
     cmd = lammps_command(ranks) + ["-in", "min.in", "-log", "min.log", "-screen", "none", "-nocite"]
     t = time.perf_counter()
@@ -273,32 +344,53 @@ def _bundle_minimum(b: Bundle, m: Model, workdir: Path, minimizer: Minimizer, ra
     wall = time.perf_counter() - t
     log = (workdir / "min.log").read_text()
     stats = parse_minimization(log)
-    rows = np.array([[float(v) for v in mt.groups()] for mt in map(_BUNDLE_PROGRESS.match, log.splitlines()) if mt])
-    loop = float(re.search(r"Loop time of (\S+) on", log[log.rindex("Minimization stats:"):]).group(1))
+    rows = np.array(
+        [[float(v) for v in mt.groups()] for mt in map(_BUNDLE_PROGRESS.match, log.splitlines()) if mt]
+    )
+    timing = re.search(r"Loop time of (\S+) on", log[log.rindex("Minimization stats:") :])
+    if timing is None:
+        raise LammpsError(f"{workdir / 'min.log'}: bundle/minimize printed no loop time")
+    loop = float(timing.group(1))
     _, pos = read_dump_positions(workdir / "minimum.dump")
     xy = pos[:, :2].reshape(b.xy.shape)
     E = float(reference.energy(xy, b.pairs, m).E_total)
-    return {"method": f"lmpbundle bundle/lbfgs ({ranks} rank{'s' if ranks > 1 else ''})", "E": E,
-            "iterations": stats["iterations"], "evaluations": stats["evaluations"], "wall_s": wall, "loop_s": loop,
-            "ranks": ranks, "ms_per_eval": 1e3 * loop / stats["evaluations"], "stop_criterion": stats["stop_criterion"],
-            "mean_tilt": mean_tilt(xy, b.l0), "xy": xy,
-            "trace": {"iteration": rows[:, 0], "E": rows[:, 1], "time": rows[:, 3], "evals": rows[:, 2]}}
+    return {
+        "method": f"lmpbundle bundle/lbfgs ({ranks} rank{'s' if ranks > 1 else ''})",
+        "E": E,
+        "iterations": stats["iterations"],
+        "evaluations": stats["evaluations"],
+        "wall_s": wall,
+        "loop_s": loop,
+        "ranks": ranks,
+        "ms_per_eval": 1e3 * loop / stats["evaluations"],
+        "stop_criterion": stats["stop_criterion"],
+        "mean_tilt": mean_tilt(xy, b.l0),
+        "xy": xy,
+        "trace": {"iteration": rows[:, 0], "E": rows[:, 1], "time": rows[:, 3], "evals": rows[:, 2]},
+    }
 
 
 def _reference_function(b: Bundle, m: Model):
     def fun(x):
         e = reference.energy(x.reshape(b.xy.shape), b.pairs, m)
         return e.E_total, e.gradient.ravel()
+
     return fun
 
 
-def _scipy_minimum(b: Bundle, m: Model, minimizer: Minimizer, max_wall_s: float | None = None, fun=None,
-                   method: str = "scipy L-BFGS-B (reference)") -> dict:
+def _scipy_minimum(
+    b: Bundle,
+    m: Model,
+    minimizer: Minimizer,
+    max_wall_s: float | None = None,
+    fun=None,
+    method: str = "scipy L-BFGS-B (reference)",
+) -> dict:
     """scipy L-BFGS-B from ``b.xy`` on ``fun`` (E, gradient of flat xy; the numpy reference by default)."""
     from scipy.optimize import minimize
 
     count = [0]
-    trace = {"iteration": [], "E": [], "time": [], "evals": []}
+    trace: dict[str, list] = {"iteration": [], "E": [], "time": [], "evals": []}
     energy = fun or _reference_function(b, m)
 
     def counted(x):
@@ -311,25 +403,44 @@ def _scipy_minimum(b: Bundle, m: Model, minimizer: Minimizer, max_wall_s: float 
         trace["time"].append(time.perf_counter() - t0)
         trace["evals"].append(count[0])
         if max_wall_s is not None and trace["time"][-1] > max_wall_s:
-            raise StopIteration    # scipy >= 1.11 ends the minimisation with the current iterate
+            raise StopIteration  # scipy >= 1.11 ends the minimisation with the current iterate
 
     t0 = time.perf_counter()
-    with threadpool_limits(1, user_api="blas"):       # as for lmpbundle's L-BFGS (see lmpbundle.session)
-        res = minimize(counted, b.xy.ravel(), jac=True, method="L-BFGS-B", callback=callback,
-                       options=dict(ftol=max(minimizer.etol, 1e-15), gtol=minimizer.ftol, maxiter=minimizer.maxiter,
-                                    maxfun=minimizer.maxeval, maxcor=20))
+    with threadpool_limits(1, user_api="blas"):  # as for lmpbundle's L-BFGS (see lmpbundle.session)
+        res = minimize(
+            counted,
+            b.xy.ravel(),
+            jac=True,
+            method="L-BFGS-B",
+            callback=callback,
+            options=dict(
+                ftol=max(minimizer.etol, 1e-15),
+                gtol=minimizer.ftol,
+                maxiter=minimizer.maxiter,
+                maxfun=minimizer.maxeval,
+                maxcor=20,
+            ),
+        )
     wall = time.perf_counter() - t0
     stop = str(res.message)
     if max_wall_s is not None and trace["time"] and trace["time"][-1] > max_wall_s:
         stop = f"wall-time cap of {max_wall_s:g} s ({stop})"
-    return {"method": method, "E": float(res.fun), "iterations": int(res.nit),
-            "evaluations": int(res.nfev), "wall_s": wall, "loop_s": wall, "stop_criterion": stop,
-            "mean_tilt": mean_tilt(res.x.reshape(b.xy.shape), b.l0), "trace": {k: np.array(v) for k, v in trace.items()}}
+    return {
+        "method": method,
+        "E": float(res.fun),
+        "iterations": int(res.nit),
+        "evaluations": int(res.nfev),
+        "wall_s": wall,
+        "loop_s": wall,
+        "stop_criterion": stop,
+        "mean_tilt": mean_tilt(res.x.reshape(b.xy.shape), b.l0),
+        "trace": {k: np.array(v) for k, v in trace.items()},
+    }
 
 
 def _lbfgs_minimum(b: Bundle, m: Model, minimizer: Minimizer, fun, method: str) -> dict:
     """lmpbundle's preconditioned L-BFGS (:mod:`lmpbundle.lbfgs`) from ``b.xy`` on ``fun``."""
-    trace = {"iteration": [], "E": [], "time": [], "evals": []}
+    trace: dict[str, list] = {"iteration": [], "E": [], "time": [], "evals": []}
 
     def callback(it, E, evals):
         for k, v in zip(trace, (it, E, time.perf_counter() - t0, evals)):
@@ -338,15 +449,32 @@ def _lbfgs_minimum(b: Bundle, m: Model, minimizer: Minimizer, fun, method: str) 
     t0 = time.perf_counter()
     res = minimize_function(fun, b.xy, minimizer, BundlePreconditioner.for_bundle(b, m), callback)
     wall = time.perf_counter() - t0
-    return {"method": method, "E": res.E, "iterations": res.iterations, "evaluations": res.evaluations,
-            "wall_s": wall, "loop_s": wall, "stop_criterion": res.stop_criterion,
-            "mean_tilt": mean_tilt(res.x.reshape(b.xy.shape), b.l0), "trace": {k: np.array(v) for k, v in trace.items()}}
+    return {
+        "method": method,
+        "E": res.E,
+        "iterations": res.iterations,
+        "evaluations": res.evaluations,
+        "wall_s": wall,
+        "loop_s": wall,
+        "stop_criterion": res.stop_criterion,
+        "mean_tilt": mean_tilt(res.x.reshape(b.xy.shape), b.l0),
+        "trace": {k: np.array(v) for k, v in trace.items()},
+    }
 
 
-def time_to_minimum(case: Case, workdir: Path, styles=("cg", "fire", "hftn"), scipy: bool = True,
-                    minimizer: Minimizer | None = None, rel_energy: float = 1e-6,
-                    scipy_wall_s: float | None = None, scipy_plugin: bool = True, lbfgs_arms: bool = True,
-                    bundle_ranks: tuple[int, ...] = (1, 2), reference_arms: bool = True) -> dict:
+def time_to_minimum(
+    case: Case,
+    workdir: Path,
+    styles=("cg", "fire", "hftn"),
+    scipy: bool = True,
+    minimizer: Minimizer | None = None,
+    rel_energy: float = 1e-6,
+    scipy_wall_s: float | None = None,
+    scipy_plugin: bool = True,
+    lbfgs_arms: bool = True,
+    bundle_ranks: tuple[int, ...] = (1, 2),
+    reference_arms: bool = True,
+) -> dict:
     """Each method from the same seed; evaluations and time to within ``rel_energy`` of the
     lowest energy any of them found (module docstring): the plugin's bundle/minimize on
     ``bundle_ranks`` (the default minimiser; its ms per evaluation against the plugin's own
@@ -362,13 +490,25 @@ def time_to_minimum(case: Case, workdir: Path, styles=("cg", "fire", "hftn"), sc
         with LammpsSession(b, m, workdir / "session") as session:
             if lbfgs_arms:
                 session.reset()
-                runs.append(_lbfgs_minimum(b, m, minimizer, session.energy_gradient, "lmpbundle L-BFGS (plugin)"))
+                runs.append(
+                    _lbfgs_minimum(b, m, minimizer, session.energy_gradient, "lmpbundle L-BFGS (plugin)")
+                )
             if scipy_plugin:
                 session.reset()
-                runs.append(_scipy_minimum(b, m, minimizer, max_wall_s=scipy_wall_s, fun=session.energy_gradient,
-                                           method="scipy L-BFGS-B (plugin)"))
+                runs.append(
+                    _scipy_minimum(
+                        b,
+                        m,
+                        minimizer,
+                        max_wall_s=scipy_wall_s,
+                        fun=session.energy_gradient,
+                        method="scipy L-BFGS-B (plugin)",
+                    )
+                )
     if lbfgs_arms and reference_arms:
-        runs.append(_lbfgs_minimum(b, m, minimizer, _reference_function(b, m), "lmpbundle L-BFGS (reference)"))
+        runs.append(
+            _lbfgs_minimum(b, m, minimizer, _reference_function(b, m), "lmpbundle L-BFGS (reference)")
+        )
     if scipy and reference_arms:
         runs.append(_scipy_minimum(b, m, minimizer, max_wall_s=scipy_wall_s))
     out = {"case": case.__dict__, "vertices": b.n_filaments * b.n_layers, "settings": minimizer.__dict__}
@@ -376,15 +516,25 @@ def time_to_minimum(case: Case, workdir: Path, styles=("cg", "fire", "hftn"), sc
         # the default minimiser per evaluation against the plugin's own evaluation at the same
         # minimum (the cost of a contact search depends on the tilt), measured in this run
         one = bundle_runs[0]
-        at_min = best_plugin_evals(b.with_xy(one.pop("xy")), m, workdir / "plugin_at_minimum", steps=50, repeats=3,
-                                   ranks=(1,))[1]["ms_per_eval"]
-        out["minimizer"] = {"style": "bundle/lbfgs", "ms_per_eval": one["ms_per_eval"], "evaluations": one["evaluations"],
-                            "plugin_ms_per_eval_at_minimum": at_min, "ratio_to_plugin": one["ms_per_eval"] / at_min}
+        at_min = best_plugin_evals(
+            b.with_xy(one.pop("xy")), m, workdir / "plugin_at_minimum", steps=50, repeats=3, ranks=(1,)
+        )[1]["ms_per_eval"]
+        summary: dict = {
+            "style": "bundle/lbfgs",
+            "ms_per_eval": one["ms_per_eval"],
+            "evaluations": one["evaluations"],
+            "plugin_ms_per_eval_at_minimum": at_min,
+            "ratio_to_plugin": one["ms_per_eval"] / at_min,
+        }
         for r in bundle_runs[1:]:
             r.pop("xy")
-            out["minimizer"][f"ranks_{r['ranks']}"] = {"ms_per_eval": r["ms_per_eval"], "evaluations": r["evaluations"],
-                                                      "speedup_per_eval": one["ms_per_eval"] / r["ms_per_eval"],
-                                                      "E_difference": r["E"] - one["E"]}
+            summary[f"ranks_{r['ranks']}"] = {
+                "ms_per_eval": r["ms_per_eval"],
+                "evaluations": r["evaluations"],
+                "speedup_per_eval": one["ms_per_eval"] / r["ms_per_eval"],
+                "E_difference": r["E"] - one["E"],
+            }
+        out["minimizer"] = summary
     return {**out, **compare_runs(runs, rel_energy)}
 
 
@@ -398,19 +548,27 @@ def compare_runs(runs: list[dict], rel_energy: float = 1e-6) -> dict:
     target, tilt difference to the best run; the fastest method that reached it."""
     best = min(r["E"] for r in runs)
     best_tilt = min(runs, key=lambda r: r["E"])["mean_tilt"]
-    common = min(r["evaluations"] for r in runs)    # every run's energy after as many evaluations
+    common = min(r["evaluations"] for r in runs)  # every run's energy after as many evaluations
     for r in runs:
         tr = r.pop("trace")
         upto = np.flatnonzero(np.asarray(tr["evals"]) <= common)
         r["E_at_common_evals"] = float(tr["E"][upto[-1]]) if len(upto) else None
-        hit = np.flatnonzero(np.abs(tr["E"] - best) <= rel_energy * abs(best)) if len(tr["E"]) else []
+        hit: np.ndarray | list = []
+        if len(tr["E"]):
+            hit = np.flatnonzero(np.abs(tr["E"] - best) <= rel_energy * abs(best))
         r["reached"] = bool(len(hit))
         r["evals_to_target"] = float(tr["evals"][hit[0]]) if len(hit) else None
         r["time_to_target_s"] = float(tr["time"][hit[0]]) if len(hit) else None
         r["tilt_difference_deg"] = float(np.degrees(abs(r["mean_tilt"] - best_tilt)))
     reached = [r for r in runs if r["reached"]]
     fastest = min(reached, key=lambda r: r["time_to_target_s"])["method"] if reached else None
-    return {"E_best": best, "rel_energy": rel_energy, "common_evals": common, "runs": runs, "fastest": fastest}
+    return {
+        "E_best": best,
+        "rel_energy": rel_energy,
+        "common_evals": common,
+        "runs": runs,
+        "fastest": fastest,
+    }
 
 
 def analysis_benchmark(size: str) -> dict:
@@ -430,8 +588,15 @@ def analysis_benchmark(size: str) -> dict:
     return {"observables_s": t_obs, "row_with_surface_s": time.perf_counter() - t}
 
 
-def run(size: str, workdir: Path | None = None, minimize: bool = False, scale: bool = False,
-        minimizer: Minimizer | None = None, scipy_wall_s: float | None = None, all_methods: bool = False) -> dict:
+def run(
+    size: str,
+    workdir: Path | None = None,
+    minimize: bool = False,
+    scale: bool = False,
+    minimizer: Minimizer | None = None,
+    scipy_wall_s: float | None = None,
+    all_methods: bool = False,
+) -> dict:
     """The benchmarks of ``lmpbundle bench``: force evaluation at ``size``, optionally the
     time-to-minimum cases (5-fold at gamma = 100 of that size, a 7-fold R = size, L/R = 2 at
     gamma = 3000: the default minimiser on 1 and 2 ranks and the Python L-BFGS; with
@@ -444,10 +609,20 @@ def run(size: str, workdir: Path | None = None, minimize: bool = False, scale: b
         if scale:
             out["scaling"] = scaling(w / "scaling")
         if minimize:
-            arms = {} if all_methods else dict(styles=(), scipy=False, scipy_plugin=False, reference_arms=False)
-            out["time_to_minimum"] = [time_to_minimum(c, w / f"ttm_{name}_{size}", minimizer=minimizer,
-                                                      scipy_wall_s=scipy_wall_s, **arms)
-                                      for name, c in ttm_cases(size).items()]
+            out["time_to_minimum"] = [
+                time_to_minimum(c, w / f"ttm_{name}_{size}", minimizer=minimizer, scipy_wall_s=scipy_wall_s)
+                if all_methods
+                else time_to_minimum(
+                    c,
+                    w / f"ttm_{name}_{size}",
+                    styles=(),
+                    scipy=False,
+                    scipy_plugin=False,
+                    minimizer=minimizer,
+                    reference_arms=False,
+                )
+                for name, c in ttm_cases(size).items()
+            ]
     return out
 
 
@@ -455,33 +630,54 @@ def ttm_cases(size: str) -> dict[str, Case]:
     """The time-to-minimum cases at ``size``: 5-fold (L/R = 8) at gamma = 100 from the n = 1 twist
     seed, 7-fold (L/R = 2) at gamma = 3000 from the n = 0 seed."""
     R = SIZES[size]
-    return {"5-fold": Case(R=R, gamma=100.0),
-            "7-fold": Case(defect="7", R=R, length_ratio=2.0, gamma=3000.0, seed=0)}
+    return {
+        "5-fold": Case(R=R, gamma=100.0),
+        "7-fold": Case(defect="7", R=R, length_ratio=2.0, gamma=3000.0, seed=0),
+    }
 
 
 def markdown(result: dict) -> str:
-    """The README table of one :func:`run` result."""
+    """The markdown table of one :func:`run` result (RESULTS.md, docs/benchmarks.md)."""
     e = result["engines"]
-    lines = [f"Machine: {result['machine']}. Bundle: {result['case']['defect']}-fold R = {result['case']['R']:g}, "
-             f"L/R = {result['case']['length_ratio']:g}, l0 = {result['case']['l0']:g}: {result['N_f']} filaments x "
-             f"{result['N_v']} layers = {result['vertices']:,} vertices, {result['contacts']:,} contacts.", "",
-             "| engine | ms per evaluation | ns per contact | peak memory (MB) |", "|---|---|---|---|"]
-    names = {"lammps": "LAMMPS + plugin, 1 rank", "external": "LAMMPS + fix external (numpy callback)",
-             "reference": "numpy reference alone"}
+    case = result["case"]
+    lines = [
+        f"Machine: {result['machine']}. Bundle: {case['defect']}-fold R = {case['R']:g}, "
+        f"L/R = {case['length_ratio']:g}, l0 = {case['l0']:g}: {result['N_f']} filaments x "
+        f"{result['N_v']} layers = {result['vertices']:,} vertices, {result['contacts']:,} contacts.",
+        "",
+        "| engine | ms per evaluation | ns per contact | peak memory (MB) |",
+        "|---|---|---|---|",
+    ]
+    names = {
+        "lammps": "LAMMPS + plugin, 1 rank",
+        "external": "LAMMPS + fix external (numpy callback)",
+        "reference": "numpy reference alone",
+    }
     for k in ("lammps", "external", "reference"):
-        lines.append(f"| {names[k]} | {e[k]['ms_per_eval']:.2f} | {e[k]['ns_per_contact']:.1f} | "
-                     f"{e[k].get('peak_memory_MB', float('nan')):.0f} |")
+        lines.append(
+            f"| {names[k]} | {e[k]['ms_per_eval']:.2f} | {e[k]['ns_per_contact']:.1f} | "
+            f"{e[k].get('peak_memory_MB', float('nan')):.0f} |"
+        )
     r = result["ratios"]
-    lines.append(f"| LAMMPS + plugin, 2 ranks | {result['mpi']['2']:.2f} | "
-                 f"{1e6 * result['mpi']['2'] / result['contacts']:.1f} | |")
-    lines += ["", f"Plugin vs reference {r['reference/lammps']:.1f}x, vs fix external {r['external/lammps']:.1f}x; "
-              f"2 ranks vs 1: {r['mpi_speedup_2']:.2f}x (efficiency {r['mpi_efficiency_2']:.0%}). Plugin rows: "
-              f"best of {result.get('repeats', 1)} runs taken in turn (1 rank: "
-              + ", ".join(f"{v:.2f}" for v in e["lammps"].get("ms_per_eval_runs", [])) + " ms)."]
+    lines.append(
+        f"| LAMMPS + plugin, 2 ranks | {result['mpi']['2']:.2f} | "
+        f"{1e6 * result['mpi']['2'] / result['contacts']:.1f} | |"
+    )
+    lines += [
+        "",
+        f"Plugin vs reference {r['reference/lammps']:.1f}x, vs fix external {r['external/lammps']:.1f}x; "
+        f"2 ranks vs 1: {r['mpi_speedup_2']:.2f}x (efficiency {r['mpi_efficiency_2']:.0%}). Plugin rows: "
+        f"best of {result.get('repeats', 1)} runs taken in turn (1 rank: "
+        + ", ".join(f"{v:.2f}" for v in e["lammps"].get("ms_per_eval_runs", []))
+        + " ms).",
+    ]
     if "analysis" in result:
         a = result["analysis"]
-        lines += ["", f"Analysis of one configuration: every observable {a['observables_s']:.2f} s; the whole "
-                  f"/analysis row with the equivalent surface {a['row_with_surface_s']:.2f} s."]
+        lines += [
+            "",
+            f"Analysis of one configuration: every observable {a['observables_s']:.2f} s; the whole "
+            f"/analysis row with the equivalent surface {a['row_with_surface_s']:.2f} s.",
+        ]
     if "scaling" in result:
         s = result["scaling"]
         lines += ["", "| R | vertices | ms per evaluation |", "|---|---|---|"]
@@ -495,31 +691,41 @@ def markdown(result: dict) -> str:
 def ttm_markdown(t: dict) -> str:
     """The table of one :func:`time_to_minimum` result."""
     c = t["case"]
-    lines = [f"Time to a minimum, {c['defect']}-fold R = {c['R']:g}, L/R = {c['length_ratio']:g}, "
-             f"gamma = {c['gamma']:g}, seed n = {c['seed']} ({t['vertices']:,} vertices); target: within "
-             f"{t['rel_energy']:g} of E = {t['E_best']:.10g}:", "",
-             "| method | final E | evaluations | wall (s) | E after {:,} evals | evals to target | "
-             "time to target (s) | tilt vs best (deg) | stop |".format(t.get("common_evals", 0)),
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"Time to a minimum, {c['defect']}-fold R = {c['R']:g}, L/R = {c['length_ratio']:g}, "
+        f"gamma = {c['gamma']:g}, seed n = {c['seed']} ({t['vertices']:,} vertices); target: within "
+        f"{t['rel_energy']:g} of E = {t['E_best']:.10g}:",
+        "",
+        "| method | final E | evaluations | wall (s) | E after {:,} evals | evals to target | "
+        "time to target (s) | tilt vs best (deg) | stop |".format(t.get("common_evals", 0)),
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in t["runs"]:
         tt = "not reached" if not r["reached"] else f"{r['evals_to_target']:.0f}"
         ts = "-" if not r["reached"] else f"{r['time_to_target_s']:.1f}"
         ec = r.get("E_at_common_evals")
         ec = "-" if ec is None else f"{ec:.8g}"
-        lines.append(f"| {r['method']} | {r['E']:.10g} | {r['evaluations']} | {r['wall_s']:.1f} | {ec} | {tt} | {ts} | "
-                     f"{r['tilt_difference_deg']:.2g} | {r['stop_criterion']} |")
+        lines.append(
+            f"| {r['method']} | {r['E']:.10g} | {r['evaluations']} | {r['wall_s']:.1f} | {ec} | {tt} | "
+            f"{ts} | "
+            f"{r['tilt_difference_deg']:.2g} | {r['stop_criterion']} |"
+        )
     lines += ["", f"Fastest to the target: {t['fastest']}."]
     if "minimizer" in t:
         mz = t["minimizer"]
-        line = (f"Default minimiser (bundle/lbfgs): {mz['ms_per_eval']:.2f} ms per evaluation over {mz['evaluations']} "
-                f"evaluations, {mz['ratio_to_plugin']:.2f}x the plugin's own evaluation at the minimum "
-                f"({mz['plugin_ms_per_eval_at_minimum']:.2f} ms)")
+        line = (
+            f"Default minimiser (bundle/lbfgs): {mz['ms_per_eval']:.2f} ms per evaluation over "
+            f"{mz['evaluations']} evaluations, {mz['ratio_to_plugin']:.2f}x the plugin's own evaluation "
+            "at the minimum "
+            f"({mz['plugin_ms_per_eval_at_minimum']:.2f} ms)"
+        )
         if "ranks_2" in mz:
-            line += f"; on 2 ranks {mz['ranks_2']['ms_per_eval']:.2f} ms ({mz['ranks_2']['speedup_per_eval']:.2f}x)"
+            two = mz["ranks_2"]
+            line += f"; on 2 ranks {two['ms_per_eval']:.2f} ms ({two['speedup_per_eval']:.2f}x)"
         lines += ["", line + "."]
     return "\n".join(lines)
 
 
-if __name__ == "__main__":       # child process of child_eval
+if __name__ == "__main__":  # child process of child_eval
     engine, data, B, eps, l0, bending, steps = sys.argv[1:8]
     print(json.dumps(_child(engine, data, float(B), float(eps), float(l0), bending, int(steps))))

@@ -66,21 +66,26 @@ def test_stop_criteria_caps_and_the_preconditioner(tmp_path):
         stop, _, with_p = _minimize_in_session(s, tmp_path, "1e-10 1e-8 20000 20000")
         E_p = s.lmp.get_thermo("pe")
     with LammpsSession(b, m, tmp_path) as s:
-        stop_none, _, without = _minimize_in_session(s, tmp_path, "1e-10 1e-8 20000 20000 precondition none memory 8")
+        stop_none, _, without = _minimize_in_session(
+            s, tmp_path, "1e-10 1e-8 20000 20000 precondition none memory 8"
+        )
         E_none = s.lmp.get_thermo("pe")
     assert stop == "energy tolerance" and with_p < 500
     assert without > 5 * with_p, (with_p, without)
     assert E_none == pytest.approx(E_p, rel=1e-6) or stop_none != "energy tolerance"
 
 
-@pytest.mark.parametrize("args, message", [
-    ("1e-10 1e-8 100 100 memry 5", "unknown keyword memry"),
-    ("1e-10 1e-8 100 100 memory -3", "memory = -3"),
-    ("1e-10 1e-8 100 100 precondition diagonal", "precondition = diagonal"),
-    ("1e-10 1e-8 100 100 shift 0", "shift = 0"),
-    ("1.5 1e-8 100 100", "etol = 1.5"),
-    ("1e-10 1e-8 100", "Illegal bundle/minimize command"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        ("1e-10 1e-8 100 100 memry 5", "unknown keyword memry"),
+        ("1e-10 1e-8 100 100 memory -3", "memory = -3"),
+        ("1e-10 1e-8 100 100 precondition diagonal", "precondition = diagonal"),
+        ("1e-10 1e-8 100 100 shift 0", "shift = 0"),
+        ("1.5 1e-8 100 100", "etol = 1.5"),
+        ("1e-10 1e-8 100", "Illegal bundle/minimize command"),
+    ],
+)
 def test_bad_settings_are_lammps_errors_naming_the_keyword(tmp_path, args, message):
     b, m = _seeded(R=2.0, length_ratio=2.0)
     with LammpsSession(b, m, tmp_path) as s:
@@ -93,7 +98,9 @@ def test_a_preconditioner_on_a_system_it_does_not_fit(tmp_path):
     with LammpsSession(b, m, tmp_path) as s:
         s.command("angle_style harmonic")
         s.command("angle_coeff 1 1.0 180.0")
-        with pytest.raises(Exception, match="angle style harmonic is not one of lmpbundle's bending variants"):
+        with pytest.raises(
+            Exception, match="angle style harmonic is not one of lmpbundle's bending variants"
+        ):
             s.command("bundle/minimize 1e-10 1e-8 100 100")
     with LammpsSession(b, m, tmp_path) as s:
         s.command("unfix coh")

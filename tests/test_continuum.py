@@ -15,12 +15,15 @@ from lmpbundle.materials import filvk
 
 def _bessel_root(nu):
     """Smallest q > 0 with q J1'(q) + nu J1(q) = 0."""
-    f = lambda q: q * special.jvp(1, q) + nu * special.jv(1, q)  # noqa: E731
+    def f(q):
+        return q * special.jvp(1, q) + nu * special.jv(1, q)
+
     qs = np.linspace(0.05, 6, 600)
     k = np.flatnonzero(np.sign(f(qs[:-1])) != np.sign(f(qs[1:])))[0]
     return optimize.brentq(f, qs[k], qs[k + 1], xtol=1e-15)
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize("nu", [-0.5, 0.0, 1 / 3, 0.9])
 def test_free_splay_ground_state_is_the_bessel_eigenvalue(nu):
     q = _bessel_root(nu)
@@ -33,12 +36,14 @@ def test_free_splay_ground_state_is_the_bessel_eigenvalue(nu):
     np.testing.assert_allclose(gs.u, ref / ref[np.argmax(np.abs(ref))], atol=1e-8)
 
 
+@pytest.mark.fast
 def test_free_torsion_ground_state_is_the_rigid_rotation():
     gs = cn.ground_state(0.0, 0.0, cn.boundary_beta("torsion", 0.3))
     assert abs(gs.E) < 1e-10
     np.testing.assert_allclose(gs.u, np.exp(gs.t), atol=1e-9)      # u = r
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize("mode, c", [("splay", 0.7), ("torsion", -2.5)])
 def test_constant_potential_shifts_the_eigenvalue(mode, c):
     beta = cn.boundary_beta(mode, 1 / 3)
@@ -55,6 +60,7 @@ def test_resolution_convergence_of_ground_state_and_minimum():
     assert mins[0][0] == pytest.approx(mins[1][0], rel=1e-5)
 
 
+@pytest.mark.fast
 @pytest.mark.parametrize("kR", [0.003, 0.01, 0.03])
 def test_small_kR_torsion_matches_first_order_perturbation_theory(kR):
     s = np.pi / 3
@@ -66,6 +72,7 @@ def test_small_kR_torsion_matches_first_order_perturbation_theory(kR):
         assert cn.gamma_c("torsion", "5", kR, nu=nu) == pytest.approx(approx, rel=2 * kR**2 + 1e-9)
 
 
+@pytest.mark.fast
 def test_charge_signs_decide_which_modes_go_unstable():
     # five-fold: splay potential is repulsive everywhere -> never unstable
     assert all(cn.gamma_c("splay", "5", k) is None for k in (0.1, 1, 10, 50))
@@ -75,6 +82,7 @@ def test_charge_signs_decide_which_modes_go_unstable():
     assert curve.minimum is not None and curve.stable_ranges[0][0] == 1
 
 
+@pytest.mark.fast
 def test_invalid_arguments_give_clear_errors():
     with pytest.raises(InputError, match="kR"):
         cn.gamma_c("splay", "7", 0.0)
@@ -82,8 +90,22 @@ def test_invalid_arguments_give_clear_errors():
         cn.gamma_c("splay", "7", 1.0, nu=1.0)
     with pytest.raises(InputError, match="mode.*splay or torsion"):
         cn.gamma_c("bend", "7", 1.0)
-    proc = subprocess.run([sys.executable, "-c", "from lmpbundle.cli import main; main()", "stability",
-                           "--defect", "7", "--mode", "splay", "--kR-min", "-1"], capture_output=True, text=True)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "from lmpbundle.cli import main; main()",
+            "stability",
+            "--defect",
+            "7",
+            "--mode",
+            "splay",
+            "--kR-min",
+            "-1",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 2 and "kR-min" in proc.stderr
 
 
@@ -99,6 +121,7 @@ def test_stability_cli_json_and_plot(tmp_path):
     assert (tmp_path / "map.png").stat().st_size > 10000 and (tmp_path / "map.pdf").exists()
 
 
+@pytest.mark.fast
 def test_filvk_units():
     # the same numbers in different units give the same gamma
     a = filvk("1.4 nm", "10 nm", "4e-26 J*m", "0.8 eV/nm", "0.2 nm")

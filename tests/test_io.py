@@ -5,13 +5,13 @@ import sys
 import MDAnalysis as mda
 import numpy as np
 import pytest
+from conftest import wrinkled_bundle
 
 from lmpbundle.errors import InputError
 from lmpbundle.lammps_io import read_bundle, read_topology, write_bundle
 
-from conftest import wrinkled_bundle
 
-
+@pytest.mark.fast
 def test_data_file_round_trips_through_mdanalysis(tmp_path):
     b = wrinkled_bundle("5", R=3)
     data, topo = write_bundle(b, tmp_path / "b.data")
@@ -31,6 +31,7 @@ def test_data_file_round_trips_through_mdanalysis(tmp_path):
     np.testing.assert_array_equal(back.pairs, b.pairs)
 
 
+@pytest.mark.fast
 def test_topology_file_format(tmp_path):
     b = wrinkled_bundle("7", R=2)
     _, topo = write_bundle(b, tmp_path / "b.data")
@@ -42,6 +43,7 @@ def test_topology_file_format(tmp_path):
     assert (nf, nv) == (b.n_filaments, b.n_layers)
 
 
+@pytest.mark.fast
 def test_hand_written_topology_and_mismatch(tmp_path):
     b = wrinkled_bundle("5", R=2)
     data, topo = write_bundle(b, tmp_path / "b.data")
@@ -58,7 +60,9 @@ def test_hand_written_topology_and_mismatch(tmp_path):
 
 
 def _cli(*args, cwd):
-    return subprocess.run([sys.executable, "-m", "lmpbundle.cli", *args], cwd=cwd, capture_output=True, text=True)
+    return subprocess.run(
+        [sys.executable, "-m", "lmpbundle.cli", *args], cwd=cwd, capture_output=True, text=True
+    )
 
 
 def test_cli_build_and_reference_energy(tmp_path):

@@ -17,6 +17,8 @@ import pytest
 from lmpbundle.reproduce import fivefold_analysis, read_compact, reproduce
 
 
+# the reduced campaign (real sweeps of 33 minima and a rigid scan) takes minutes: marked slow,
+# run by `make test-slow` and by CI
 @pytest.fixture(scope="module")
 def reduced(tmp_path_factory):
     root = tmp_path_factory.mktemp("reproduce")
@@ -28,6 +30,7 @@ def _data(root, name):
     return read_compact(root / "out" / "reproduction" / "data" / f"{name}-reduced.h5")
 
 
+@pytest.mark.slow
 def test_fivefold_branches_at_reduced_size(reduced):
     root, _ = reduced
     data = _data(root, "fivefold")
@@ -41,24 +44,26 @@ def test_fivefold_branches_at_reduced_size(reduced):
     E0 = seeds[0]["E_total"]
     assert np.all(np.diff(seeds[0]["B"]) > 0)                                # gamma falls, B grows
     assert np.all(np.diff(E0) > 0) and seeds[0]["attrs"]["metastable_steps"] == []   # the ground state
-    for n, t in seeds.items():
-        falls = np.flatnonzero(np.diff(t["E_total"]) < 0)                   # only a metastable branch may fall,
+    for t in seeds.values():
+        falls = np.flatnonzero(np.diff(t["E_total"]) < 0)  # only a metastable branch may fall,
         assert set(falls) <= set(t["attrs"]["metastable_steps"])             # and each fall is flagged
         for k in falls:                                                      # onto the n = 0 branch
             assert t["E_total"][k + 1] == pytest.approx(E0[k + 1], rel=1e-7)
             assert int(t["reversals"][k + 1]) == 0
-    assert np.degrees(seeds[0]["mean_tilt"][0]) > 15.0                       # strongly twisted at gamma = 25,000
+    assert np.degrees(seeds[0]["mean_tilt"][0]) > 15.0  # strongly twisted at gamma = 25,000
 
 
+@pytest.mark.slow
 def test_rigid_sevenfold_tilts_and_the_tilt_falls_with_length(reduced):
     root, _ = reduced
     tasks = sorted(_data(root, "sevenfold-rigid")["tasks"].values(), key=lambda t: t["attrs"]["length_ratio"])
     lr = np.array([t["attrs"]["length_ratio"] for t in tasks])
     tilt = np.degrees([t["mean_tilt"][0] for t in tasks])
-    assert (tilt > 10.0).all()                                               # not the untilted stationary state
+    assert (tilt > 10.0).all()  # not the untilted stationary state
     assert np.all(np.diff(tilt[lr >= 1.0]) < 0)
 
 
+@pytest.mark.slow
 def test_report_rows_figures_and_regeneration_from_compact_data(reduced):
     root, report = reduced
     out = root / "out"
@@ -84,8 +89,22 @@ def test_report_rows_figures_and_regeneration_from_compact_data(reduced):
 
 
 def test_unknown_figure_is_refused_before_anything(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "lmpbundle", "reproduce", "sixfold", "--out", str(tmp_path / "o"),
-                           "--runs", str(tmp_path / "r")], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "lmpbundle",
+            "reproduce",
+            "sixfold",
+            "--out",
+            str(tmp_path / "o"),
+            "--runs",
+            str(tmp_path / "r"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 2
     assert "FIGURE = 'sixfold' is invalid: allowed fivefold, sevenfold-rigid" in proc.stderr
     assert not (tmp_path / "o").exists() and not (tmp_path / "r").exists()
