@@ -377,7 +377,7 @@ def analysis_benchmark(size: str) -> dict:
     observables(b.xy, b.l0, layers)
     t_obs = time.perf_counter() - t
     t = time.perf_counter()
-    step_record(b.xy, b.l0, layers)
+    step_record(b.xy, b.l0, layers, b.pairs)
     return {"observables_s": t_obs, "row_with_surface_s": time.perf_counter() - t}
 
 

@@ -160,7 +160,7 @@ def compact_run(figure: str, size: str, run_dir: Path, out_file: Path) -> Path:
         r, theta = an.tilt_profile(first, l0)
         mid = nv // 2
         T = an.vertex_tangents(first[:, mid - 1:mid + 2], l0)[:, 1]
-        surf = equivalent_surface(first[:, mid], T)
+        surf = equivalent_surface(first[:, mid], T, t["pairs"])
         K_mid, _ = an.layer_keff(first[:, mid], T)          # the middle layer only, same tangents
         g.update(radius_first=r.astype(np.float32), theta_r_first=theta.astype(np.float32),
                  mid_layer_first=first[:, mid].astype(np.float32),

@@ -42,12 +42,13 @@ def _positions(results: Path, task: str, k: int) -> tuple[np.ndarray, dict]:
         return g["positions"][k], {"gamma": float(g["gamma"][k]), "converged": bool(g["converged"][k])}
 
 
-def step_record(xy: np.ndarray, l0: float, layers: np.ndarray) -> tuple[dict, object]:
-    """The /analysis row of one minimum and its middle-layer equivalent surface."""
+def step_record(xy: np.ndarray, l0: float, layers: np.ndarray, pairs: np.ndarray) -> tuple[dict, object]:
+    """The /analysis row of one minimum (neighbour ``pairs`` (P, 2), 0-based) and its middle-layer
+    equivalent surface."""
     obs = an.observables(xy, l0, layers)
     mid = xy.shape[1] // 2
     T = an.vertex_tangents(xy[:, mid - 1:mid + 2], l0)[:, 1]
-    surf = equivalent_surface(xy[:, mid], T)
+    surf = equivalent_surface(xy[:, mid], T, pairs)
     rec = {k: v for k, v in obs.items() if k != "map_layers"}
     rec.update(surface_vertices=surf.vertices, surface_K=surf.K, surface_strain=surf.strain,
                surface_converged=surf.converged)
@@ -99,7 +100,7 @@ def analyze_run(root: str | Path, quiet: bool = False) -> AnalysisSummary:
                                                            "surface_layer": nv // 2, "l0": l0})
                 for k in range(done, n):
                     xy, meta = _positions(results, name, k)
-                    rec, surf = step_record(xy, l0, layers)
+                    rec, surf = step_record(xy, l0, layers, res["tasks"][name]["pairs"])
                     write_mesh(surf, out_dir / f"surface_{k:04d}.ply")
                     rec = {"step": k, "gamma": meta["gamma"], "converged": meta["converged"], **rec}
                     storage.append_analysis(results, name, k, rec)

@@ -1,7 +1,8 @@
 """Equivalent-surface reconstruction of a layer (SPEC section 5).
 
-A 3D bead-spring copy of the layer's Delaunay mesh whose rest lengths are the closest-contact
-distances |Delta_perp| (:func:`lmpbundle.analysis.contact_lengths`) is relaxed from a cone,
+A 3D bead-spring copy of the layer's contact mesh (:func:`contact_mesh`: the triangles of the
+bundle's neighbour pairs) whose rest lengths are the closest-contact distances |Delta_perp|
+(:func:`lmpbundle.analysis.contact_lengths`) is relaxed from a cone,
 z = h (1 - r / r_max) about the layer's centroid: scipy ``least_squares`` (trust region, sparse
 analytic Jacobian) on the stretches |X_a - X_b| - d_ab, i.e. the minimum of the spring energy
 (1/2) sum_edges (|X_a - X_b| - d_ab)^2. Where the rest
@@ -18,7 +19,8 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.sparse import csr_matrix
 
-from .analysis import angle_deficit_curvature, contact_lengths, layer_triangulation
+from .analysis import angle_deficit_curvature, contact_lengths
+from .crosssection import boundary_mask
 
 
 @dataclass(frozen=True)
@@ -36,9 +38,30 @@ class Surface:
     converged: bool
 
 
-def _edges(simplices: np.ndarray) -> np.ndarray:
-    e = np.concatenate([simplices[:, [0, 1]], simplices[:, [1, 2]], simplices[:, [2, 0]]])
-    return np.unique(np.sort(e, axis=1), axis=0)
+def closed_triangles(edges: np.ndarray, n: int) -> np.ndarray:
+    """The triangles (F, 3) whose three sides are all in ``edges`` (E, 2) of a graph on ``n``
+    vertices: the faces of a lattice's neighbour network (a triangular lattice, with or
+    without disclinations, has no other 3-cycles)."""
+    adj = [set() for _ in range(n)]
+    for a, b in edges:
+        adj[a].add(b)
+        adj[b].add(a)
+    faces = [(a, b, c) for a, b in np.sort(edges, axis=1) for c in adj[a] & adj[b] if c > b]
+    return np.array(faces, int).reshape(-1, 3)
+
+
+def contact_mesh(points: np.ndarray, tangents3d: np.ndarray,
+                 pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The contact mesh of a layer (``points`` (N, 2), unit ``tangents3d`` (N, 3)): the triangles
+    (F, 3) the neighbour ``pairs`` (P, 2) close, the pairs as ``edges`` (P, 2) with their
+    closest-contact lengths (Delta0) and the ``boundary`` mask (sites on an edge of fewer than two
+    triangles, :func:`lmpbundle.crosssection.boundary_mask`). Not the layer's Delaunay triangulation: that
+    also spans the notches of a lattice-cut edge (and, in strongly tilted layers, pairs of
+    next-nearest filaments) with pairs not in contact, |Delta_perp| of 1.7 to 3.4 Delta0 in a
+    7-fold layer, whose lengths can break the triangle inequality: no surface meets them."""
+    edges = np.sort(np.asarray(pairs), axis=1)
+    lengths = contact_lengths(points, tangents3d, edges[:, 0], edges[:, 1])
+    return closed_triangles(edges, len(points)), edges, lengths, boundary_mask(edges, len(points))
 
 
 def _stretch(x: np.ndarray, edges: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -64,14 +87,11 @@ def mesh_curvature(vertices: np.ndarray, faces: np.ndarray, boundary: np.ndarray
     return K
 
 
-def equivalent_surface(points: np.ndarray, tangents3d: np.ndarray, cone_height: float = 0.25,
+def equivalent_surface(points: np.ndarray, tangents3d: np.ndarray, pairs: np.ndarray, cone_height: float = 0.25,
                        xtol: float = 1e-12, max_nfev: int = 500) -> Surface:
-    """Relax the layer's mesh (``points`` (N, 2), unit ``tangents3d`` (N, 3)) from a cone of
-    height ``cone_height`` times the layer's radius."""
-    tri, boundary = layer_triangulation(points)
-    faces = tri.simplices
-    edges = _edges(faces)
-    d = contact_lengths(points, tangents3d, edges[:, 0], edges[:, 1])
+    """Relax the layer's contact mesh (``points`` (N, 2), unit ``tangents3d`` (N, 3), neighbour
+    ``pairs`` (P, 2), 0-based) from a cone of height ``cone_height`` times the layer's radius."""
+    faces, edges, d, boundary = contact_mesh(points, tangents3d, pairs)
     rel = points - points.mean(axis=0)
     r = np.linalg.norm(rel, axis=1)
     x0 = np.column_stack([rel, cone_height * (r.max() - r)])

@@ -12,6 +12,8 @@ from lmpbundle.bundle import apply_seed, extrude
 from lmpbundle.crosssection import disclination, hexagonal_disk
 from lmpbundle.lammps_io import write_bundle
 
+from conftest import wrinkled_bundle
+
 
 def _rotated(cs, R, omega, length_ratio=1.0, l0=0.2):
     b = extrude(cs, R, length_ratio, l0)
@@ -138,11 +140,15 @@ def test_equivalent_surface_of_double_twist_is_a_dome_with_the_layer_keff(tmp_pa
     b = _rotated(hexagonal_disk(R), R, omega, length_ratio=0.2)
     mid = b.n_layers // 2
     T = an.vertex_tangents(b.xy, b.l0)[:, mid]
-    s = equivalent_surface(b.xy[:, mid], T)
+    s = equivalent_surface(b.xy[:, mid], T, b.pairs)
     assert s.converged and s.strain < 1e-8
     K, _ = an.layer_keff(b.xy[:, mid], T)
+    # the mesh is the lattice's: NaN exactly on the rim sites (the hull and the notches of the cut)
+    cs = hexagonal_disk(R)
+    inner = ~cs.boundary_mask()
+    np.testing.assert_array_equal(np.isfinite(s.K), inner)
     # angles from the 3D mesh equal the angles from the rest lengths
-    np.testing.assert_allclose(s.K, K, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(s.K[inner], K[inner], rtol=1e-6, atol=1e-9)
     X = s.vertices                                           # least-squares sphere through the mesh
     A = np.column_stack([2 * X, np.ones(len(X))])
     c = np.linalg.lstsq(A, (X**2).sum(axis=1), rcond=None)[0]
@@ -154,6 +160,24 @@ def test_equivalent_surface_of_double_twist_is_a_dome_with_the_layer_keff(tmp_pa
     assert mesh.cells_dict["triangle"].shape == s.faces.shape
     np.testing.assert_allclose(mesh.point_data["K_eff"], np.nan_to_num(s.K))
     assert len(meshio.read(write_mesh(s, tmp_path / "surface.obj")).points) == len(X)
+
+
+def test_equivalent_surface_of_a_twisted_sevenfold_layer_relaxes():
+    """The 7-fold cut edge has notches that the layer's Delaunay triangulation spans with pairs
+    not in contact; on the contact mesh (the neighbour pairs' triangles) the lengths are met."""
+    from lmpbundle.crosssection import boundary_mask
+    from lmpbundle.surface import equivalent_surface
+
+    b = wrinkled_bundle(defect="7", R=3.0, seed_n=0, A=1.0, wrinkle=0.0)
+    mid = b.n_layers // 2
+    T = an.vertex_tangents(b.xy, b.l0)[:, mid]
+    tri, _ = an.layer_triangulation(b.xy[:, mid])
+    e = np.concatenate([tri.simplices[:, [0, 1]], tri.simplices[:, [1, 2]]])
+    assert an.contact_lengths(b.xy[:, mid], T, e[:, 0], e[:, 1]).max() > 1.7      # Delaunay: non-contacts
+    s = equivalent_surface(b.xy[:, mid], T, b.pairs)
+    assert s.converged and s.strain < 1e-9
+    assert len(s.faces) == len(b.pairs) - b.n_filaments + 1                        # a disk: Euler
+    np.testing.assert_array_equal(np.isnan(s.K), boundary_mask(b.pairs, b.n_filaments))
 
 
 def test_tilt_fit_recovers_known_parameters_with_honest_errors():
