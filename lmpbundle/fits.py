@@ -82,6 +82,15 @@ def fit_tilt(gamma, theta, sigma=None) -> TiltFit:
     return TiltFit(*map(float, p), *map(float, err), chi2 / max(len(g) - 3, 1), int(len(g)), ok, reason)
 
 
+def tilt_fit_record(gamma, theta) -> dict:
+    """The tilt fit as a record (:meth:`TiltFit.as_dict`: parameters, errors, ``ok``, ``reason``),
+    or ``{"ok": False, "reason"}`` when there is no fit (too few points, no convergence)."""
+    try:
+        return fit_tilt(gamma, theta).as_dict()
+    except InputError as exc:
+        return {"ok": False, "reason": str(exc)}
+
+
 def tilt_fit_verdict(params, errors, gamma_span: float) -> tuple[bool, str]:
     """A tilt fit is ok when every parameter (theta0, zeta, gamma_c) is determined: its
     standard error is finite and at most its value. zeta and gamma_c may sit at their lower

@@ -34,7 +34,7 @@ from . import analysis as an
 from .config import RunConfig, parse_config
 from .continuum import gamma_c as continuum_gamma_c
 from .errors import InputError, require
-from .fits import fit_power_law, fit_tilt
+from .fits import fit_power_law, tilt_fit_record
 from .plugin import templates_directory
 from .model import metastable_previous
 from .storage import read_results
@@ -209,13 +209,6 @@ def gamma_star(task: dict) -> float | None:
     return float(np.min(task["gamma"][:k])) if k else None
 
 
-def _fit_dict(gamma, theta) -> dict:
-    try:
-        return {"ok": True, **fit_tilt(gamma, theta).as_dict()}
-    except InputError as exc:
-        return {"ok": False, "reason": str(exc)}
-
-
 def fivefold_analysis(data: dict) -> dict:
     """Branch ranking, reversals, fits, gamma*(n) and the continuum gamma_c(k_n) of a 5-fold run."""
     seeds = _by_seed(data)
@@ -227,7 +220,7 @@ def fivefold_analysis(data: dict) -> dict:
     out["gamma"] = seeds[out["seeds"][0]]["gamma"][:steps]
     out["n0_lowest"] = (np.abs(E[0] - lowest) <= _RTOL_ENERGY * np.abs(lowest)) if 0 in seeds else None
     # each branch's tilt is fitted where it still is that branch (its n reversals)
-    out["fits"] = {n: _fit_dict(t["gamma"][:branch_steps(t)], t["mean_tilt"][:branch_steps(t)])
+    out["fits"] = {n: tilt_fit_record(t["gamma"][:branch_steps(t)], t["mean_tilt"][:branch_steps(t)])
                    for n, t in seeds.items()}
     out["gamma_star"] = {n: gamma_star(t) for n, t in seeds.items()}
     LR = seeds[out["seeds"][0]]["attrs"]["length_ratio"]

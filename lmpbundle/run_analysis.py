@@ -22,7 +22,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from . import analysis as an
 from . import storage
 from .errors import InputError
-from .fits import fit_tilt
+from .fits import tilt_fit_record
 from .surface import equivalent_surface, write_mesh
 from .sweep import RunDirectory
 
@@ -53,15 +53,6 @@ def step_record(xy: np.ndarray, l0: float, layers: np.ndarray, pairs: np.ndarray
     rec.update(surface_vertices=surf.vertices, surface_K=surf.K, surface_strain=surf.strain,
                surface_converged=surf.converged)
     return rec, surf
-
-
-def _fit(gamma: np.ndarray, theta: np.ndarray) -> dict:
-    """The tilt fit's record: its parameters, errors and verdict (``ok``, ``reason``), or only
-    ``ok = False`` and the reason when there is no fit."""
-    try:
-        return fit_tilt(gamma, theta).as_dict()
-    except InputError as exc:
-        return {"ok": False, "reason": str(exc)}
 
 
 def results_file(root: str | Path) -> Path:
@@ -110,6 +101,6 @@ def analyze_run(root: str | Path, quiet: bool = False) -> AnalysisSummary:
         for name, t in res["tasks"].items():
             if t["attrs"].get("protocol", res["attrs"].get("protocol")) != "sweep" or len(t["gamma"]) == 0:
                 continue
-            fits[name] = _fit(t["gamma"], t["mean_tilt"])
+            fits[name] = tilt_fit_record(t["gamma"], t["mean_tilt"])
             storage.set_analysis_attrs(results, name, {"tilt_fit": json.dumps(fits[name])})
     return AnalysisSummary(root, count, fits)
