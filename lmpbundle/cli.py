@@ -253,13 +253,15 @@ def status(run_dir, as_json):
               help=f"Directory for the {len(DEMO_RUNS)} demo runs and their figures.")
 @click.option("--quiet", is_flag=True, help="No progress bar or summary table.")
 def demo(out, quiet):
-    """The built-in demo, with every figure: a small 5-fold sweep (two seeds), a tiny 7-fold
-    sweep, a rigid-filament L/R scan and an off-centre r_d scan. Running it again on the same
-    directory resumes or does nothing."""
+    """The built-in demo, analysed (results.h5 /analysis), with every figure including the
+    equivalent surfaces: a small 5-fold sweep (two seeds), a tiny 7-fold sweep, a rigid-filament
+    L/R scan and an off-centre r_d scan. Running it again on the same directory resumes or does
+    nothing."""
     from importlib import resources
 
     from .config import parse_config
     from .plots import plot_run
+    from .run_analysis import analyze_run
 
     import tomllib
 
@@ -268,7 +270,8 @@ def demo(out, quiet):
             text = resources.files("lmpbundle").joinpath("configs", f"{name}.toml").read_text()
             cfg = parse_config(tomllib.loads(text), source_text=text)
             _execute(cfg, out / name, False, quiet)
-            figures = plot_run(out / name, out / name / "figures", quiet=quiet)
+            analyze_run(out / name, quiet=quiet)
+            figures = plot_run(out / name, out / name / "figures", surfaces=True)
             click.echo(f"{name}: results and analysis in {out / name / 'results.h5'}, "
                        f"{len(figures)} figures in {out / name / 'figures'}")
     except InputError as exc:
@@ -315,17 +318,19 @@ def analyze(path, topology, as_json, quiet):
 @click.argument("run_dir", type=click.Path(path_type=Path, file_okay=False))
 @click.option("--out", type=click.Path(path_type=Path), default=None, help="Figure directory (default RUN_DIR/figures).")
 @click.option("--step", type=int, default=-1, show_default=True,
-              help="Stored minimum of each task shown in maps, renderings, surfaces (-1: the last).")
+              help="Stored minimum of each task shown in maps, renderings and surfaces (-1: the last).")
 @click.option("--trim", type=float, default=0.0, show_default=True, help="Fraction of L cut off each end in 3D renderings.")
 @click.option("--highlight", type=int, default=6, show_default=True, help="Outer filaments drawn thick in renderings.")
 @click.option("--colour", type=click.Choice(["tilt", "keff"]), default="tilt", show_default=True,
               help="Colour of the filaments in 3D renderings.")
 @click.option("--heights", default=None,
               help="Map heights z in Delta0, comma-separated (default: the analysis's quarter, middle, three quarters).")
-@click.option("--quiet", is_flag=True, help="No progress bar while analysing.")
-def plot(run_dir, out, step, trim, highlight, colour, heights, quiet):
-    """Every figure of RUN_DIR (PNG and PDF): tilt vs gamma with fits, energies, theta(r),
-    K_eff/double-twist/splay maps, 3D renderings, equivalent surfaces, L/R and r_d scans."""
+@click.option("--surfaces", is_flag=True,
+              help="Also the equivalent surfaces (the slow part; those `analyze RUN_DIR` stored are reused).")
+def plot(run_dir, out, step, trim, highlight, colour, heights, surfaces):
+    """Every figure of RUN_DIR (PNG and PDF): energies and tilt vs gamma with fits, theta(r),
+    K_eff/double-twist/splay maps, 3D renderings, L/R and r_d scans, and with --surfaces the
+    equivalent surfaces. Reads results.h5, writes only the figure directory."""
     from .plots import plot_run
 
     try:
@@ -336,7 +341,7 @@ def plot(run_dir, out, step, trim, highlight, colour, heights, quiet):
         except ValueError:
             raise InputError(f"--heights {heights!r} is not a comma-separated list of numbers") from None
         paths = plot_run(run_dir, out, step=step, trim=trim, highlight=highlight, colour=colour, heights=z,
-                         quiet=quiet)
+                         surfaces=surfaces)
     except InputError as exc:
         _fail(exc)
     click.echo(f"{len(paths)} figures in {paths[0].parent if paths else out}")

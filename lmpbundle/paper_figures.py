@@ -1,8 +1,8 @@
 """The paper's panels, drawn from the compact data of :mod:`lmpbundle.reproduce` (PNG and PDF).
 
 Each panel function takes the compact data (``read_compact``) and a directory and returns the
-files it wrote; the paper's own reference lines are drawn dashed in black. Figures are made
-with matplotlib's object API on a non-interactive canvas (no global backend is set).
+files it wrote; the paper's own reference lines are drawn dashed in black. Figures, style and
+writer are those of :mod:`lmpbundle.plots` (matplotlib's object API; no global backend is set).
 """
 
 from __future__ import annotations
@@ -13,29 +13,10 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.tri import Triangulation
 
-from .analysis import layer_triangulation
 from .fits import tilt_model
-
-MARKERS = "osD^v<>ph*"
-_FONT = 9
-
-
-def _save(fig: Figure, out_dir: Path, stem: str) -> list[Path]:
-    out_dir.mkdir(parents=True, exist_ok=True)
-    paths = [out_dir / f"{stem}.png", out_dir / f"{stem}.pdf"]
-    fig.savefig(paths[0], dpi=150, bbox_inches="tight")
-    fig.savefig(paths[1], bbox_inches="tight")
-    return paths
-
-
-def _plain_log(ax) -> None:
-    """Log axes with plain numbers at the major ticks and no minor labels."""
-    from matplotlib.ticker import NullFormatter, ScalarFormatter
-
-    for axis in (ax.xaxis, ax.yaxis):
-        if axis.get_scale() == "log":
-            axis.set_major_formatter(ScalarFormatter())
-            axis.set_minor_formatter(NullFormatter())
+from .plots import FONT as _FONT
+from .plots import LEGEND_FONT, MARKERS, plain_log, save, ticks_at, tidy
+from .surface import relaxed_faces
 
 
 def _title(data: dict, what: str) -> str:
@@ -68,16 +49,17 @@ def fivefold_tilt(data: dict, out_dir: Path) -> list[Path]:
             f = fits[0]
             ax.plot(gg, np.degrees(tilt_model(gg, f["theta0"], f["zeta"], f["gamma_c"])), "-", color=line.get_color(),
                     lw=2, alpha=0.35, label=f"fit n = 0: $\\theta_0$ = {np.degrees(f['theta0']):.1f}$^\\circ$, "
-                                            f"$\\zeta$ = {f['zeta']:.3g}")
+                                            f"$\\zeta$ = {tidy(f['zeta'])}")
     p = PAPER_N0_TILT
     ax.plot(gg, np.degrees(tilt_model(gg, np.radians(p["theta0_deg"]), p["zeta"], p["gamma_c"])), "k--", lw=1.2,
             label=r"paper, n = 0: $\theta_0$ = 22.1$^\circ$, $\zeta$ = 32/3, $\gamma_c$ = 0")
     ax.set_xscale("log")
+    plain_log(ax)
     ax.set_xlabel(r"fil-vK number $\gamma$")
     ax.set_ylabel(r"mean tilt $\langle\theta\rangle$ (degrees)")
-    ax.legend(fontsize=_FONT - 1, ncol=2, loc="lower right")
+    ax.legend(fontsize=LEGEND_FONT, ncol=2, loc="upper left")
     ax.set_title(_title(data, "mean tilt"), fontsize=_FONT)
-    return _save(fig, out_dir, "tilt_vs_gamma")
+    return save(fig, out_dir, "tilt_vs_gamma")
 
 
 def fivefold_energy(data: dict, out_dir: Path) -> list[Path]:
@@ -100,15 +82,15 @@ def fivefold_energy(data: dict, out_dir: Path) -> list[Path]:
     for a in (ax, ax_d):
         a.set_xscale("log")
     ax.set_yscale("log")
-    _plain_log(ax)
+    plain_log(ax)
     ax_d.set_yscale("symlog", linthresh=1e-4)
     ax_d.set_ylim(bottom=-1e-5)
     ax.set_ylabel(r"$E_\mathrm{total}$ at the minimum ($\epsilon\,\Delta_0^2$)")
     ax_d.set_ylabel(r"$(E_n - E_\mathrm{lowest}) / E_\mathrm{lowest}$")
     ax_d.set_xlabel(r"fil-vK number $\gamma$")
-    ax.legend(fontsize=_FONT - 1, ncol=2)
+    ax.legend(fontsize=LEGEND_FONT, ncol=2)
     ax.set_title(_title(data, "total energy"), fontsize=_FONT)
-    return _save(fig, out_dir, "energy_vs_gamma")
+    return save(fig, out_dir, "energy_vs_gamma")
 
 
 def fivefold_elastic(data: dict, out_dir: Path) -> list[Path]:
@@ -119,15 +101,15 @@ def fivefold_elastic(data: dict, out_dir: Path) -> list[Path]:
     ns = np.array([n for n, _ in seeds])
     for k in range(min(3, min(len(t["gamma"]) for _, t in seeds))):
         g = seeds[0][1]["gamma"][k]
-        ax.plot(ns, [t["E_coh"][k] for _, t in seeds], MARKERS[k] + "-", label=f"$E_\\mathrm{{coh}}$, $\\gamma$ = {g:.4g}")
+        ax.plot(ns, [t["E_coh"][k] for _, t in seeds], MARKERS[k] + "-", label=f"$E_\\mathrm{{coh}}$, $\\gamma$ = {tidy(g)}")
         ax.plot(ns, [t["E_bend"][k] for _, t in seeds], MARKERS[k] + ":", mfc="none", color=ax.lines[-1].get_color(),
-                label=f"$E_\\mathrm{{bend}}$, $\\gamma$ = {g:.4g}")
+                label=f"$E_\\mathrm{{bend}}$, $\\gamma$ = {tidy(g)}")
     ax.set_xlabel("seed mode n (twist reversals)")
     ax.set_ylabel(r"energy at the minimum ($\epsilon\,\Delta_0^2$)")
     ax.set_xticks(ns)
-    ax.legend(fontsize=_FONT - 1)
+    ax.legend(fontsize=LEGEND_FONT)
     ax.set_title(_title(data, "elastic energy at large $\\gamma$"), fontsize=_FONT)
-    return _save(fig, out_dir, "elastic_energy_large_gamma")
+    return save(fig, out_dir, "elastic_energy_large_gamma")
 
 
 def fivefold_profile(data: dict, out_dir: Path) -> list[Path]:
@@ -140,9 +122,9 @@ def fivefold_profile(data: dict, out_dir: Path) -> list[Path]:
     g = _seeds(data)[0][1]["gamma"][0]
     ax.set_xlabel(r"distance from the centreline $r$ ($\Delta_0$)")
     ax.set_ylabel(r"filament tilt $\theta$ (degrees)")
-    ax.legend(fontsize=_FONT - 1, ncol=2, markerscale=1.5)
-    ax.set_title(_title(data, f"tilt profile at $\\gamma$ = {g:.4g}"), fontsize=_FONT)
-    return _save(fig, out_dir, "tilt_profile_first")
+    ax.legend(fontsize=LEGEND_FONT, ncol=2, markerscale=1.5)
+    ax.set_title(_title(data, f"tilt profile at $\\gamma$ = {tidy(g)}"), fontsize=_FONT)
+    return save(fig, out_dir, "tilt_profile_first")
 
 
 def fivefold_surfaces(data: dict, out_dir: Path) -> list[Path]:
@@ -157,11 +139,11 @@ def fivefold_surfaces(data: dict, out_dir: Path) -> list[Path]:
     norm = Normalize(-vmax, vmax)
     for k, (n, t) in enumerate(pick):
         ax = fig.add_subplot(1, len(pick), k + 1, projection="3d")
-        tri, _ = layer_triangulation(t["mid_layer_first"].astype(float))
         X = t["surface_vertices_first"].astype(float)
         K = t["surface_K_first"].astype(float)
-        face = np.nanmean(np.where(np.isfinite(K), K, np.nan)[tri.simplices], axis=1)
-        s = ax.plot_trisurf(Triangulation(X[:, 0], X[:, 1], tri.simplices), X[:, 2], cmap="RdBu_r", norm=norm,
+        faces = relaxed_faces(X)
+        face = np.nanmean(np.where(np.isfinite(K), K, np.nan)[faces], axis=1)
+        s = ax.plot_trisurf(Triangulation(X[:, 0], X[:, 1], faces), X[:, 2], cmap="RdBu_r", norm=norm,
                             linewidth=0.1, edgecolor="0.4")
         s.set_array(np.nan_to_num(face))
         ext = np.ptp(X, axis=0)
@@ -171,8 +153,8 @@ def fivefold_surfaces(data: dict, out_dir: Path) -> list[Path]:
     fig.colorbar(s, ax=fig.axes, shrink=0.6, label=r"Gaussian curvature $K$ ($\Delta_0^{-2}$)")
     g = seeds[0][1]["gamma"][0]
     fig.suptitle(_title(data, f"equivalent surfaces of the middle layer (z = L/2, a twist node for odd n) "
-                              f"at $\\gamma$ = {g:.4g}"), fontsize=_FONT)
-    return _save(fig, out_dir, "surfaces_first")
+                              f"at $\\gamma$ = {tidy(g)}"), fontsize=_FONT)
+    return save(fig, out_dir, "surfaces_first")
 
 
 def fivefold_gamma_star(data: dict, out_dir: Path) -> list[Path]:
@@ -187,11 +169,16 @@ def fivefold_gamma_star(data: dict, out_dir: Path) -> list[Path]:
     gs = [a["gamma_star"][n] for n in ns]
     ax.plot([n for n, g in zip(ns, gs) if g is not None], [g for g in gs if g is not None], "o",
             label=r"$\gamma^*(n)$: lowest $\gamma$ with n reversals")
-    fits = [(n, a["fits"][n]) for n in ns if a["fits"][n]["ok"] and a["fits"][n]["gamma_c"] > 0]
-    if fits:
-        ax.errorbar([n for n, _ in fits], [f["gamma_c"] for _, f in fits], [f["gamma_c_err"] for _, f in fits],
-                    fmt="s", mfc="none", capsize=3,
-                    label=r"$\gamma_c^\mathrm{fit}(n)$ (eq. GammaEstFit on the branch, $\gamma \geq \gamma^*$)")
+    fits = [(n, a["fits"][n]) for n in ns if a["fits"][n]["ok"]]
+    above = [(n, f) for n, f in fits if f["gamma_c"] > f["gamma_c_err"]]
+    zero = [(n, f) for n, f in fits if f["gamma_c"] <= f["gamma_c_err"]]
+    what = r"$\gamma_c^\mathrm{fit}(n)$ (eq. GammaEstFit on the branch, $\gamma \geq \gamma^*$)"
+    if above:
+        ax.errorbar([n for n, _ in above], [f["gamma_c"] for _, f in above], [f["gamma_c_err"] for _, f in above],
+                    fmt="s", mfc="none", capsize=3, label=what)
+    if zero:                     # 0 within the error: no point on a log axis, its 1-sigma upper bound instead
+        ax.plot([n for n, _ in zero], [f["gamma_c"] + f["gamma_c_err"] for _, f in zero], "v", mfc="none", ms=8,
+                label=what + r": 0 within the error, $1\sigma$ upper bound")
     LR = next(iter(data["tasks"].values()))["attrs"]["length_ratio"]
     nn = np.linspace(0.3, max(ns) + 0.5, 120)
     cont = [gamma_c("torsion", "5", x * np.pi / LR) for x in nn]
@@ -201,9 +188,9 @@ def fivefold_gamma_star(data: dict, out_dir: Path) -> list[Path]:
     ax.set_xlabel("seed mode n")
     ax.set_ylabel(r"critical fil-vK number")
     ax.set_xticks(ns)
-    ax.legend(fontsize=_FONT - 1)
+    ax.legend(fontsize=LEGEND_FONT, loc="upper center", bbox_to_anchor=(0.5, -0.16))
     ax.set_title(_title(data, "onset of the n-branches"), fontsize=_FONT)
-    return _save(fig, out_dir, "gamma_star")
+    return save(fig, out_dir, "gamma_star")
 
 
 def fivefold(data: dict, out_dir: Path) -> list[Path]:
@@ -238,14 +225,15 @@ def rigid_lengths(data: dict, out_dir: Path) -> list[Path]:
         ax.plot([], [], "k--", label=f"predicted exponent {RIGID_EXPONENTS[key]:.3g}")
         ax.set_xscale("log")
         ax.set_yscale("log")
-        _plain_log(ax)
+        plain_log(ax)
+        ticks_at(ax.xaxis, np.concatenate([x for x, _ in scan.values()]))
         ax.set_xlabel(r"aspect ratio $L/R$")
         ax.set_ylabel(f"{label} (degrees)")
-        ax.legend(fontsize=_FONT - 1)
+        ax.legend(fontsize=LEGEND_FONT)
     l0s = sorted({t["attrs"]["l0"] for t in data["tasks"].values()})
     where = "extrapolated to $l_0 \\to 0$" if len(l0s) > 1 else f"$l_0$ = {l0s[0]:g}"
     fig.suptitle(f"rigid 7-fold bundles, {where} ({data['attrs']['size']} size)", fontsize=_FONT)
-    return _save(fig, out_dir, "rigid_tilt_vs_length_ratio")
+    return save(fig, out_dir, "rigid_tilt_vs_length_ratio")
 
 
 def rigid_sections(data: dict, out_dir: Path) -> list[Path]:
@@ -253,16 +241,19 @@ def rigid_sections(data: dict, out_dir: Path) -> list[Path]:
     tasks = sorted(data["tasks"].values(), key=lambda t: (t["attrs"]["R"], t["attrs"]["length_ratio"]))[:3]
     fig = Figure(figsize=(3.8 * len(tasks) + 0.8, 3.6), layout="constrained")
     vmax = max(np.nanpercentile(np.abs(t["keff_mid_first"]), 95) for t in tasks) or 1.0
-    for k, t in enumerate(tasks):
-        ax = fig.add_subplot(1, len(tasks), k + 1)
+    axes = fig.subplots(1, len(tasks), squeeze=False, sharex=True, sharey=True)[0]
+    for ax, t in zip(axes, tasks):
         xy = t["mid_layer_first"]
         sc = ax.scatter(xy[:, 0], xy[:, 1], c=t["keff_mid_first"], cmap="RdBu_r", vmin=-vmax, vmax=vmax, s=22)
         ax.set_aspect("equal")
-        ax.set_title(f"R = {t['attrs']['R']:g}, L/R = {t['attrs']['length_ratio']:g}", fontsize=_FONT)
+        ax.set_title(f"R = {t['attrs']['R']:g}, L/R = {t['attrs']['length_ratio']:g}, $l_0$ = {t['attrs']['l0']:g}",
+                     fontsize=_FONT)
         ax.set_xlabel(r"$x$ ($\Delta_0$)")
         ax.set_ylabel(r"$y$ ($\Delta_0$)")
+        ax.label_outer()
     fig.colorbar(sc, ax=fig.axes, shrink=0.8, label=r"$K_\mathrm{eff}$ ($\Delta_0^{-2}$), middle layer")
-    return _save(fig, out_dir, "rigid_keff_sections")
+    fig.suptitle(f"rigid 7-fold bundles, middle layer ({data['attrs']['size']} size)", fontsize=_FONT)
+    return save(fig, out_dir, "rigid_keff_sections")
 
 
 def continuum(_data, out_dir: Path) -> list[Path]:

@@ -1,151 +1,305 @@
-"""Figures of a run directory (PNG and PDF), drawn from ``results.h5``."""
+"""Figures of a run directory (PNG and PDF), and the style and writer of every lmpbundle figure.
+
+Figures are :class:`matplotlib.figure.Figure` objects, which print through matplotlib's own
+canvases (Agg for PNG): importing this module selects no backend and never imports pyplot, so
+it is safe in notebooks and GUI sessions. :func:`plot_run` reads ``results.h5`` (under the run
+directory's lock) and writes only into the figure directory; what the figures need beyond the
+stored minima is computed in memory. Equivalent surfaces, the slow part, are drawn only with
+``surfaces=True``, taken from the /analysis rows of ``lmpbundle analyze RUN_DIR`` where stored.
+Angles are drawn in degrees, lengths in Delta0.
+"""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from matplotlib import colormaps
+from matplotlib.colors import LogNorm, Normalize
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.ticker import LogFormatter, MaxNLocator
+from matplotlib.tri import Triangulation
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import matplotlib.tri as mtri  # noqa: E402
-import numpy as np  # noqa: E402
+from . import analysis as an
+from .errors import InputError, require
+from .fits import fit_power_law, tilt_fit_record, tilt_model
 
-from .errors import InputError, require  # noqa: E402
-from .analysis import layer_maps  # noqa: E402
-from .fits import fit_power_law, tilt_model  # noqa: E402
-from .storage import read_analysis, read_results  # noqa: E402
+FONT = 9            # pt: panel titles and axis labels
+LEGEND_FONT = 8     # pt: legends and notes in the panels (the smallest text of a figure)
+MARKERS = "osD^v<>ph*"
+PROFILE_GAMMAS = 5  # gamma values the tilt profile shows at most
 
 
-def _save(fig, out_dir: Path, stem: str) -> list[Path]:
-    out_dir.mkdir(parents=True, exist_ok=True)
-    paths = [out_dir / f"{stem}.png", out_dir / f"{stem}.pdf"]
-    fig.savefig(paths[0], dpi=150, bbox_inches="tight")
-    fig.savefig(paths[1], bbox_inches="tight")
-    plt.close(fig)
+# ---- the writer and the common style -----------------------------------------------------------
+
+def write(fig: Figure, paths: list[Path]) -> list[Path]:
+    """Write ``fig`` to each path (format from the suffix; 150 dpi for raster output)."""
+    for p in paths:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(p, dpi=150, bbox_inches="tight")
     return paths
 
 
-def _label(name: str, attrs: dict) -> str:
-    return f"{name} (n = {attrs['seed']})" if not name.startswith("n") else f"n = {attrs['seed']}"
+def save(fig: Figure, out_dir: Path, stem: str) -> list[Path]:
+    """Write ``fig`` as ``out_dir/stem.png`` and ``out_dir/stem.pdf``."""
+    return write(fig, [Path(out_dir) / f"{stem}.png", Path(out_dir) / f"{stem}.pdf"])
 
 
-def plot_energy_tilt(results: dict, out_dir: Path) -> list[Path]:
-    """E_total, E_coh and <theta> against gamma for every task; non-converged steps as open
-    red circles."""
-    tasks = _sweep_tasks(results)
-    if not tasks:
-        return []
-    fig, (ax_e, ax_t) = plt.subplots(1, 2, figsize=(10, 4))
+def tidy(x: float, digits: int = 3) -> str:
+    """``x`` to ``digits`` significant digits in plain notation, thousands separated by commas
+    ("25,000", "0.2", "9.98"), or in exponent notation outside 1e-3 <= |x| < 1e6."""
+    x = float(x)
+    if x == 0 or not np.isfinite(x):
+        return f"{x:g}"
+    if not 1e-3 <= abs(x) < 1e6:
+        return f"{x:.{digits - 1}e}"
+    v = float(f"{x:.{digits}g}")
+    s = f"{v:,.{max(digits - 1 - int(np.floor(np.log10(abs(v)))), 0)}f}"
+    return s.rstrip("0").rstrip(".") if "." in s else s
+
+
+class _TidyLogFormatter(LogFormatter):
+    """Log-axis labels as :func:`tidy` numbers; minor ticks labelled when a decade or less shows."""
+
+    def _num_to_string(self, x, vmin, vmax):
+        return tidy(x)
+
+
+def plain_log(ax) -> None:
+    """Plain numbers on the log axes of ``ax`` ("0.5", "1", "2", "25,000"), also on axes that
+    span less than a decade, where the default labels only the (absent) powers of ten."""
+    for axis in (ax.xaxis, ax.yaxis):
+        if axis.get_scale() == "log":
+            axis.set_major_formatter(_TidyLogFormatter(labelOnlyBase=False))
+            axis.set_minor_formatter(_TidyLogFormatter(labelOnlyBase=False))
+
+
+def ticks_at(axis, values) -> None:
+    """Major ticks of ``axis`` (ax.xaxis, ax.yaxis) at ``values`` (the scanned L/R, say),
+    labelled with :func:`tidy`, and no minor labels."""
+    from matplotlib.ticker import FixedFormatter, FixedLocator, NullFormatter
+
+    v = np.unique(np.asarray(values, float))
+    axis.set_major_locator(FixedLocator(v))
+    axis.set_major_formatter(FixedFormatter([tidy(x) for x in v]))
+    axis.set_minor_formatter(NullFormatter())
+
+
+def series_style(k: int) -> dict:
+    """Marker style of the k-th curve of a panel: a different marker for each, odd ones open and
+    larger, so that curves on top of each other (seeds with equal energies) stay visible."""
+    return {"marker": MARKERS[k % len(MARKERS)], "ms": 7.5 if k % 2 else 4.5, "mfc": "none" if k % 2 else None,
+            "mew": 1.2}
+
+
+def legend(ax, **kw):
+    return ax.legend(fontsize=LEGEND_FONT, **kw)
+
+
+# ---- what a run's title says -------------------------------------------------------------------
+
+_PARAMS = (("R", "R"), ("length_ratio", "L/R"), ("l0", "$l_0$"), ("r_d", "$r_d$"))
+
+
+def defect_text(defects) -> str:
+    """"5-fold", "7-fold", "no defect" or "2 disclinations (q = +1, -1)" from the task attribute."""
+    d = json.loads(defects) if isinstance(defects, str) else defects
+    if d in ("5", "7"):
+        return f"{d}-fold"
+    if d == "none":
+        return "no defect"
+    return f"{len(d)} disclinations (q = {', '.join(f'{int(q):+d}' for _, _, q in d)})"
+
+
+def _stored(results: dict) -> dict:
+    return {n: t for n, t in results["tasks"].items() if len(t["gamma"])}
+
+
+def _protocol_text(results: dict) -> str:
+    """"sweep gamma down", "sweep gamma up", "gamma = 1,600" or "rigid filaments"."""
+    tasks = list(_stored(results).values())
+    if tasks and tasks[0]["attrs"].get("protocol", results["attrs"].get("protocol")) == "rigid":
+        return "rigid filaments"
+    g = next((t["gamma"] for t in tasks if len(np.unique(t["gamma"])) > 1), None)
+    if g is None:
+        return f"$\\gamma$ = {tidy(tasks[0]['gamma'][0])}" if tasks else ""
+    return f"sweep $\\gamma$ {'down' if g[-1] < g[0] else 'up'}"
+
+
+def bundle_labels(results: dict) -> tuple[str, dict[str, str]]:
+    """The bundle of a run as a title ("demo-5fold: 5-fold, R = 4, L/R = 2, l0 = 0.2, sweep gamma
+    down") and each task's label: the parameters that differ between the tasks, and the seed
+    mode n ("L/R = 2", "n = 1")."""
+    tasks = _stored(results)
+    attrs = [t["attrs"] for t in tasks.values()]
+    common, varying = [defect_text(attrs[0]["defects"])] if attrs else [], []
+    for key, label in _PARAMS:
+        values = {float(a[key]) for a in attrs}
+        if len(values) > 1:
+            varying.append((key, label))
+        elif values and not (key == "r_d" and values == {0.0}):
+            common.append(f"{label} = {tidy(values.pop())}")
+    seeds = {int(a["seed"]) for a in attrs}
+    labels = {}
     for name, t in tasks.items():
-        order = np.argsort(t["gamma"])
-        g = t["gamma"][order]
-        line, = ax_e.plot(g, t["E_total"][order], "o-", ms=3, label=f"E, {_label(name, t['attrs'])}")
-        ax_e.plot(g, t["E_coh"][order], "s--", ms=3, color=line.get_color(), alpha=0.6,
-                  label=f"$E_\\mathrm{{coh}}$, {_label(name, t['attrs'])}")
-        ax_t.plot(g, np.degrees(t["mean_tilt"][order]), "o-", ms=3, color=line.get_color(),
-                  label=_label(name, t["attrs"]))
-        bad = ~t["converged"]
-        if bad.any():
-            ax_t.plot(t["gamma"][bad], np.degrees(t["mean_tilt"][bad]), "o", mfc="none", mec="red", ms=8,
-                      label="not converged")
-    for ax in (ax_e, ax_t):
-        ax.set_xscale("log")
-        ax.set_xlabel(r"fil-vK number $\gamma$")
-        ax.legend(fontsize=7)
-    ax_e.set_ylabel(r"energy at the minimum ($\epsilon\,\Delta_0^2$ units)")
-    ax_t.set_ylabel(r"mean tilt $\langle\theta\rangle$ (degrees)")
-    fig.suptitle(results["attrs"].get("run_name", ""))
-    return _save(fig, out_dir, "energy_tilt_vs_gamma")
+        parts = [f"{label} = {tidy(t['attrs'][key])}" for key, label in varying]
+        if len(seeds) > 1 or not parts:
+            parts.append(f"n = {int(t['attrs']['seed'])}")
+        labels[name] = ", ".join(parts)
+    title = ", ".join(common + [_protocol_text(results)])
+    run = results["attrs"].get("run_name", "")
+    return (f"{run}: {title}" if run else title), labels
 
 
 def _sweep_tasks(results: dict) -> dict:
-    return {n: t for n, t in results["tasks"].items() if len(t["gamma"]) and np.isfinite(t["gamma"]).all()
+    return {n: t for n, t in _stored(results).items() if np.isfinite(t["gamma"]).all()
             and t["attrs"].get("protocol", results["attrs"].get("protocol")) == "sweep"}
 
 
-def _round_off(value: float, scale: float) -> float:
-    """0 for values that are zero to round-off against ``scale`` (a fit parameter at its bound)."""
-    return 0.0 if abs(value) < 1e-9 * abs(scale) else value
+# ---- figures -----------------------------------------------------------------------------------
+
+def energy_tilt_figure(results: dict) -> Figure | None:
+    """E_total, E_coh and E_bend (left) and <theta> (right) against gamma for every sweep task;
+    non-converged steps ringed in red."""
+    tasks = _sweep_tasks(results)
+    if not tasks:
+        return None
+    title, labels = bundle_labels(results)
+    fig = Figure(figsize=(10.5, 4.3), layout="constrained")
+    ax_e, ax_t = fig.subplots(1, 2)
+    handles = []
+    for k, (name, t) in enumerate(tasks.items()):
+        order = np.argsort(t["gamma"])
+        g = t["gamma"][order]
+        style = series_style(k)
+        line, = ax_e.plot(g, t["E_total"][order], "-", lw=1, **style)
+        colour = line.get_color()
+        ax_e.plot(g, t["E_coh"][order], "--", lw=1, color=colour, **style)
+        ax_e.plot(g, t["E_bend"][order], ":", lw=1.2, color=colour, **style)
+        ax_t.plot(g, np.degrees(t["mean_tilt"][order]), "-", lw=1, color=colour, **style)
+        handles.append(Line2D([], [], ls="-", color=colour, label=labels[name], **style))
+        bad = ~t["converged"].astype(bool)
+        for ax, y in ((ax_e, t["E_total"]), (ax_t, np.degrees(t["mean_tilt"]))):
+            if bad.any():
+                ax.plot(t["gamma"][bad], y[bad], "o", mfc="none", mec="red", ms=11, mew=1.2)
+    if any((~t["converged"].astype(bool)).any() for t in tasks.values()):
+        handles.append(Line2D([], [], ls="", marker="o", mfc="none", mec="red", ms=9, label="not converged"))
+    kinds = [Line2D([], [], ls=ls, color="k", lw=1.2, label=lab) for ls, lab in
+             (("-", "$E_\\mathrm{total}$"), ("--", "$E_\\mathrm{coh}$"), (":", "$E_\\mathrm{bend}$"))]
+    legend(ax_e, handles=handles + kinds, ncol=2)
+    legend(ax_t, handles=handles)
+    for ax in (ax_e, ax_t):
+        ax.set_xscale("log")
+        plain_log(ax)
+        ax.set_xlabel(r"fil-vK number $\gamma$", fontsize=FONT)
+    ax_e.set_ylabel(r"energy at the minimum ($\epsilon\,\Delta_0^2$)", fontsize=FONT)
+    ax_t.set_ylabel(r"mean tilt $\langle\theta\rangle$ (degrees)", fontsize=FONT)
+    fig.suptitle(title, fontsize=FONT + 1)
+    return fig
 
 
-def tilt_fit_notes(results: dict, analysis: dict) -> list[str]:
+def tilt_fits(results: dict) -> dict[str, dict]:
+    """The <theta>(gamma) fit record of each sweep task (:class:`lmpbundle.fits.TiltFit` as a dict,
+    or ``{"ok": False, "reason"}`` when there is no fit)."""
+    return {name: tilt_fit_record(t["gamma"], t["mean_tilt"]) for name, t in _sweep_tasks(results).items()}
+
+
+def tilt_fit_notes(results: dict, fits: dict) -> list[str]:
     """What the tilt-fit figure says of each sweep task without an ok fit: "n = 1: no reliable
-    fit (gamma_c = 949 +- 1.811e+04: ...)" or "no fit (reason)"."""
+    fit (gamma_c = 949 +- 1.811e+04: ...)" or "n = 1: no fit (reason)"."""
+    _, labels = bundle_labels(results)
     notes = []
-    for name, t in _sweep_tasks(results).items():
-        fit = json.loads(analysis.get(name, {}).get("attrs", {}).get("tilt_fit", '{"ok": false, "reason": "not analysed"}'))
+    for name in _sweep_tasks(results):
+        fit = fits.get(name, {"ok": False, "reason": "not fitted"})
         if not fit["ok"]:
-            notes.append(f"{_label(name, t['attrs'])}: no {'reliable ' if 'theta0' in fit else ''}fit ({fit['reason']})")
+            notes.append(f"{labels[name]}: no {'reliable ' if 'theta0' in fit else ''}fit ({fit['reason']})")
     return notes
 
 
-def plot_tilt_fit(results: dict, analysis: dict, out_dir: Path) -> list[Path]:
-    """<theta> vs gamma per seed mode n with the fit theta0 / sqrt(1 + zeta / (gamma - gamma_c));
-    tasks without a fit, or with one that is not ok, are named in the panel
+def tilt_fit_figure(results: dict, fits: dict) -> Figure | None:
+    """<theta> vs gamma per sweep task with the fit theta0 / sqrt(1 + zeta / (gamma - gamma_c));
+    a task without an ok fit says so in the legend and in a note in the panel
     (:func:`tilt_fit_notes`)."""
     tasks = _sweep_tasks(results)
     if not tasks:
-        return []
-    fig, ax = plt.subplots(figsize=(6, 4.2))
-    for name, t in tasks.items():
+        return None
+    title, labels = bundle_labels(results)
+    fig = Figure(figsize=(6.8, 4.8), layout="constrained")
+    ax = fig.subplots()
+    for k, (name, t) in enumerate(tasks.items()):
         order = np.argsort(t["gamma"])
         g, th = t["gamma"][order], np.degrees(t["mean_tilt"][order])
-        pts, = ax.plot(g, th, "o", ms=4, label=_label(name, t["attrs"]))
-        fit = json.loads(analysis.get(name, {}).get("attrs", {}).get("tilt_fit", "{}"))
-        if fit.get("ok"):
+        fit = fits.get(name, {"ok": False})
+        pts, = ax.plot(g, th, ls="", **series_style(k),
+                       label=labels[name] + ("" if fit["ok"] else (" (no reliable fit)" if "theta0" in fit else " (no fit)")))
+        if fit["ok"]:
             gg = np.geomspace(g.min(), g.max(), 300)
+            gc = 0.0 if abs(fit["gamma_c"]) < 1e-9 * g.max() else fit["gamma_c"]   # at its bound, to round-off
             ax.plot(gg, np.degrees(tilt_model(gg, fit["theta0"], fit["zeta"], fit["gamma_c"])), "-",
                     color=pts.get_color(), lw=1,
-                    label=(f"fit: $\\theta_0$ = {np.degrees(fit['theta0']):.3g}$\\pm${np.degrees(fit['theta0_err']):.2g}$^\\circ$, "
-                           f"$\\zeta$ = {fit['zeta']:.3g}$\\pm${fit['zeta_err']:.2g}, "
-                           f"$\\gamma_c$ = {_round_off(fit['gamma_c'], g.max()):.3g}$\\pm${fit['gamma_c_err']:.2g}"))
-    notes = tilt_fit_notes(results, analysis)
+                    label=(f"fit: $\\theta_0$ = {tidy(np.degrees(fit['theta0']))} $\\pm$ "
+                           f"{tidy(np.degrees(fit['theta0_err']), 2)}$^\\circ$, "
+                           f"$\\zeta$ = {tidy(fit['zeta'])} $\\pm$ {tidy(fit['zeta_err'], 2)}, "
+                           f"$\\gamma_c$ = {tidy(gc)} $\\pm$ {tidy(fit['gamma_c_err'], 2)}"))
+    notes = tilt_fit_notes(results, fits)
     if notes:
-        ax.text(0.02, 0.98, "\n".join(notes), transform=ax.transAxes, va="top", fontsize=7, color="firebrick",
-                wrap=True)
+        ax.text(0.02, 0.98, "\n".join(notes), transform=ax.transAxes, va="top", fontsize=LEGEND_FONT,
+                color="firebrick", wrap=True)
     ax.set_xscale("log")
-    ax.set_xlabel(r"fil-vK number $\gamma$")
-    ax.set_ylabel(r"mean tilt $\langle\theta\rangle$ (degrees)")
-    ax.legend(fontsize=6)
-    ax.set_title(results["attrs"].get("run_name", ""))
-    return _save(fig, out_dir, "tilt_fit")
+    plain_log(ax)
+    ax.set_xlabel(r"fil-vK number $\gamma$", fontsize=FONT)
+    ax.set_ylabel(r"mean tilt $\langle\theta\rangle$ (degrees)", fontsize=FONT)
+    legend(ax, loc="lower right")
+    ax.set_title(title, fontsize=FONT)
+    return fig
 
 
-def plot_tilt_profile(results: dict, analysis: dict, out_dir: Path) -> list[Path]:
-    """theta(r) of every filament, one panel per task, colour = gamma."""
-    names = [n for n in results["tasks"] if n in analysis and len(analysis[n]["step"])]
+def profile_steps(gamma: np.ndarray, count: int = PROFILE_GAMMAS) -> np.ndarray:
+    """Up to ``count`` steps whose gamma values spread evenly (in log gamma) over the task's,
+    both ends kept, in the order of the path."""
+    g = np.asarray(gamma, float)
+    if len(g) <= count:
+        return np.arange(len(g))
+    lg = np.log(np.where(g > 0, g, np.nan))
+    targets = np.linspace(np.nanmin(lg), np.nanmax(lg), count)
+    picks = {int(np.nanargmin(np.abs(lg - v))) for v in targets}
+    return np.array(sorted(picks))
+
+
+def tilt_profile_figure(results: dict, profiles: dict) -> Figure | None:
+    """theta(r) of every filament, one panel per task (same axes), at up to
+    :data:`PROFILE_GAMMAS` gamma values (:func:`profile_steps`), each with its own marker and
+    legend entry. ``profiles``: ``{task: (radius (S, N_f), theta (S, N_f) in rad)}``."""
+    names = [n for n in _stored(results) if n in profiles]
     if not names:
-        return []
-    fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 3.6), squeeze=False)
-    for ax, name in zip(axes[0], names):
-        a = analysis[name]
-        g = a["gamma"]
-        finite = np.isfinite(g) & (g > 0)
-        norm = matplotlib.colors.LogNorm(g[finite].min(), g[finite].max()) if finite.sum() > 1 and np.ptp(g[finite]) > 0 else None
-        for k in range(len(g)):
-            colour = plt.cm.viridis(norm(g[k])) if norm is not None else "tab:blue"
-            ax.plot(a["radius"][k], np.degrees(a["theta_r"][k]), ".", ms=3, color=colour)
-        if norm is not None:
-            fig.colorbar(plt.cm.ScalarMappable(norm=norm, cmap="viridis"), ax=ax, label=r"$\gamma$")
-        ax.set_xlabel(r"distance from the centreline $r$ ($\Delta_0$)")
-        ax.set_ylabel(r"filament tilt $\theta$ (degrees)")
-        ax.set_title(_label(name, results["tasks"][name]["attrs"]), fontsize=9)
-    return _save(fig, out_dir, "tilt_profile")
-
-
-def _triangulation(xy_layer: np.ndarray):
-    from .analysis import layer_triangulation
-
-    tri, _ = layer_triangulation(xy_layer)
-    return mtri.Triangulation(xy_layer[:, 0], xy_layer[:, 1], tri.simplices)
-
-
-def _symmetric_norm(values: np.ndarray):
-    v = values[np.isfinite(values)]
-    m = float(np.max(np.abs(v))) if len(v) else 1.0
-    return matplotlib.colors.Normalize(-m or -1.0, m or 1.0)
+        return None
+    title, labels = bundle_labels(results)
+    cols = min(len(names), 4)
+    rows = -(-len(names) // cols)
+    fig = Figure(figsize=(4.2 * cols, 3.7 * rows + 0.4), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(rows, cols, sharex=True, sharey=True, squeeze=False)).ravel()
+    cmap = colormaps["viridis"]
+    for ax, name in zip(axes, names):
+        g = results["tasks"][name]["gamma"]
+        r, theta = profiles[name]
+        picks = profile_steps(g)
+        finite = g[np.isfinite(g) & (g > 0)]
+        norm = LogNorm(finite.min(), finite.max()) if len(finite) and np.ptp(finite) > 0 else None
+        for k, s in enumerate(picks):
+            colour = cmap(0.9 * norm(g[s])) if norm is not None and g[s] > 0 else cmap(0.3)
+            label = f"$\\gamma$ = {tidy(g[s])}" if np.isfinite(g[s]) else f"step {s}"
+            ax.plot(r[s], np.degrees(theta[s]), ls="", color=colour, label=label, **series_style(k))
+        ax.set_title(labels[name], fontsize=FONT)
+        legend(ax, loc="upper left")
+        ax.set_xlabel(r"distance from the centreline $r$ ($\Delta_0$)", fontsize=FONT)
+        ax.set_ylabel(r"filament tilt $\theta$ (degrees)", fontsize=FONT)
+        ax.label_outer()
+    for ax in axes[len(names):]:
+        ax.set_visible(False)
+    fig.suptitle(f"tilt profile, {title}", fontsize=FONT + 1)
+    return fig
 
 
 def layers_at(heights, l0: float, n_layers: int) -> np.ndarray:
@@ -157,50 +311,67 @@ def layers_at(heights, l0: float, n_layers: int) -> np.ndarray:
     return np.unique(np.rint(z / l0).astype(int))
 
 
-def plot_maps(results: dict, analysis: dict, name: str, step: int, out_dir: Path, heights=None) -> list[Path]:
-    """Cross-section maps of one minimum: K_eff, double twist, splay at the analysis heights, or
-    at ``heights`` (z in Delta0, nearest layers; computed here from the stored positions)."""
-    t, a = results["tasks"][name], analysis[name]
-    xy = t["positions"][step]
-    l0 = float(t["attrs"]["l0"])
-    if heights is None:
-        layers = a["attrs"]["map_layers"]
-        maps = {k: a[k][step] for k in ("keff_maps", "double_twist_maps", "splay_maps")}
-    else:
-        layers = layers_at(heights, l0, xy.shape[1])
-        maps = layer_maps(xy, l0, layers)
-    rows = [("keff_maps", r"$K_\mathrm{eff}$ ($\Delta_0^{-2}$)", "RdBu_r"),
+def map_scale(values: np.ndarray, diverging: str, sequential: str = "viridis") -> tuple[Normalize, str]:
+    """Colour scale of a map: where the values (NaN ignored) change sign, ``diverging`` centred
+    on 0 out to the 98th percentile of |v|; where they keep one sign, ``sequential`` from the
+    2nd to the 98th percentile, so that a uniform-sign field shows its structure instead of one
+    saturated colour."""
+    v = np.asarray(values, float)
+    v = v[np.isfinite(v)]
+    if not len(v):
+        return Normalize(-1.0, 1.0), diverging
+    lo, hi = np.percentile(v, [2, 98])
+    if lo < 0 < hi:
+        m = float(np.percentile(np.abs(v), 98)) or 1.0
+        return Normalize(-m, m), diverging
+    if hi - lo <= 1e-12 * max(abs(lo), abs(hi), 1e-300):
+        lo, hi = lo - 0.5 * abs(lo or 1.0), hi + 0.5 * abs(hi or 1.0)
+    return Normalize(lo, hi), sequential
+
+
+MAP_ROWS = (("keff_maps", r"$K_\mathrm{eff}$ ($\Delta_0^{-2}$)", "RdBu_r"),
             ("double_twist_maps", r"double twist $\partial_x t_y - \partial_y t_x$ ($\Delta_0^{-1}$)", "PuOr_r"),
-            ("splay_maps", r"splay $\nabla\cdot t$ ($\Delta_0^{-1}$)", "BrBG")]
-    fig, axes = plt.subplots(len(rows), len(layers), figsize=(3.6 * len(layers) + 1, 3.2 * len(rows)), squeeze=False,
-                             layout="constrained")
-    for r, (key, label, cmap) in enumerate(rows):
+            ("splay_maps", r"splay $\nabla\cdot t$ ($\Delta_0^{-1}$)", "BrBG"))
+
+
+def maps_figure(results: dict, name: str, step: int, layers, maps: dict) -> Figure:
+    """Cross-section maps of one minimum: K_eff, double twist and splay (rows; one colour scale
+    per row, :func:`map_scale`) at ``layers`` (columns; the same axis limits everywhere).
+    ``maps``: :func:`lmpbundle.analysis.layer_maps` of that minimum."""
+    t = results["tasks"][name]
+    xy, l0 = t["positions"][step], float(t["attrs"]["l0"])
+    title, labels = bundle_labels(results)
+    fig = Figure(figsize=(3.5 * len(layers) + 1.6, 3.1 * len(MAP_ROWS) + 0.6), layout="constrained")
+    axes = fig.subplots(len(MAP_ROWS), len(layers), squeeze=False, sharex=True, sharey=True)
+    for r, (key, label, cmap) in enumerate(MAP_ROWS):
         values = maps[key]
-        norm = _symmetric_norm(values)
+        norm, cmap = map_scale(values, cmap)
         for c, n in enumerate(layers):
             ax = axes[r, c]
-            tr = _triangulation(xy[:, n])
+            tri, _ = an.layer_triangulation(xy[:, n])
             v = values[:, c]
-            pc = ax.tripcolor(tr, np.nan_to_num(v), shading="gouraud", cmap=cmap, norm=norm)
             bad = ~np.isfinite(v)
-            ax.plot(xy[bad, n, 0], xy[bad, n, 1], ".", color="0.6", ms=2)
+            tr = Triangulation(xy[:, n, 0], xy[:, n, 1], tri.simplices, mask=bad[tri.simplices].any(axis=1))
+            pc = ax.tripcolor(tr, np.where(bad, 0.0, v), shading="gouraud", cmap=cmap, norm=norm)
+            ax.plot(xy[bad, n, 0], xy[bad, n, 1], ".", color="0.5", ms=3)
             ax.set_aspect("equal")
-            ax.set_title(f"z = {n * l0:.3g} $\\Delta_0$ (layer {n})", fontsize=8)
-            ax.set_xlabel(r"$x$ ($\Delta_0$)")
-            ax.set_ylabel(r"$y$ ($\Delta_0$)")
-        fig.colorbar(pc, ax=axes[r].tolist(), label=label, shrink=0.9)
-    fig.suptitle(f"{_label(name, t['attrs'])}, $\\gamma$ = {t['gamma'][step]:.4g} (grey: boundary, K undefined)")
-    return _save(fig, out_dir, f"maps_{name}")
+            ax.set_title(f"z = {tidy(n * l0)} $\\Delta_0$ (layer {n})", fontsize=FONT)
+            ax.set_xlabel(r"$x$ ($\Delta_0$)", fontsize=FONT)
+            ax.set_ylabel(r"$y$ ($\Delta_0$)", fontsize=FONT)
+            ax.label_outer()
+        fig.colorbar(pc, ax=axes[r].tolist(), label=label, shrink=0.9, extend="both")
+    nc = "" if t["converged"][step] else ", not converged"
+    fig.suptitle(f"{title}\n{labels[name]}, step {step}, $\\gamma$ = {tidy(t['gamma'][step])}{nc} "
+                 f"(grey: boundary, K undefined)", fontsize=FONT + 1)
+    return fig
 
 
-def plot_bundle_3d(results: dict, name: str, step: int, out_dir: Path, trim: float = 0.0,
-                   highlight: int = 6, colour: str = "tilt") -> list[Path]:
+def bundle_3d_figure(results: dict, name: str, step: int, trim: float = 0.0, highlight: int = 6,
+                     colour: str = "tilt") -> Figure:
     """3D rendering of one minimum: filaments as lines coloured by segment tilt or by K_eff
     (``colour``; the mean of the segment's two vertices, grey where undefined), ``highlight``
     outer filaments drawn thick in black, ``trim`` (fraction of L) cut off each end."""
     from mpl_toolkits.mplot3d.art3d import Line3DCollection
-
-    from .analysis import layer_triangulation
 
     t = results["tasks"][name]
     xy, l0 = t["positions"][step], float(t["attrs"]["l0"])
@@ -211,12 +382,10 @@ def plot_bundle_3d(results: dict, name: str, step: int, out_dir: Path, trim: flo
     pts = np.concatenate([xy[:, keep], np.broadcast_to(z[None, :, None], xy[:, keep].shape[:2] + (1,))], axis=-1)
     segs = np.stack([pts[:, :-1], pts[:, 1:]], axis=2).reshape(-1, 2, 3)
     if colour == "keff":
-        from .analysis import keff
-
-        K = keff(xy, l0)[0][:, keep]
+        K = an.keff(xy, l0)[0][:, keep]
         values = (0.5 * (K[:, 1:] + K[:, :-1])).ravel()
-        lc = Line3DCollection(segs, cmap="RdBu_r", norm=_symmetric_norm(values), linewidths=0.6)
-        lc.cmap.set_bad("0.7")
+        norm, cmap = map_scale(values, "RdBu_r")
+        lc = Line3DCollection(segs, cmap=colormaps[cmap].with_extremes(bad="0.7"), norm=norm, linewidths=0.6)
         lc.set_array(np.ma.masked_invalid(values))
         label = r"$K_\mathrm{eff}$ ($\Delta_0^{-2}$)"
     else:
@@ -224,10 +393,10 @@ def plot_bundle_3d(results: dict, name: str, step: int, out_dir: Path, trim: flo
         lc = Line3DCollection(segs, cmap="viridis", linewidths=0.6)
         lc.set_array(values)
         label = r"segment tilt $\theta$ (degrees)"
-    fig = plt.figure(figsize=(6, 7))
+    fig = Figure(figsize=(6.2, 7))
     ax = fig.add_subplot(projection="3d")
     ax.add_collection(lc)
-    _, boundary = layer_triangulation(xy[:, nv // 2])
+    _, boundary = an.layer_triangulation(xy[:, nv // 2])
     outer = np.flatnonzero(boundary)
     for i in outer[np.linspace(0, len(outer) - 1, min(highlight, len(outer))).astype(int)] if highlight else []:
         ax.plot(*pts[i].T, color="k", lw=1.8)
@@ -236,59 +405,61 @@ def plot_bundle_3d(results: dict, name: str, step: int, out_dir: Path, trim: flo
     ax.set_ylim(lo[1], hi[1])
     ax.set_zlim(lo[2], hi[2])
     ax.set_box_aspect(hi - lo)
-    ax.set_xlabel(r"$x$ ($\Delta_0$)")
-    ax.set_ylabel(r"$y$ ($\Delta_0$)")
-    ax.set_zlabel(r"$z$ ($\Delta_0$)")
-    fig.colorbar(lc, ax=ax, shrink=0.6, label=label)
-    ax.set_title(f"{_label(name, t['attrs'])}, $\\gamma$ = {t['gamma'][step]:.4g}" + (f", ends trimmed {trim:.0%}" if cut else ""),
-                 fontsize=9)
-    return _save(fig, out_dir, f"bundle3d_{name}")
+    ax.set_xlabel(r"$x$ ($\Delta_0$)", fontsize=FONT)
+    ax.set_ylabel(r"$y$ ($\Delta_0$)", fontsize=FONT)
+    ax.set_zlabel(r"$z$ ($\Delta_0$)", fontsize=FONT)
+    fig.colorbar(lc, ax=ax, shrink=0.6, pad=0.12, label=label)
+    title, labels = bundle_labels(results)
+    ax.set_title(f"{title}\n{labels[name]}, step {step}, $\\gamma$ = {tidy(t['gamma'][step])}"
+                 + (f", ends trimmed {trim:.0%}" if cut else ""), fontsize=FONT)
+    return fig
 
 
-def plot_surface(results: dict, analysis: dict, name: str, step: int, out_dir: Path) -> list[Path]:
-    """The equivalent surface of the middle layer, coloured by its Gaussian curvature."""
-    from .analysis import layer_triangulation
-
-    t, a = results["tasks"][name], analysis[name]
-    layer = int(a["attrs"]["surface_layer"])
-    tri, _ = layer_triangulation(t["positions"][step][:, layer])
-    X = a["surface_vertices"][step]
-    K = a["surface_K"][step]
-    face_K = np.nanmean(np.where(np.isfinite(K), K, np.nan)[tri.simplices], axis=1)
-    fig = plt.figure(figsize=(6, 5))
+def surface_figure(results: dict, name: str, step: int, surface: dict) -> Figure:
+    """The equivalent surface of the middle layer of one minimum, coloured by its Gaussian
+    curvature. ``surface``: ``vertices`` (N, 3), ``faces`` (F, 3), ``K`` (N,), ``strain``,
+    ``converged``, ``layer``."""
+    t = results["tasks"][name]
+    X, K, faces = surface["vertices"], surface["K"], surface["faces"]
+    face_K = np.nanmean(np.where(np.isfinite(K), K, np.nan)[faces], axis=1)
+    norm, cmap = map_scale(face_K, "RdBu_r")
+    fig = Figure(figsize=(6.8, 5.2))
     ax = fig.add_subplot(projection="3d")
-    surf = ax.plot_trisurf(X[:, 0], X[:, 1], X[:, 2], triangles=tri.simplices, cmap="RdBu_r",
-                           norm=_symmetric_norm(face_K), linewidth=0.2, edgecolor="0.3")
+    surf = ax.plot_trisurf(X[:, 0], X[:, 1], X[:, 2], triangles=faces, cmap=cmap, norm=norm, linewidth=0.2,
+                           edgecolor="0.3")
     surf.set_array(np.nan_to_num(face_K))
     extent = np.ptp(X, axis=0)
     ax.set_box_aspect((extent[0], extent[1], max(extent[2], 0.3 * extent[:2].max())))
+    ax.zaxis.set_major_locator(MaxNLocator(3))
     for lab, f in zip("xyz", (ax.set_xlabel, ax.set_ylabel, ax.set_zlabel)):
-        f(f"${lab}$ ($\\Delta_0$)")
-    fig.colorbar(surf, ax=ax, shrink=0.6, label=r"Gaussian curvature $K$ ($\Delta_0^{-2}$)")
-    ok = "" if a["surface_converged"][step] else " (not fully relaxed)"
-    ax.set_title(f"equivalent surface, layer {layer}, {_label(name, t['attrs'])}, $\\gamma$ = {t['gamma'][step]:.4g}\n"
-                 f"rms strain {a['surface_strain'][step]:.1e}{ok}", fontsize=9)
-    return _save(fig, out_dir, f"surface_{name}")
+        f(f"${lab}$ ($\\Delta_0$)", fontsize=FONT)
+    fig.colorbar(surf, ax=ax, shrink=0.6, pad=0.16, label=r"Gaussian curvature $K$ ($\Delta_0^{-2}$)")
+    title, labels = bundle_labels(results)
+    ok = "" if surface["converged"] else " (not fully relaxed)"
+    ax.set_title(f"{title}\nequivalent surface of layer {surface['layer']}, {labels[name]}, step {step}, "
+                 f"$\\gamma$ = {tidy(t['gamma'][step])}\nrms strain {surface['strain']:.1e}{ok}", fontsize=FONT)
+    return fig
 
 
-def _scan(results: dict, analysis: dict, key: str) -> tuple[np.ndarray, list[str]] | None:
-    names = [n for n in results["tasks"] if n in analysis and len(analysis[n]["step"])]
+def _scan(results: dict, key: str) -> tuple[np.ndarray, list[str]] | None:
+    names = list(_stored(results))
     values = np.array([float(results["tasks"][n]["attrs"][key]) for n in names])
     return (values, names) if len(np.unique(values)) >= 2 else None
 
 
-def plot_length_scan(results: dict, analysis: dict, out_dir: Path) -> list[Path]:
+def length_scan_figure(results: dict, last: dict) -> Figure | None:
     """<theta> and <delta theta> of the last minimum of each task against L/R, with power-law
-    fits (the rigid-filament scan)."""
-    scan = _scan(results, analysis, "length_ratio")
+    fits (the rigid-filament scan). ``last``: ``{task: {"mean_dtheta": rad, ...}}``."""
+    scan = _scan(results, "length_ratio")
     if scan is None:
-        return []
+        return None
     x, names = scan
-    fig, ax = plt.subplots(figsize=(5.5, 4))
-    for key, label, marker in (("mean_tilt", r"$\langle\theta\rangle$", "o"),
-                               ("mean_dtheta", r"$\langle\delta\theta\rangle$", "s")):
-        y = np.degrees([analysis[n][key][-1] for n in names])
-        pts, = ax.plot(x, y, marker, label=label)
+    fig = Figure(figsize=(5.8, 4.3), layout="constrained")
+    ax = fig.subplots()
+    for k, (values, label) in enumerate((([results["tasks"][n]["mean_tilt"][-1] for n in names], r"$\langle\theta\rangle$"),
+                                         ([last[n]["mean_dtheta"] for n in names], r"$\langle\delta\theta\rangle$"))):
+        y = np.degrees(values)
+        pts, = ax.plot(x, y, ls="", label=label, **series_style(k))
         try:
             law = fit_power_law(x, y)
         except InputError:
@@ -298,93 +469,153 @@ def plot_length_scan(results: dict, analysis: dict, out_dir: Path) -> list[Path]
                 label=f"{label} $\\propto (L/R)^{{{law.exponent:.3f} \\pm {law.exponent_err:.2g}}}$")
     ax.set_xscale("log")
     ax.set_yscale("log")
-    for axis in (ax.xaxis, ax.yaxis):
-        axis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
-        axis.set_minor_formatter(matplotlib.ticker.NullFormatter())
-    ax.set_xlabel(r"aspect ratio $L/R$")
-    ax.set_ylabel("angle (degrees)")
-    ax.legend(fontsize=8)
-    ax.set_title(results["attrs"].get("run_name", ""))
-    return _save(fig, out_dir, "tilt_vs_length_ratio")
+    plain_log(ax)
+    ticks_at(ax.xaxis, x)
+    ax.set_xlabel(r"aspect ratio $L/R$", fontsize=FONT)
+    ax.set_ylabel("angle (degrees)", fontsize=FONT)
+    legend(ax)
+    ax.set_title(bundle_labels(results)[0], fontsize=FONT)
+    return fig
 
 
-def plot_offcentre_scan(results: dict, analysis: dict, out_dir: Path) -> list[Path]:
-    """Mean centreline curvature kappa_c of the last minimum of each task against r_d."""
-    scan = _scan(results, analysis, "r_d")
+def offcentre_scan_figure(results: dict, last: dict) -> Figure | None:
+    """Mean and largest centreline curvature kappa_c of the last minimum of each task against
+    r_d. ``last``: ``{task: {"kappa_c_mean", "kappa_c_max"}}`` (Delta0^-1)."""
+    scan = _scan(results, "r_d")
     if scan is None:
-        return []
+        return None
     x, names = scan
-    fig, ax = plt.subplots(figsize=(5.5, 4))
-    ax.plot(x, [analysis[n]["kappa_c_mean"][-1] for n in names], "o-", label=r"mean $\kappa_c$")
-    ax.plot(x, [analysis[n]["kappa_c_max"][-1] for n in names], "s--", label=r"max $\kappa_c$")
-    ax.set_xlabel(r"defect distance from the axis $r_d$ ($\Delta_0$)")
-    ax.set_ylabel(r"centreline curvature $\kappa_c$ ($\Delta_0^{-1}$)")
-    ax.legend(fontsize=8)
-    ax.set_title(results["attrs"].get("run_name", ""))
-    return _save(fig, out_dir, "curvature_vs_rd")
+    fig = Figure(figsize=(5.8, 4.3), layout="constrained")
+    ax = fig.subplots()
+    ax.plot(x, [last[n]["kappa_c_mean"] for n in names], "-", label=r"mean $\kappa_c$", **series_style(0))
+    ax.plot(x, [last[n]["kappa_c_max"] for n in names], "--", label=r"max $\kappa_c$", **series_style(1))
+    ax.set_xlabel(r"defect distance from the axis $r_d$ ($\Delta_0$)", fontsize=FONT)
+    ax.set_ylabel(r"centreline curvature $\kappa_c$ ($\Delta_0^{-1}$)", fontsize=FONT)
+    legend(ax)
+    ax.set_title(bundle_labels(results)[0], fontsize=FONT)
+    return fig
+
+
+# ---- a run directory ---------------------------------------------------------------------------
+
+def _surface(t: dict, step: int, stored: dict | None) -> dict:
+    """The middle layer's equivalent surface of step ``step``: the /analysis row if
+    ``lmpbundle analyze`` stored it, else relaxed here (:func:`lmpbundle.surface.equivalent_surface`)."""
+    from .surface import closed_triangles, equivalent_surface
+
+    xy, l0 = t["positions"][step], float(t["attrs"]["l0"])
+    mid = xy.shape[1] // 2
+    if stored is not None and "surface_vertices" in stored and step < len(stored["step"]) \
+            and int(stored["step"][step]) == step:
+        return {"vertices": stored["surface_vertices"][step], "K": stored["surface_K"][step],
+                "faces": closed_triangles(t["pairs"], len(xy)), "strain": float(stored["surface_strain"][step]),
+                "converged": bool(stored["surface_converged"][step]), "layer": mid}
+    T = an.vertex_tangents(xy[:, mid - 1:mid + 2], l0)[:, 1]
+    s = equivalent_surface(xy[:, mid], T, t["pairs"])
+    return {"vertices": s.vertices, "K": s.K, "faces": s.faces, "strain": s.strain, "converged": s.converged,
+            "layer": mid}
+
+
+def run_figures(results: dict, step: int = -1, trim: float = 0.0, highlight: int = 6, colour: str = "tilt",
+                heights=None, surfaces: bool = False, stored: dict | None = None) -> dict[str, Figure]:
+    """Every figure of a run's results (``read_results(..., positions=True)``) by file stem, all
+    computed in memory: tilt profiles, maps, scans and fits from the positions; the equivalent
+    surfaces only if ``surfaces``, from ``stored`` /analysis rows where there (``read_analysis``).
+    ``step``, ``heights``, ``trim``, ``highlight``, ``colour``: as :func:`plot_run`."""
+    tasks = _stored(results)
+    figures = {"energy_tilt_vs_gamma": energy_tilt_figure(results),
+               "tilt_fit": tilt_fit_figure(results, tilt_fits(results))}
+    profiles, last = {}, {}
+    for name, t in tasks.items():
+        l0 = float(t["attrs"]["l0"])
+        profiles[name] = tuple(np.array(v) for v in zip(*(an.tilt_profile(xy, l0) for xy in t["positions"])))
+        kappa = an.centreline_curvature(t["positions"][-1], l0)
+        last[name] = {"mean_dtheta": an.mean_dtheta(t["positions"][-1], l0), "kappa_c_mean": float(kappa.mean()),
+                      "kappa_c_max": float(kappa.max())}
+    figures["tilt_profile"] = tilt_profile_figure(results, profiles)
+    figures["tilt_vs_length_ratio"] = length_scan_figure(results, last)
+    figures["curvature_vs_rd"] = offcentre_scan_figure(results, last)
+    for name, t in tasks.items():
+        k = step % len(t["gamma"])
+        xy, l0 = t["positions"][k], float(t["attrs"]["l0"])
+        layers = an.map_layers(xy.shape[1]) if heights is None else layers_at(heights, l0, xy.shape[1])
+        figures[f"maps_{name}"] = maps_figure(results, name, k, layers, an.layer_maps(xy, l0, layers))
+        figures[f"bundle3d_{name}"] = bundle_3d_figure(results, name, k, trim=trim, highlight=highlight, colour=colour)
+        if surfaces:
+            surface = _surface(t, k, (stored or {}).get(name))
+            figures[f"surface_{name}"] = surface_figure(results, name, k, surface)
+    return {stem: fig for stem, fig in figures.items() if fig is not None}
 
 
 def plot_run(run_dir: str | Path, out_dir: str | Path | None = None, step: int = -1, trim: float = 0.0,
-             highlight: int = 6, colour: str = "tilt", heights=None, quiet: bool = True) -> list[Path]:
-    """Every figure of a run directory (analysing what is not analysed yet); returns the files.
+             highlight: int = 6, colour: str = "tilt", heights=None, surfaces: bool = False) -> list[Path]:
+    """Every figure of a run directory into ``out_dir`` (default RUN_DIR/figures); returns the
+    files. Reads results.h5 under the run directory's lock and writes nothing else.
     ``step``: which stored minimum of each task the maps, renderings and surfaces show (default
-    the last); ``heights``: map heights z (Delta0) instead of the analysis's; ``colour`` of
-    the renderings: "tilt" or "keff"."""
-    from .run_analysis import analyze_run, results_file
+    the last); ``heights``: map heights z (Delta0) instead of the quarter, middle and three
+    quarters; ``colour`` of the renderings: "tilt" or "keff"; ``surfaces``: also the equivalent
+    surfaces (the /analysis rows of ``lmpbundle analyze`` where stored, else relaxed here)."""
+    from .run_analysis import results_file
+    from .storage import read_analysis, read_results
+    from .sweep import RunDirectory
 
     run_dir = Path(run_dir)
     out_dir = Path(out_dir) if out_dir is not None else run_dir / "figures"
-    stored = {name: len(t["gamma"]) for name, t in read_results(results_file(run_dir))["tasks"].items()}
-    for name, n in stored.items():
-        require(n == 0 or -n <= step < n, "--step", step,
-                f"-{n} <= step < {n} (task {name} has {n} stored minima; -1: the last)")
-    analyze_run(run_dir, quiet=quiet)
-    results = read_results(run_dir, positions=True)
-    analysis = read_analysis(run_dir)
-    paths = plot_energy_tilt(results, out_dir) + plot_tilt_fit(results, analysis, out_dir)
-    paths += plot_tilt_profile(results, analysis, out_dir)
-    paths += plot_length_scan(results, analysis, out_dir) + plot_offcentre_scan(results, analysis, out_dir)
+    results_path = results_file(run_dir)
+    with RunDirectory(run_dir, None):
+        results = read_results(results_path, positions=True)
+        stored = read_analysis(results_path) if surfaces else {}
     for name, t in results["tasks"].items():
         n = len(t["gamma"])
-        if n == 0:
-            continue
-        k = step % n
-        paths += plot_maps(results, analysis, name, k, out_dir, heights=heights)
-        paths += plot_bundle_3d(results, name, k, out_dir, trim=trim, highlight=highlight, colour=colour)
-        paths += plot_surface(results, analysis, name, k, out_dir)
-    return paths
+        require(n == 0 or -n <= step < n, "--step", step,
+                f"-{n} <= step < {n} (task {name} has {n} stored minima; -1: the last)")
+    figures = run_figures(results, step=step, trim=trim, highlight=highlight, colour=colour, heights=heights,
+                          surfaces=surfaces, stored=stored)
+    return [p for stem, fig in figures.items() for p in save(fig, out_dir, stem)]
 
 
-def plot_stability_map(curves: list, path: str | Path) -> list[Path]:
-    """gamma_c(kR) of both defects for each mode, the unstable region (gamma > gamma_c) shaded.
-    ``curves``: :class:`lmpbundle.continuum.StabilityCurve` objects; writes PATH (and its PDF
-    or PNG twin)."""
-    path = Path(path)
+def stability_figure(curves: list) -> Figure:
+    """gamma_c(kR) of both defects for each mode (same axes), the unstable region (gamma >
+    gamma_c) shaded; a defect with no instability in a mode is named in the panel, not in its
+    legend. ``curves``: :class:`lmpbundle.continuum.StabilityCurve` objects."""
     modes = sorted({c.mode for c in curves}, key=["splay", "torsion"].index)
-    fig, axes = plt.subplots(1, len(modes), figsize=(5 * len(modes), 4), squeeze=False)
+    fig = Figure(figsize=(5.2 * len(modes), 4.2), layout="constrained")
+    axes = fig.subplots(1, len(modes), squeeze=False, sharex=True, sharey=True)[0]
     colours = {"5": "tab:blue", "7": "tab:red"}
-    for ax, mode in zip(axes[0], modes):
-        top = max([np.nanmax(c.gamma_c) for c in curves if c.mode == mode and np.isfinite(c.gamma_c).any()],
-                  default=1.0) * 3
+    finite = [c.gamma_c[np.isfinite(c.gamma_c)] for c in curves if np.isfinite(c.gamma_c).any()]
+    top = max((g.max() for g in finite), default=1.0) * 3
+    bottom = min((g.min() for g in finite), default=top / 30) / 3
+    for ax, mode in zip(axes, modes):
+        stable = []
         for c in (c for c in curves if c.mode == mode):
             g = c.gamma_c
-            label = f"{c.defect}-fold (s = {'+' if c.defect == '5' else '-'}$\\pi/3$)"
-            ax.plot(c.kR, g, color=colours.get(c.defect, "k"), label=label)
-            ax.fill_between(c.kR, np.where(np.isfinite(g), g, top), top, where=np.isfinite(g),
-                            color=colours.get(c.defect, "k"), alpha=0.15)
+            name = f"{c.defect}-fold (s = {'+' if c.defect == '5' else '-'}$\\pi/3$)"
+            if not np.isfinite(g).any():
+                stable.append(name)
+                continue
+            colour = colours.get(c.defect, "k")
+            ax.plot(c.kR, g, color=colour, label=name)
+            ax.fill_between(c.kR, np.where(np.isfinite(g), g, top), top, where=np.isfinite(g), color=colour,
+                            alpha=0.15)
             if c.minimum is not None:
-                ax.plot(*c.minimum, "o", color=colours.get(c.defect, "k"))
+                ax.plot(*c.minimum, "o", color=colour)
+        if stable:
+            ax.text(0.03, 0.03, "\n".join(f"{s}: stable at every kR" for s in stable), transform=ax.transAxes,
+                    fontsize=LEGEND_FONT, va="bottom")
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlim(min(c.kR[0] for c in curves), max(c.kR[-1] for c in curves))
-        ax.set_ylim(top=top)
-        ax.set_xlabel(r"wavenumber $kR$")
-        ax.set_ylabel(r"critical fil-vK number $\gamma_c$")
-        ax.set_title(f"{mode} mode, $\\nu$ = {curves[0].nu:.3g} (shaded: unstable)")
-        ax.legend(fontsize=8)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    paths = [path] + [path.with_suffix(s) for s in (".png", ".pdf") if s != path.suffix]
-    for p in paths:
-        fig.savefig(p, dpi=150, bbox_inches="tight")
-    plt.close(fig)
-    return paths
+        ax.set_ylim(bottom, top)
+        ax.set_xlabel(r"wavenumber $kR$", fontsize=FONT)
+        ax.set_ylabel(r"critical fil-vK number $\gamma_c$", fontsize=FONT)
+        ax.label_outer()
+        ax.set_title(f"{mode} mode, $\\nu$ = {tidy(curves[0].nu)} (shaded: unstable)", fontsize=FONT)
+        if ax.get_lines():
+            legend(ax, loc="upper left")
+    return fig
+
+
+def plot_stability_map(curves: list, path: str | Path) -> list[Path]:
+    """:func:`stability_figure` written to PATH and its PDF or PNG twin."""
+    path = Path(path)
+    return write(stability_figure(curves), [path] + [path.with_suffix(s) for s in (".png", ".pdf") if s != path.suffix])

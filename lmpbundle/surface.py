@@ -18,9 +18,12 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import least_squares
 from scipy.sparse import csr_matrix
+from scipy.spatial import cKDTree
 
 from .analysis import angle_deficit_curvature, contact_lengths
 from .crosssection import boundary_mask
+
+CONTACT_MAX = 1.45   # Delta0: relaxed neighbours touch at ~1, next-nearest filaments sit at ~sqrt(3)
 
 
 @dataclass(frozen=True)
@@ -62,6 +65,14 @@ def contact_mesh(points: np.ndarray, tangents3d: np.ndarray,
     edges = np.sort(np.asarray(pairs), axis=1)
     lengths = contact_lengths(points, tangents3d, edges[:, 0], edges[:, 1])
     return closed_triangles(edges, len(points)), edges, lengths, boundary_mask(edges, len(points))
+
+
+def relaxed_faces(vertices: np.ndarray, max_length: float = CONTACT_MAX) -> np.ndarray:
+    """The faces of a relaxed surface from its vertices (N, 3) alone, where the neighbour pairs
+    are not at hand: the triangles closed by the pairs at most ``max_length`` (Delta0) apart (a
+    relaxed surface's edges have their contact lengths, ~1)."""
+    pairs = cKDTree(vertices).query_pairs(max_length, output_type="ndarray")
+    return closed_triangles(pairs, len(vertices))
 
 
 def _stretch(x: np.ndarray, edges: np.ndarray, d: np.ndarray) -> np.ndarray:

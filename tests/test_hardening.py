@@ -304,10 +304,7 @@ def test_an_unreliable_tilt_fit_is_not_ok_and_the_figure_says_so(tiny_run):
     assert not fit.ok and "exceeds" in fit.reason
     # a clean onset is ok
     assert fit_tilt(np.geomspace(50, 5e4, 30), tilt_model(np.geomspace(50, 5e4, 30), 0.35, 800.0, 300.0)).ok
-    analyze_run(tiny_run, quiet=True)
-    storage.set_analysis_attrs(tiny_run / "results.h5", "n1", {"tilt_fit": json.dumps(fit.as_dict())})
-    res, ana = storage.read_results(tiny_run), storage.read_analysis(tiny_run)
-    notes = tilt_fit_notes(res, ana)
+    notes = tilt_fit_notes(storage.read_results(tiny_run), {"n1": fit.as_dict()})
     assert len(notes) == 1 and notes[0].startswith("n = 1: no reliable fit") and "exceeds" in notes[0]
 
 

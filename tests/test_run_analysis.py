@@ -156,13 +156,13 @@ def test_plot_run_draws_every_figure(sweep_run, rigid_run, tmp_path):
                                        "surface_n1"]),
                           (rigid_run, ["tilt_vs_length_ratio", "tilt_profile", "maps_LR1-n0", "surface_LR3-n0"])):
         proc = subprocess.run([sys.executable, "-c", "from lmpbundle.cli import main; main()", "plot", str(run),
-                               "--quiet", "--trim", "0.1"], capture_output=True, text=True)
+                               "--surfaces", "--trim", "0.1"], capture_output=True, text=True)
         assert proc.returncode == 0, proc.stderr
         for stem in expected:
             for suffix in (".png", ".pdf"):
                 assert (run / "figures" / f"{stem}{suffix}").stat().st_size > 1000
     chosen = subprocess.run([sys.executable, "-c", "from lmpbundle.cli import main; main()", "plot", str(sweep_run),
-                             "--quiet", "--heights", "0.5,2.5", "--colour", "keff", "--out", str(tmp_path / "f")],
+                             "--heights", "0.5,2.5", "--colour", "keff", "--out", str(tmp_path / "f")],
                             capture_output=True, text=True)
     assert chosen.returncode == 0, chosen.stderr
     assert (tmp_path / "f" / "maps_n0.png").stat().st_size > 1000
@@ -170,3 +170,154 @@ def test_plot_run_draws_every_figure(sweep_run, rigid_run, tmp_path):
         bad = subprocess.run([sys.executable, "-c", "from lmpbundle.cli import main; main()", "plot", str(sweep_run),
                               *args], capture_output=True, text=True)
         assert bad.returncode == 2 and all(w in bad.stderr for w in words), bad.stderr
+
+
+# ---- plot: read-only, surfaces on request, what the figures say --------------------------------
+
+def _cli_plot(run, *args):
+    return subprocess.run([sys.executable, "-c", "from lmpbundle.cli import main; main()", "plot", str(run), *args],
+                          capture_output=True, text=True)
+
+
+def test_plot_leaves_results_h5_alone_and_draws_surfaces_only_when_asked(sweep_run, tmp_path):
+    import hashlib
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(sweep_run, run, ignore=shutil.ignore_patterns("analysis", "figures"))
+    with h5py.File(run / "results.h5", "a") as f:                 # a run nobody analysed
+        f.pop("analysis", None)
+    h5 = run / "results.h5"
+    before = (hashlib.sha256(h5.read_bytes()).hexdigest(), h5.stat().st_mtime_ns)
+    proc = _cli_plot(run)
+    assert proc.returncode == 0, proc.stderr
+    figures = {p.name for p in (run / "figures").iterdir()}
+    assert {"energy_tilt_vs_gamma.png", "tilt_fit.png", "tilt_profile.png", "maps_n1.png", "bundle3d_n0.pdf"} <= figures
+    assert not any(n.startswith("surface_") for n in figures) and not (run / "analysis").exists()
+    assert (hashlib.sha256(h5.read_bytes()).hexdigest(), h5.stat().st_mtime_ns) == before
+    proc = _cli_plot(run, "--surfaces", "--out", str(tmp_path / "f"))
+    assert proc.returncode == 0, proc.stderr
+    for name in ("n0", "n1"):
+        assert (tmp_path / "f" / f"surface_{name}.png").stat().st_size > 10_000
+    assert (hashlib.sha256(h5.read_bytes()).hexdigest(), h5.stat().st_mtime_ns) == before
+    assert not (run / "analysis").exists()
+
+
+def test_importing_the_figure_modules_selects_no_backend():
+    code = ("import sys, matplotlib; matplotlib.use('svg'); import lmpbundle.plots, lmpbundle.paper_figures; "
+            "print(matplotlib.get_backend(), 'matplotlib.pyplot' in sys.modules)")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split() == ["svg", "False"]
+
+
+def _texts(fig):
+    from matplotlib.text import Text
+
+    return [t for t in fig.findobj(Text) if t.get_text() and t.get_visible()]
+
+
+def test_every_figure_names_its_bundle_with_legible_text(sweep_run, rigid_run):
+    from lmpbundle.plots import run_figures
+
+    for run, words in ((sweep_run, ["tiny-sweep", "5-fold", "R = 2.5", "L/R = 2", "$l_0$ = 0.25", "sweep $\\gamma$ down"]),
+                       (rigid_run, ["tiny-rigid", "5-fold", "R = 2.5", "$l_0$ = 0.25", "rigid filaments"])):
+        figures = run_figures(read_results(run, positions=True), surfaces=True)
+        for stem, fig in figures.items():
+            texts = _texts(fig)
+            small = [(t.get_text(), t.get_fontsize()) for t in texts if t.get_fontsize() < 8]
+            assert small == [], (stem, small)
+            titles = " ".join(t.get_text() for t in texts)
+            assert all(w in titles for w in words), (stem, words)
+    energy = run_figures(read_results(sweep_run, positions=True))["energy_tilt_vs_gamma"]
+    assert {"$E_\\mathrm{total}$", "$E_\\mathrm{coh}$", "$E_\\mathrm{bend}$"} <= {t.get_text() for t in _texts(energy)}
+
+
+def test_equal_seed_curves_keep_distinguishable_markers(sweep_run):
+    from lmpbundle.plots import energy_tilt_figure
+
+    res = read_results(sweep_run, positions=False)
+    t0 = res["tasks"]["n0"]
+    res["tasks"]["n1"] = {**t0, "attrs": {**t0["attrs"], "seed": 1}}      # a second seed on the same branch
+    fig = energy_tilt_figure(res)
+    expected = t0["E_total"][np.argsort(t0["gamma"])]
+    total = [ln for ln in fig.axes[0].get_lines() if np.array_equal(ln.get_ydata(), expected)]
+    assert len(total) == 2
+    a, b = total
+    assert a.get_marker() != b.get_marker()
+    assert (a.get_markerfacecolor() == "none") != (b.get_markerfacecolor() == "none")
+    assert abs(a.get_markersize() - b.get_markersize()) >= 2                  # the open one rings the filled one
+
+
+def test_tilt_fit_figure_says_when_there_is_no_fit(sweep_run):
+    from lmpbundle.plots import tilt_fit_figure, tilt_fits
+
+    res = read_results(sweep_run)
+    for t in res["tasks"].values():                                       # three points: too few to fit
+        for k in ("gamma", "mean_tilt", "converged", "E_total", "E_coh", "E_bend"):
+            t[k] = t[k][:3]
+    fits = tilt_fits(res)
+    assert not any(f["ok"] for f in fits.values())
+    texts = " ".join(t.get_text() for t in _texts(tilt_fit_figure(res, fits)))
+    assert "n = 0: no fit (tilt fit needs >= 4 points" in texts and "n = 1 (no fit)" in texts
+
+
+def test_maps_show_one_signed_fields_on_their_own_range_with_shared_axes(sweep_run):
+    from lmpbundle.plots import MAP_ROWS, maps_figure
+
+    res = read_results(sweep_run, positions=True)
+    t = res["tasks"]["n0"]
+    xy, l0 = t["positions"][-1], t["attrs"]["l0"]
+    layers = an.map_layers(xy.shape[1])
+    maps = an.layer_maps(xy, l0, layers)
+    fig = maps_figure(res, "n0", len(t["gamma"]) - 1, layers, maps)
+    panels = [ax for ax in fig.axes if ax.collections and ax.get_label() != "<colorbar>"]
+    assert len(panels) == len(MAP_ROWS) * len(layers)
+    assert len({ax.get_xlim() for ax in panels}) == 1 and len({ax.get_ylim() for ax in panels}) == 1
+    dtw = maps["double_twist_maps"]
+    assert (dtw > 0).all()                                                 # the twist seed's uniform handedness
+    norm = panels[len(layers)].collections[0].norm                          # the double-twist row
+    assert norm.vmin > 0 and norm.vmax <= dtw.max()                         # its range, not -max .. max
+    assert (dtw.max() - dtw.min()) / (norm.vmax - norm.vmin) > 0.9
+
+
+def test_tilt_profile_has_a_few_gamma_values_with_markers_and_shared_axes(sweep_run):
+    from lmpbundle.plots import PROFILE_GAMMAS, tilt_profile_figure
+
+    res = read_results(sweep_run, positions=True)
+    profiles = {n: tuple(np.array(v) for v in zip(*(an.tilt_profile(xy, t["attrs"]["l0"]) for xy in t["positions"])))
+                for n, t in res["tasks"].items()}
+    fig = tilt_profile_figure(res, profiles)
+    panels = [ax for ax in fig.axes if ax.get_visible() and ax.get_lines()]
+    assert len(panels) == 2 and panels[0].get_ylim() == panels[1].get_ylim()
+    for ax in panels:
+        labels = [t.get_text() for t in ax.get_legend().get_texts()]
+        assert 2 <= len(labels) <= PROFILE_GAMMAS and all(s.startswith("$\\gamma$ = ") for s in labels)
+        assert len({ln.get_marker() for ln in ax.get_lines()}) == len(labels)
+        assert min(ln.get_markersize() for ln in ax.get_lines()) >= 4
+
+
+def test_surface_z_labels_clear_the_colour_bar(sweep_run):
+    from lmpbundle.plots import run_figures
+
+    fig = run_figures(read_results(sweep_run, positions=True), surfaces=True)["surface_n1"]
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    renderer = canvas.get_renderer()
+    ax3d, cbar = fig.axes
+    z = ax3d.zaxis.get_tightbbox(renderer)
+    assert z.x1 < cbar.get_tightbbox(renderer).x0
+
+
+def test_stability_map_lists_only_curves_it_draws_on_shared_axes():
+    from lmpbundle.continuum import stability_curve
+    from lmpbundle.plots import stability_figure
+
+    fig = stability_figure([stability_curve(m, d, points=8) for m in ("splay", "torsion") for d in ("5", "7")])
+    splay, torsion = fig.axes
+    assert [t.get_text() for t in splay.get_legend().get_texts()] == ["7-fold (s = -$\\pi/3$)"]
+    assert any("5-fold" in t.get_text() and "stable at every kR" in t.get_text() for t in splay.texts)
+    assert len(torsion.get_legend().get_texts()) == 2
+    assert splay.get_ylim() == torsion.get_ylim()
