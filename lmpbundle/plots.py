@@ -153,9 +153,17 @@ def bundle_labels(results: dict) -> tuple[str, dict[str, str]]:
     return (f"{run}: {title}" if run else title), labels
 
 
+def _gamma_text(t: dict, step: int) -> str:
+    """", gamma = 1,600" for a step of a sweep; nothing for rigid filaments (gamma = 0, B = inf)."""
+    return "" if t["attrs"].get("protocol") == "rigid" else f", $\\gamma$ = {tidy(t['gamma'][step])}"
+
+
 def _sweep_tasks(results: dict) -> dict:
-    return {n: t for n, t in _stored(results).items() if np.isfinite(t["gamma"]).all()
-            and t["attrs"].get("protocol", results["attrs"].get("protocol")) == "sweep"}
+    """The sweep tasks, if any of them visits more than one gamma (else nothing is drawn
+    against gamma: a scan at one gamma has its own figures)."""
+    tasks = {n: t for n, t in _stored(results).items() if np.isfinite(t["gamma"]).all()
+             and t["attrs"].get("protocol", results["attrs"].get("protocol")) == "sweep"}
+    return tasks if any(len(np.unique(t["gamma"])) > 1 for t in tasks.values()) else {}
 
 
 # ---- figures -----------------------------------------------------------------------------------
@@ -361,7 +369,7 @@ def maps_figure(results: dict, name: str, step: int, layers, maps: dict) -> Figu
             ax.label_outer()
         fig.colorbar(pc, ax=axes[r].tolist(), label=label, shrink=0.9, extend="both")
     nc = "" if t["converged"][step] else ", not converged"
-    fig.suptitle(f"{title}\n{labels[name]}, step {step}, $\\gamma$ = {tidy(t['gamma'][step])}{nc} "
+    fig.suptitle(f"{title}\n{labels[name]}, step {step}{_gamma_text(t, step)}{nc} "
                  f"(grey: boundary, K undefined)", fontsize=FONT + 1)
     return fig
 
@@ -410,7 +418,7 @@ def bundle_3d_figure(results: dict, name: str, step: int, trim: float = 0.0, hig
     ax.set_zlabel(r"$z$ ($\Delta_0$)", fontsize=FONT)
     fig.colorbar(lc, ax=ax, shrink=0.6, pad=0.12, label=label)
     title, labels = bundle_labels(results)
-    ax.set_title(f"{title}\n{labels[name]}, step {step}, $\\gamma$ = {tidy(t['gamma'][step])}"
+    ax.set_title(f"{title}\n{labels[name]}, step {step}{_gamma_text(t, step)}"
                  + (f", ends trimmed {trim:.0%}" if cut else ""), fontsize=FONT)
     return fig
 
@@ -436,8 +444,8 @@ def surface_figure(results: dict, name: str, step: int, surface: dict) -> Figure
     fig.colorbar(surf, ax=ax, shrink=0.6, pad=0.16, label=r"Gaussian curvature $K$ ($\Delta_0^{-2}$)")
     title, labels = bundle_labels(results)
     ok = "" if surface["converged"] else " (not fully relaxed)"
-    ax.set_title(f"{title}\nequivalent surface of layer {surface['layer']}, {labels[name]}, step {step}, "
-                 f"$\\gamma$ = {tidy(t['gamma'][step])}\nrms strain {surface['strain']:.1e}{ok}", fontsize=FONT)
+    ax.set_title(f"{title}\nequivalent surface of layer {surface['layer']}, {labels[name]}, step {step}"
+                 f"{_gamma_text(t, step)}\nrms strain {surface['strain']:.1e}{ok}", fontsize=FONT)
     return fig
 
 
