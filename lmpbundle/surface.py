@@ -123,5 +123,5 @@ def write_mesh(surface: Surface, path: str | Path) -> Path:
 
     path = Path(path)
     point_data = {"K_eff": np.nan_to_num(surface.K, nan=0.0)} if path.suffix == ".ply" else {}
-    meshio.write(path, meshio.Mesh(surface.vertices, [("triangle", surface.faces)], point_data=point_data))
+    meshio.write(path, meshio.Mesh(surface.vertices, [("triangle", surface.faces.astype(np.int32))], point_data=point_data))
     return path
