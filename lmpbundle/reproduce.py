@@ -34,7 +34,8 @@ from . import analysis as an
 from .config import RunConfig, parse_config
 from .continuum import gamma_c as continuum_gamma_c
 from .errors import InputError, require
-from .fits import fit_power_law, fit_tilt
+from .fits import fit_power_law, tilt_fit_record
+from .plugin import templates_directory
 from .model import metastable_previous
 from .plugin import templates_directory
 from .storage import read_results
@@ -165,7 +166,7 @@ def compact_run(figure: str, size: str, run_dir: Path, out_file: Path) -> Path:
         r, theta = an.tilt_profile(first, l0)
         mid = nv // 2
         T = an.vertex_tangents(first[:, mid - 1:mid + 2], l0)[:, 1]
-        surf = equivalent_surface(first[:, mid], T)
+        surf = equivalent_surface(first[:, mid], T, t["pairs"])
         K_mid, _ = an.layer_keff(first[:, mid], T)          # the middle layer only, same tangents
         g.update(radius_first=r.astype(np.float32), theta_r_first=theta.astype(np.float32),
                  mid_layer_first=first[:, mid].astype(np.float32),
@@ -217,13 +218,6 @@ def gamma_star(task: dict) -> float | None:
     return float(np.min(task["gamma"][:k])) if k else None
 
 
-def _fit_dict(gamma, theta) -> dict:
-    try:
-        return {"ok": True, **fit_tilt(gamma, theta).as_dict()}
-    except InputError as exc:
-        return {"ok": False, "reason": str(exc)}
-
-
 def fivefold_analysis(data: dict) -> dict:
     """Branch ranking, reversals, fits, gamma*(n) and the continuum gamma_c(k_n) of a 5-fold run."""
     seeds = _by_seed(data)
@@ -235,7 +229,7 @@ def fivefold_analysis(data: dict) -> dict:
     out["gamma"] = seeds[out["seeds"][0]]["gamma"][:steps]
     out["n0_lowest"] = (np.abs(E[0] - lowest) <= _RTOL_ENERGY * np.abs(lowest)) if 0 in seeds else None
     # each branch's tilt is fitted where it still is that branch (its n reversals)
-    out["fits"] = {n: _fit_dict(t["gamma"][:branch_steps(t)], t["mean_tilt"][:branch_steps(t)])
+    out["fits"] = {n: tilt_fit_record(t["gamma"][:branch_steps(t)], t["mean_tilt"][:branch_steps(t)])
                    for n, t in seeds.items()}
     out["gamma_star"] = {n: gamma_star(t) for n, t in seeds.items()}
     LR = seeds[out["seeds"][0]]["attrs"]["length_ratio"]

@@ -29,7 +29,7 @@ from rich.progress import (
 from . import analysis as an
 from . import storage
 from .errors import InputError
-from .fits import fit_tilt
+from .fits import tilt_fit_record
 from .surface import Surface, equivalent_surface, write_mesh
 from .sweep import RunDirectory
 
@@ -49,25 +49,17 @@ def _positions(results: Path, task: str, k: int) -> tuple[np.ndarray, dict]:
         return g["positions"][k], {"gamma": float(g["gamma"][k]), "converged": bool(g["converged"][k])}
 
 
-def step_record(xy: np.ndarray, l0: float, layers: np.ndarray) -> tuple[dict, Surface]:
-    """The /analysis row of one minimum and its middle-layer equivalent surface."""
+def step_record(xy: np.ndarray, l0: float, layers: np.ndarray, pairs: np.ndarray) -> tuple[dict, Surface]:
+    """The /analysis row of one minimum (neighbour ``pairs`` (P, 2), 0-based) and its middle-layer
+    equivalent surface."""
     obs = an.observables(xy, l0, layers)
     mid = xy.shape[1] // 2
     T = an.vertex_tangents(xy[:, mid - 1:mid + 2], l0)[:, 1]
-    surf = equivalent_surface(xy[:, mid], T)
+    surf = equivalent_surface(xy[:, mid], T, pairs)
     rec = {k: v for k, v in obs.items() if k != "map_layers"}
     rec.update(surface_vertices=surf.vertices, surface_K=surf.K, surface_strain=surf.strain,
                surface_converged=surf.converged)
     return rec, surf
-
-
-def _fit(gamma: np.ndarray, theta: np.ndarray) -> dict:
-    """The tilt fit's record: its parameters, errors and verdict (``ok``, ``reason``), or only
-    ``ok = False`` and the reason when there is no fit."""
-    try:
-        return fit_tilt(gamma, theta).as_dict()
-    except InputError as exc:
-        return {"ok": False, "reason": str(exc)}
 
 
 def results_file(root: str | Path) -> Path:
@@ -122,7 +114,7 @@ def analyze_run(root: str | Path, quiet: bool = False) -> AnalysisSummary:
                 )
                 for k in range(done, n):
                     xy, meta = _positions(results, name, k)
-                    rec, surf = step_record(xy, l0, layers)
+                    rec, surf = step_record(xy, l0, layers, res["tasks"][name]["pairs"])
                     write_mesh(surf, out_dir / f"surface_{k:04d}.ply")
                     rec = {"step": k, "gamma": meta["gamma"], "converged": meta["converged"], **rec}
                     storage.append_analysis(results, name, k, rec)
@@ -132,6 +124,6 @@ def analyze_run(root: str | Path, quiet: bool = False) -> AnalysisSummary:
         for name, t in res["tasks"].items():
             if t["attrs"].get("protocol", res["attrs"].get("protocol")) != "sweep" or len(t["gamma"]) == 0:
                 continue
-            fits[name] = _fit(t["gamma"], t["mean_tilt"])
+            fits[name] = tilt_fit_record(t["gamma"], t["mean_tilt"])
             storage.set_analysis_attrs(results, name, {"tilt_fit": json.dumps(fits[name])})
     return AnalysisSummary(root, count, fits)
