@@ -31,7 +31,8 @@ using namespace LAMMPS_NS;
 
 namespace {
 
-using PairReal = double;    // storage of the L-BFGS pairs
+using PairReal = float;    // storage of the L-BFGS pairs (the direction need not be exact)
+constexpr size_t kChunk = 2048;    // vector entries per chunk of the fused passes (L1-resident)
 constexpr double kEpsEnergy = 1e-8;    // LAMMPS's EPS_ENERGY in the energy tolerance
 constexpr double kC1 = 1e-4, kC2 = 0.9;    // strong Wolfe conditions
 constexpr int kWolfeSteps = 20, kZoomSteps = 10, kHalvings = 30;
@@ -207,10 +208,11 @@ class Lbfgs : protected Pointers {
   // positions, gradient, P^-1 gradient at the current point; the trial point; the direction
   std::vector<double> x, g, pg, xt, gt, pgt, dir;
   double E = 0.0, Et = 0.0;
-  // the stored pairs (float32): s, y and z = P^-1 y, their Gram matrices SY[i][j] = s_i.y_j and
-  // YZ[i][j] = y_i.z_j, rho_i = 1 / s_i.y_i
+  // the stored pairs (float32, a ring of memory + 1 slots): s, y and z = P^-1 y, their Gram
+  // matrices SY[i][j] = s_i.y_j and YZ[i][j] = y_i.z_j, rho_i = 1 / s_i.y_i, and at the current
+  // point a_i = s_i.g, b_i = y_i.P^-1 g
   std::vector<std::vector<PairReal>> S, Y, Z;
-  std::vector<double> SY, YZ, rho;
+  std::vector<double> SY, YZ, rho, a, b;
   int stored = 0, newest = -1;
 
   void setup_blocks();
@@ -219,8 +221,9 @@ class Lbfgs : protected Pointers {
   double evaluate(const std::vector<double> &at, std::vector<double> &grad);
   void precondition(const std::vector<double> &v, std::vector<double> &out);
   double dot(const std::vector<double> &a, const std::vector<double> &b);
+  int slot(int k) const;
   void direction();
-  void store_pair();
+  void update_products();
   bool wolfe(double dphi0, double &alpha);
   bool zoom(double dphi0, double alo, double plo, double dlo, double ahi, double phi_hi, double dhi, double &alpha);
   bool backtrack(double dphi0, double &alpha);
@@ -230,6 +233,7 @@ class Lbfgs : protected Pointers {
 double Lbfgs::dot(const std::vector<double> &a, const std::vector<double> &b)
 {
   double s = 0.0, all = 0.0;
+#pragma omp simd reduction(+ : s)
   for (size_t k = 0; k < n; ++k) s += a[k] * b[k];
   MPI_Allreduce(&s, &all, 1, MPI_DOUBLE, MPI_SUM, world);
   return all;
@@ -360,98 +364,142 @@ void Lbfgs::precondition(const std::vector<double> &v, std::vector<double> &out)
     std::copy(v.begin(), v.begin() + n, out.begin());
 }
 
-// d = -H g for the stored pairs, H0 = gamma P^-1 (gamma = s.y / y.P^-1 y of the newest pair):
-// the two-loop recursion of Nocedal & Wright (algorithm 7.4) with its dot products taken from
-// the Gram matrices, so that P^-1 is applied once per iteration (to g; P^-1 y = z is stored)
-void Lbfgs::direction()
+// slot of the k-th newest stored pair (k = 0: the newest)
+int Lbfgs::slot(int k) const
 {
-  const int m = set.memory;
-  std::vector<int> idx(stored);
-  for (int k = 0; k < stored; ++k) idx[k] = (newest - k + m) % m;    // newest first
-  std::vector<double> local(2 * stored, 0.0), ab(2 * stored, 0.0);
-  for (int k = 0; k < stored; ++k) {
-    const PairReal *s = S[idx[k]].data(), *y = Y[idx[k]].data();
-    double a = 0.0, b = 0.0;
-    for (size_t q = 0; q < n; ++q) {
-      a += s[q] * g[q];
-      b += y[q] * pg[q];
-    }
-    local[2 * k] = a;
-    local[2 * k + 1] = b;
-  }
-  if (stored) MPI_Allreduce(local.data(), ab.data(), 2 * stored, MPI_DOUBLE, MPI_SUM, world);
-  std::vector<double> alpha(stored), beta(stored);
-  for (int k = 0; k < stored; ++k) {
-    const int i = idx[k];
-    double sq = ab[2 * k];
-    for (int kk = 0; kk < k; ++kk) sq -= alpha[kk] * SY[i * m + idx[kk]];
-    alpha[k] = rho[i] * sq;
-  }
-  const double gamma = stored ? 1.0 / (rho[idx[0]] * YZ[idx[0] * m + idx[0]]) : 1.0;
-  for (int k = stored - 1; k >= 0; --k) {
-    const int i = idx[k];
-    double yq = ab[2 * k + 1];
-    for (int kk = 0; kk < stored; ++kk) yq -= alpha[kk] * YZ[i * m + idx[kk]];
-    double yr = gamma * yq;
-    for (int kk = k + 1; kk < stored; ++kk) yr += (alpha[kk] - beta[kk]) * SY[idx[kk] * m + i];
-    beta[k] = rho[i] * yr;
-  }
-  for (size_t q = 0; q < n; ++q) dir[q] = gamma * pg[q];
-  for (int k = 0; k < stored; ++k) {
-    const PairReal *s = S[idx[k]].data(), *z = Z[idx[k]].data();
-    const double cz = -gamma * alpha[k], cs = alpha[k] - beta[k];
-    for (size_t q = 0; q < n; ++q) dir[q] += cz * z[q] + cs * s[q];
-  }
-  for (size_t q = 0; q < n; ++q) dir[q] = -dir[q];
+  const int ring = set.memory + 1;
+  return (newest - k + ring) % ring;
 }
 
-// the pair of the step just taken (x, g, pg: old; xt, gt, pgt: new), if its curvature is positive
-void Lbfgs::store_pair()
+// d = -H g for the stored pairs, H0 = gamma P^-1 (gamma = s.y / y.P^-1 y of the newest pair):
+// the two-loop recursion of Nocedal & Wright (algorithm 7.4) with its dot products taken from
+// the Gram matrices and a_j = s_j.g, b_j = y_j.P^-1 g (update_products), so that P^-1 is
+// applied once per iteration (to g; P^-1 y = z is stored) and the stored pairs are read once
+void Lbfgs::direction()
 {
-  double loc[3] = {0.0, 0.0, 0.0}, all[3];
-  for (size_t q = 0; q < n; ++q) {
-    const double s = xt[q] - x[q], y = gt[q] - g[q];
-    loc[0] += s * y;
-    loc[1] += s * s;
-    loc[2] += y * y;
+  const int ring = set.memory + 1;
+  std::vector<double> alpha(stored), beta(stored);
+  for (int k = 0; k < stored; ++k) {
+    const int i = slot(k);
+    double sq = a[i];
+    for (int kk = 0; kk < k; ++kk) sq -= alpha[kk] * SY[i * ring + slot(kk)];
+    alpha[k] = rho[i] * sq;
   }
-  MPI_Allreduce(loc, all, 3, MPI_DOUBLE, MPI_SUM, world);
-  if (!(all[0] > 1e-12 * std::sqrt(all[1]) * std::sqrt(all[2]))) return;    // kinks can break it
-  const int m = set.memory, k = (newest + 1) % m;
-  newest = k;
-  stored = std::min(stored + 1, m);
-  PairReal *s = S[k].data(), *y = Y[k].data(), *z = Z[k].data();
-  for (size_t q = 0; q < n; ++q) {
-    s[q] = (PairReal) (xt[q] - x[q]);
-    y[q] = (PairReal) (gt[q] - g[q]);
-    z[q] = (PairReal) (pgt[q] - pg[q]);
+  const double gamma = stored ? 1.0 / (rho[slot(0)] * YZ[slot(0) * ring + slot(0)]) : 1.0;
+  for (int k = stored - 1; k >= 0; --k) {
+    const int i = slot(k);
+    double yq = b[i];
+    for (int kk = 0; kk < stored; ++kk) yq -= alpha[kk] * YZ[i * ring + slot(kk)];
+    double yr = gamma * yq;
+    for (int kk = k + 1; kk < stored; ++kk) yr += (alpha[kk] - beta[kk]) * SY[slot(kk) * ring + i];
+    beta[k] = rho[i] * yr;
   }
-  // SY[k][j], SY[j][k], YZ[k][j], YZ[j][k] for every stored j
-  std::vector<int> idx(stored);
-  for (int j = 0; j < stored; ++j) idx[j] = (k - j + m) % m;
-  std::vector<double> local(4 * stored, 0.0), gram(4 * stored, 0.0);
-  for (int j = 0; j < stored; ++j) {
-    const PairReal *sj = S[idx[j]].data(), *yj = Y[idx[j]].data(), *zj = Z[idx[j]].data();
-    double a = 0.0, b = 0.0, c = 0.0, d = 0.0;
-    for (size_t q = 0; q < n; ++q) {
-      a += (double) s[q] * yj[q];
-      b += (double) sj[q] * y[q];
-      c += (double) y[q] * zj[q];
-      d += (double) yj[q] * z[q];
+  // d = -(gamma P^-1 g + sum_k (-gamma alpha_k z_k + (alpha_k - beta_k) s_k)), in chunks
+  std::vector<const PairReal *> zs(stored), ss(stored);
+  std::vector<double> cz(stored), cs(stored);
+  for (int k = 0; k < stored; ++k) {
+    zs[k] = Z[slot(k)].data();
+    ss[k] = S[slot(k)].data();
+    cz[k] = -gamma * alpha[k];
+    cs[k] = alpha[k] - beta[k];
+  }
+  for (size_t q0 = 0; q0 < n; q0 += kChunk) {
+    const size_t q1 = std::min(n, q0 + kChunk);
+    for (size_t q = q0; q < q1; ++q) dir[q] = gamma * pg[q];
+    for (int k = 0; k < stored; ++k) {
+      const PairReal *z = zs[k], *sv = ss[k];
+      const double c1 = cz[k], c2 = cs[k];
+      for (size_t q = q0; q < q1; ++q) dir[q] += c1 * z[q] + c2 * sv[q];
     }
-    local[4 * j] = a;
-    local[4 * j + 1] = b;
-    local[4 * j + 2] = c;
-    local[4 * j + 3] = d;
+    for (size_t q = q0; q < q1; ++q) dir[q] = -dir[q];
   }
-  MPI_Allreduce(local.data(), gram.data(), 4 * stored, MPI_DOUBLE, MPI_SUM, world);
+}
+
+// After a step (x, g, pg: old; xt, gt, pgt: new): the pair (s, y, z) stored if its curvature is
+// positive (a ring of memory + 1 slots: the candidate goes into the free one); then, in one pass
+// over the stored pairs, the new pair's Gram entries and a_j = s_j.g, b_j = y_j.P^-1 g at the
+// new point
+void Lbfgs::update_products()
+{
+  const int ring = set.memory + 1, k = (newest + 1) % ring;
+  PairReal *sn = S[k].data(), *yn = Y[k].data(), *zn = Z[k].data();
+  double loc[3] = {0.0, 0.0, 0.0}, all[3];
+  double l0s = 0.0, l1s = 0.0, l2s = 0.0;
+#pragma omp simd reduction(+ : l0s, l1s, l2s)
+  for (size_t q = 0; q < n; ++q) {
+    const double sv = xt[q] - x[q], yv = gt[q] - g[q];
+    sn[q] = (PairReal) sv;
+    yn[q] = (PairReal) yv;
+    zn[q] = (PairReal) (pgt[q] - pg[q]);
+    l0s += sv * yv;
+    l1s += sv * sv;
+    l2s += yv * yv;
+  }
+  loc[0] = l0s;
+  loc[1] = l1s;
+  loc[2] = l2s;
+  MPI_Allreduce(loc, all, 3, MPI_DOUBLE, MPI_SUM, world);
+  const bool keep = all[0] > 1e-12 * std::sqrt(all[1]) * std::sqrt(all[2]);    // kinks can break it
+  if (keep) {
+    newest = k;
+    stored = std::min(stored + 1, set.memory);
+  }
+  // per stored j: a_j, b_j and, for a new pair, s_k.y_j, s_j.y_k, y_k.z_j, y_j.z_k
+  const int per = keep ? 6 : 2;
+  std::vector<double> local((size_t) per * stored, 0.0), sums((size_t) per * stored, 0.0);
+  std::vector<const PairReal *> sj(stored), yj(stored), zj(stored);
   for (int j = 0; j < stored; ++j) {
-    SY[k * m + idx[j]] = gram[4 * j];
-    SY[idx[j] * m + k] = gram[4 * j + 1];
-    YZ[k * m + idx[j]] = gram[4 * j + 2];
-    YZ[idx[j] * m + k] = gram[4 * j + 3];
+    sj[j] = S[slot(j)].data();
+    yj[j] = Y[slot(j)].data();
+    zj[j] = Z[slot(j)].data();
   }
-  rho[k] = 1.0 / SY[k * m + k];
+  for (size_t q0 = 0; q0 < n; q0 += kChunk) {
+    const size_t q1 = std::min(n, q0 + kChunk);
+    for (int j = 0; j < stored; ++j) {
+      const PairReal *sv = sj[j], *yv = yj[j], *zv = zj[j];
+      double aa = 0.0, bb = 0.0, c1 = 0.0, c2 = 0.0, c3 = 0.0, c4 = 0.0;
+      if (keep) {
+#pragma omp simd reduction(+ : aa, bb, c1, c2, c3, c4)
+        for (size_t q = q0; q < q1; ++q) {
+          aa += sv[q] * gt[q];
+          bb += yv[q] * pgt[q];
+          c1 += (double) sn[q] * yv[q];
+          c2 += (double) sv[q] * yn[q];
+          c3 += (double) yn[q] * zv[q];
+          c4 += (double) yv[q] * zn[q];
+        }
+      } else {
+#pragma omp simd reduction(+ : aa, bb)
+        for (size_t q = q0; q < q1; ++q) {
+          aa += sv[q] * gt[q];
+          bb += yv[q] * pgt[q];
+        }
+      }
+      double *l = &local[(size_t) per * j];
+      l[0] += aa;
+      l[1] += bb;
+      if (keep) {
+        l[2] += c1;
+        l[3] += c2;
+        l[4] += c3;
+        l[5] += c4;
+      }
+    }
+  }
+  if (stored) MPI_Allreduce(local.data(), sums.data(), per * stored, MPI_DOUBLE, MPI_SUM, world);
+  for (int j = 0; j < stored; ++j) {
+    const int i = slot(j);
+    const double *r = &sums[(size_t) per * j];
+    a[i] = r[0];
+    b[i] = r[1];
+    if (keep) {
+      SY[k * ring + i] = r[2];
+      SY[i * ring + k] = r[3];
+      YZ[k * ring + i] = r[4];
+      YZ[i * ring + k] = r[5];
+    }
+  }
+  if (keep) rho[k] = 1.0 / SY[k * ring + k];
 }
 
 // E at x + alpha d (into xt, gt, Et); returns the slope gt.d
@@ -596,12 +644,12 @@ void Lbfgs::run()
     pre->set_bending(B, l0);
   }
   const int m = set.memory;
-  S.assign(m, std::vector<PairReal>(n));
-  Y.assign(m, std::vector<PairReal>(n));
-  Z.assign(m, std::vector<PairReal>(n));
-  SY.assign((size_t) m * m, 0.0);
-  YZ.assign((size_t) m * m, 0.0);
-  rho.assign(m, 0.0);
+  S.assign(m + 1, std::vector<PairReal>(n));
+  Y.assign(m + 1, std::vector<PairReal>(n));
+  Z.assign(m + 1, std::vector<PairReal>(n));
+  SY.assign((size_t) (m + 1) * (m + 1), 0.0);
+  YZ.assign((size_t) (m + 1) * (m + 1), 0.0);
+  for (auto *v : {&rho, &a, &b}) v->assign(m + 1, 0.0);
 
   // the start: positions from the atoms, the first evaluation with the fixes' set-up
   map->positions(x.data());
@@ -612,6 +660,7 @@ void Lbfgs::run()
   double fn[2];
   auto norms = [&](const std::vector<double> &v, double out[2]) {
     double s = 0.0, mx = 0.0;
+#pragma omp simd reduction(+ : s) reduction(max : mx)
     for (size_t q = 0; q < n; ++q) {
       s += v[q] * v[q];
       mx = std::max(mx, std::fabs(v[q]));
@@ -649,7 +698,7 @@ void Lbfgs::run()
     const bool backtracked = attempt == 3;
     // the accepted step is the last evaluation: xt, gt, Et
     precondition(gt, pgt);
-    store_pair();
+    update_products();
     x.swap(xt);
     g.swap(gt);
     pg.swap(pgt);
@@ -685,9 +734,10 @@ void Lbfgs::run()
                    "  Force two-norm initial, final = {:.17g} {:.17g}\n"
                    "  Force max component initial, final = {:.17g} {:.17g}\n"
                    "  Final line search alpha = {:.17g}\n\n"
+                   "  Neighbor list builds = {}\n\n"
                    "Loop time of {:.6g} on {} procs for {} steps with {} atoms\n\n",
                    stop, E0, Eprev, E, set.memory, !pre ? "none" : set.tilted ? "tilted" : "straight", it, neval, fnorm0, fn[0], fmax0,
-                   fn[1], alpha, platform::walltime() - t0, comm->nprocs, it, atom->natoms);
+                   fn[1], alpha, neighbor->ncalls, platform::walltime() - t0, comm->nprocs, it, atom->natoms);
 }
 
 }    // namespace
