@@ -38,9 +38,10 @@ from . import reference
 from .analysis import mean_tilt
 from .bundle import Bundle, apply_seed, extrude
 from .crosssection import disclination
-from .decks import Minimizer, communication_cutoff, render_deck, render_external_deck
+from .decks import communication_cutoff, render_deck, render_external_deck
 from .fits import fit_power_law
 from .lammps_io import read_bundle, read_dump_positions, write_bundle
+from .minimizer import Minimizer
 from .model import Model
 from .plugin import lammps_environment
 from .precondition import BundlePreconditioner

@@ -146,7 +146,7 @@ def energy(data, topology, gamma, R, B, eps, bending, np_ranks, as_json, engine)
 def minimize(data, topology, gamma, R, B, eps, bending, np_ranks, as_json, min_style, etol, ftol,
              maxiter, maxeval, output):
     """One minimisation on LAMMPS's forces; writes OUT.data and OUT.topology."""
-    from .decks import Minimizer
+    from .minimizer import Minimizer
     from .runner import lammps_minimize
 
     try:

@@ -27,8 +27,10 @@ import numpy as np
 
 from .bundle import SEED_AMPLITUDE, SEED_AMPLITUDES, SEED_MODES
 from .crosssection import DEFECTS, multi_disclination
-from .decks import DEFAULT_POLISH, LAMMPS_MIN_STYLES, MIN_STYLES, Minimizer
 from .errors import InputError, require
+from .errors import integer as _integer
+from .errors import number as _number
+from .minimizer import Minimizer
 from .model import BENDING_VARIANTS
 from .resources import footprint, require_run_fits
 
@@ -185,17 +187,6 @@ def _check_keys(section: str, table) -> dict:
     return table
 
 
-def _number(field_name: str, v, allowed: str, ok) -> float:
-    is_num = isinstance(v, (int, float)) and not isinstance(v, bool)
-    require(is_num and np.isfinite(v) and ok(float(v)), field_name, v, allowed)
-    return float(v)
-
-
-def _integer(field_name: str, v, allowed: str, ok) -> int:
-    require(isinstance(v, int) and not isinstance(v, bool) and ok(v), field_name, v, allowed)
-    return int(v)
-
-
 def _numbers(field_name: str, v, allowed: str, ok) -> tuple[float, ...]:
     values = v if isinstance(v, list) else [v]
     require(len(values) >= 1, field_name, v, "a number or a non-empty list of numbers")
@@ -302,19 +293,7 @@ def parse_config(data: dict, default_name: str = "run", source_text: str = "") -
         require(key not in p or kind == "rigid", f"protocol.{key}", p.get(key), "absent for the sweep protocol")
     protocol = ProtocolSpec(kind, seeds, amplitude, gamma, pattern, counter, restarts)
 
-    mn = _check_keys("minimizer", data.get("minimizer", {}))
-    style = mn.get("style", "lbfgs")
-    require(style in MIN_STYLES, "minimizer.style", style, ", ".join(MIN_STYLES))
-    polish = mn.get("polish", DEFAULT_POLISH[style] or "none")
-    require(polish in LAMMPS_MIN_STYLES + ("none",), "minimizer.polish", polish,
-            "none or " + ", ".join(LAMMPS_MIN_STYLES))
-    require(style != "lbfgs" or polish == "none", "minimizer.polish", polish, "none with minimizer.style = lbfgs")
-    minimizer = Minimizer(
-        style=style, polish=None if polish == "none" else polish,
-        etol=_number("minimizer.etol", mn.get("etol", 1e-12), "0 <= etol < 1", lambda x: 0 <= x < 1),
-        ftol=_number("minimizer.ftol", mn.get("ftol", 1e-8), "ftol >= 0", lambda x: x >= 0),
-        maxiter=_integer("minimizer.maxiter", mn.get("maxiter", 20000), "integer >= 1", lambda x: x >= 1),
-        maxeval=_integer("minimizer.maxeval", mn.get("maxeval", 200000), "integer >= 1", lambda x: x >= 1))
+    minimizer = Minimizer(**_check_keys("minimizer", data.get("minimizer", {})))     # validates itself
 
     r = _check_keys("resources", data.get("resources", {}))
     resources = Resources(

@@ -10,47 +10,9 @@ import numpy as np
 from . import __version__
 from .bundle import Bundle
 from .errors import require
+from .minimizer import Minimizer
 from .model import Model
 from .plugin import templates_directory
-
-LAMMPS_MIN_STYLES = ("cg", "sd", "fire", "hftn", "quickmin")
-MIN_STYLES = ("lbfgs",) + LAMMPS_MIN_STYLES
-DEFAULT_POLISH = {"lbfgs": None, **{s: "hftn" for s in LAMMPS_MIN_STYLES}}
-
-
-@dataclass(frozen=True)
-class Minimizer:
-    """How each minimum is found: ``style`` ``lbfgs`` (the default) is lmpbundle's preconditioned
-    L-BFGS on LAMMPS's forces in this process (:mod:`lmpbundle.session`, one rank); any other is
-    LAMMPS ``min_style`` in a deck (``minimize etol ftol maxiter maxeval``), followed by an
-    optional ``polish`` stage (LAMMPS styles only; ``"auto"``: hftn after a LAMMPS style, none
-    after lbfgs)."""
-
-    style: str = "lbfgs"
-    etol: float = 1e-12
-    ftol: float = 1e-8
-    maxiter: int = 20000
-    maxeval: int = 200000
-    polish: str | None = "auto"
-
-    def __post_init__(self):
-        require(self.style in MIN_STYLES, "min_style", self.style, ", ".join(MIN_STYLES))
-        if self.polish == "auto":
-            object.__setattr__(self, "polish", DEFAULT_POLISH[self.style])
-        require(self.polish in (None,) + LAMMPS_MIN_STYLES, "polish", self.polish,
-                "none or " + ", ".join(LAMMPS_MIN_STYLES))
-        require(self.style in LAMMPS_MIN_STYLES or self.polish is None, "polish", self.polish,
-                "none with min style lbfgs")
-        require(0 <= self.etol < 1, "etol", self.etol, "0 <= etol < 1")
-        require(self.ftol >= 0, "ftol", self.ftol, "ftol >= 0")
-        require(int(self.maxiter) == self.maxiter and self.maxiter >= 1, "maxiter", self.maxiter, "integer >= 1")
-        require(int(self.maxeval) == self.maxeval and self.maxeval >= 1, "maxeval", self.maxeval, "integer >= 1")
-
-    @property
-    def in_process(self) -> bool:
-        """True for ``lbfgs``: driven from Python, not by a LAMMPS ``minimize`` command."""
-        return self.style not in LAMMPS_MIN_STYLES
-
 
 def angle_coeff_command(model: Model) -> str:
     """The ``angle_coeff`` line of ``model``'s bending (the decks' ``_system.in.j2`` writes the same)."""

@@ -1,4 +1,8 @@
-"""Exceptions raised by lmpbundle."""
+"""Exceptions raised by lmpbundle, and the checks that raise :class:`InputError`."""
+
+from numbers import Integral, Real
+
+import numpy as np
 
 
 class InputError(ValueError):
@@ -9,3 +13,16 @@ def require(condition: bool, field: str, value, allowed: str) -> None:
     """Raise :class:`InputError` unless ``condition`` holds."""
     if not condition:
         raise InputError(f"{field} = {value!r} is invalid: allowed {allowed}")
+
+
+def number(field_name: str, v, allowed: str, ok) -> float:
+    """``v`` as a float if it is a finite number (not a bool) with ``ok(v)``, else InputError."""
+    is_num = isinstance(v, Real) and not isinstance(v, bool)
+    require(is_num and np.isfinite(v) and ok(float(v)), field_name, v, allowed)
+    return float(v)
+
+
+def integer(field_name: str, v, allowed: str, ok) -> int:
+    """``v`` as an int if it is an integer (not a bool) with ``ok(v)``, else InputError."""
+    require(isinstance(v, Integral) and not isinstance(v, bool) and ok(v), field_name, v, allowed)
+    return int(v)

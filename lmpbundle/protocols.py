@@ -24,7 +24,7 @@ from scipy.optimize import minimize
 from .bundle import Bundle, apply_seed, extrude
 from .config import RunConfig, Task
 from .crosssection import CrossSection, disclination, multi_disclination
-from .decks import Minimizer
+from .minimizer import Minimizer
 from .model import bending_from_gamma
 from .reference import cohesion
 

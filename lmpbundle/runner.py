@@ -24,9 +24,10 @@ from pathlib import Path
 import numpy as np
 
 from .bundle import Bundle
-from .decks import Minimizer, communication_cutoff, render_deck
+from .decks import communication_cutoff, render_deck
 from .errors import require
 from .lammps_io import read_data, write_bundle
+from .minimizer import Minimizer
 from .model import Model
 from .plugin import lammps_binary, lammps_environment, mpirun_binary
 from .resources import available_cores

@@ -26,8 +26,9 @@ from threadpoolctl import threadpool_limits
 
 from . import lbfgs
 from .bundle import Bundle
-from .decks import Minimizer, angle_coeff_command, communication_cutoff, render_deck
+from .decks import angle_coeff_command, communication_cutoff, render_deck
 from .lammps_io import read_bundle, write_bundle
+from .minimizer import Minimizer
 from .model import Model
 from .plugin import lammps_environment, preload_mpi
 from .precondition import BundlePreconditioner

@@ -10,8 +10,9 @@ import pytest
 from scipy.optimize import minimize
 
 from lmpbundle import reference
-from lmpbundle.decks import Minimizer, communication_cutoff, render_deck
+from lmpbundle.decks import communication_cutoff, render_deck
 from lmpbundle.lammps_io import read_bundle, write_bundle
+from lmpbundle.minimizer import Minimizer
 from lmpbundle.model import Model
 from lmpbundle.runner import LammpsError, lammps_energy, lammps_minimize, parse_result, read_forces, run_deck
 

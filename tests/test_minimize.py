@@ -84,7 +84,7 @@ def test_lbfgs_rosenbrock_and_its_caps():
 def test_session_lbfgs_minimum_is_a_minimum_of_the_reference(tmp_path):
     # on the plugin's forces: the record's energies and force norm are the numpy reference's at
     # the returned positions, and L-BFGS started again there finds nothing lower
-    from lmpbundle.decks import Minimizer
+    from lmpbundle.minimizer import Minimizer
     from lmpbundle.session import LammpsSession, minimize_lbfgs
 
     b, m = Case(R=2.0, length_ratio=2.0, gamma=300.0).build()

@@ -19,6 +19,7 @@ from lmpbundle.bundle import SEED_AMPLITUDE
 from lmpbundle.config import load_config, parse_config
 from lmpbundle.errors import InputError
 from lmpbundle.lammps_io import read_bundle
+from lmpbundle.minimizer import Minimizer
 from lmpbundle.model import Model, metastable_previous
 from lmpbundle.protocols import richardson
 from lmpbundle.run_analysis import analyze_run
@@ -222,6 +223,20 @@ def test_lbfgs_runs_on_one_rank_without_polish():
     cg = parse_config({"minimizer": {"style": "cg"}, "resources": {"ranks_per_run": 2}}).minimizer
     assert cg.polish == "hftn" and not cg.in_process
     assert parse_config({}).minimizer.style == "lbfgs" and parse_config({}).minimizer.polish is None
+
+
+@pytest.mark.parametrize("settings, field", [({"etol": 2.0}, "minimizer.etol"), ({"ftol": "small"}, "minimizer.ftol"),
+                                             ({"maxiter": 2.5}, "minimizer.maxiter"), ({"style": "bfgs"}, "minimizer.style"),
+                                             ({"style": "cg", "polish": "cg2"}, "minimizer.polish")])
+def test_minimizer_settings_are_checked_once_under_one_name(settings, field):
+    # the same message from a configuration and from the settings type itself (lmpbundle minimize, benchmarks)
+    with pytest.raises(InputError) as from_config:
+        parse_config({"minimizer": settings})
+    with pytest.raises(InputError) as direct:
+        Minimizer(**settings)
+    assert str(from_config.value) == str(direct.value) and str(direct.value).startswith(f"{field} = ")
+    assert Minimizer("cg").polish == "hftn" and Minimizer("cg", polish="none").polish is None
+    assert Minimizer("fire", maxiter=7).maxiter == 7 and isinstance(Minimizer(etol=0).etol, float)
 
 
 def test_unknown_keys_and_core_budget(tmp_path):
