@@ -39,13 +39,15 @@ from .analysis import mean_tilt
 from .bundle import Bundle, apply_seed, extrude
 from .crosssection import disclination
 from .decks import communication_cutoff, render_deck, render_external_deck
+from .errors import LammpsError
 from .fits import fit_power_law
 from .lammps_io import read_bundle, read_dump_positions, write_bundle
 from .minimizer import Minimizer
 from .model import Model
 from .plugin import lammps_environment
 from .precondition import BundlePreconditioner
-from .runner import LammpsError, lammps_command, parse_minimization
+from .record import parse_minimization
+from .runner import lammps_command
 from .session import LammpsSession, minimize_function
 
 SIZES = {"small": 5.0, "medium": 7.0, "paper": 10.0}          # R; 5-fold, L/R = 8, l0 = 0.2

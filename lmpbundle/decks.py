@@ -1,8 +1,15 @@
-"""LAMMPS input decks rendered from the Jinja2 templates in ``templates/``."""
+"""LAMMPS input decks rendered from the Jinja2 templates in ``templates/``.
+
+The templates take what they print from Python, so that it has one definition: the angle
+coefficient (:func:`lmpbundle.model.angle_coefficient`, a template function), the
+``LMPBUNDLE_RESULT`` and ``LMPBUNDLE_STEP`` lines (:func:`lmpbundle.record.result_print`,
+:func:`lmpbundle.record.step_header`) and the minimiser's settings (:class:`Minimizer`).
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import jinja2
 import numpy as np
@@ -11,13 +18,14 @@ from . import __version__
 from .bundle import Bundle
 from .errors import require
 from .minimizer import Minimizer
-from .model import Model
+from .model import Model, angle_coefficient
 from .plugin import templates_directory
+from .record import StepFiles, result_print, step_header
+
 
 def angle_coeff_command(model: Model) -> str:
-    """The ``angle_coeff`` line of ``model``'s bending (the decks' ``_system.in.j2`` writes the same)."""
-    K = model.B if model.bending == "paper" else model.B / model.l0
-    return f"angle_coeff 1 {K!r}"
+    """The ``angle_coeff`` line of ``model``'s bending (the decks' ``_system.in.j2`` writes the same K)."""
+    return f"angle_coeff 1 {model.angle_coefficient!r}"
 
 
 def communication_cutoff(bundle: Bundle) -> float:
@@ -33,8 +41,10 @@ def communication_cutoff(bundle: Bundle) -> float:
 
 
 def _environment() -> jinja2.Environment:
-    return jinja2.Environment(loader=jinja2.FileSystemLoader(str(templates_directory())),
-                              undefined=jinja2.StrictUndefined, keep_trailing_newline=True)
+    env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(templates_directory())),
+                             undefined=jinja2.StrictUndefined, keep_trailing_newline=True)
+    env.globals.update(angle_coefficient=angle_coefficient, step_header=step_header, result_print=result_print())
+    return env
 
 
 def _minimizer_vars(minimizer: Minimizer) -> dict:
@@ -64,15 +74,32 @@ def render_deck(*, data_file: str, topology_file: str, model: Model, comm_cutoff
 
 @dataclass(frozen=True)
 class SweepStep:
-    """One step of a continuation deck and the files it writes (names relative to the run)."""
+    """One step of a continuation deck; its files (:class:`lmpbundle.record.StepFiles`) by
+    name, relative to the task directory the deck runs in."""
 
     index: int
     gamma: float
     B: float
-    log: str
-    dump: str
-    data: str
-    done: str
+
+    @property
+    def files(self) -> StepFiles:
+        return StepFiles(Path(), self.index)
+
+    @property
+    def log(self) -> str:
+        return self.files.log.name
+
+    @property
+    def dump(self) -> str:
+        return self.files.dump.name
+
+    @property
+    def data(self) -> str:
+        return self.files.data.name
+
+    @property
+    def done(self) -> str:
+        return self.files.done.name
 
 
 def render_sweep_deck(*, data_file: str, topology_file: str, model: Model, comm_cutoff: float,

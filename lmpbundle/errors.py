@@ -9,6 +9,10 @@ class InputError(ValueError):
     """Bad user input: the message names the field, the value and the allowed range."""
 
 
+class LammpsError(RuntimeError):
+    """LAMMPS failed, or its log lacks what a record needs; the message quotes the end of its log."""
+
+
 def require(condition: bool, field: str, value, allowed: str) -> None:
     """Raise :class:`InputError` unless ``condition`` holds."""
     if not condition:

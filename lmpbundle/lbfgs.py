@@ -28,7 +28,7 @@ import numpy as np
 from scipy.linalg.blas import daxpy, ddot
 from scipy.optimize import line_search
 
-CONVERGED_CRITERIA = ("energy tolerance", "force tolerance")
+from .record import CONVERGED_CRITERIA
 _EPS_ENERGY = 1e-8
 
 

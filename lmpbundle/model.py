@@ -53,6 +53,18 @@ class Model:
     def gamma(self, R: float) -> float:
         return gamma_from_bending(self.B, self.eps, R, self.l0)
 
+    @property
+    def angle_coefficient(self) -> float:
+        """LAMMPS's ``angle_coeff`` K of this bending: :func:`angle_coefficient`."""
+        return angle_coefficient(self.B, self.l0, self.bending)
+
+
+def angle_coefficient(B: float, l0: float, bending: str) -> float:
+    """The ``angle_coeff 1 K`` of bending stiffness ``B`` (the one definition; the decks call
+    it, :mod:`lmpbundle.decks`): K = B for ``paper`` (``angle_style bundle/bend`` divides by
+    the segment length itself), K = B / l0 for ``cosine``."""
+    return B if bending == "paper" else B / l0
+
 
 def validate_l0(l0: float) -> None:
     require(np.isfinite(l0) and 0 < l0 <= 1, "l0", l0, "0 < l0 <= 1 (units of Delta0)")

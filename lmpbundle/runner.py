@@ -1,64 +1,44 @@
 """Run LAMMPS as a real process (``lmp``, or ``mpirun -np K lmp``) and read its log.
 
-Convergence: a minimisation runs the caller's style (cg by default) and then, by default, a
-``hftn`` polish stage from its result: E_coh has convex kinks (a compressed contact whose
-closest segment switches) and minima sit on them, where the force does not vanish and the cg
-line search stalls ("linesearch alpha is zero"). It is ``converged`` when the last stage
-stopped on its energy or force tolerance; the criteria of all stages are recorded. Any other stop (``linesearch alpha is zero``, ``quadratic factors are zero``,
-``max iterations``, ``max force evaluations``) is recorded with its criterion and flagged
-``converged = False``; E_coh has kinks where the closest segment switches, so line searches
-can stall in the last digits: the record keeps fnorm and fmax for the caller to judge.
+:func:`run_deck` runs one deck in a child process that dies with its parent
+(:func:`run_child`); :func:`lammps_energy` evaluates a bundle (``run 0``),
+:func:`lammps_minimize` minimises one; records: :mod:`lmpbundle.record`.
+
+Convergence of a deck's minimisation: it runs the caller's style (cg by default) and then, by
+default, a ``hftn`` polish stage from its result: E_coh has convex kinks (a compressed contact
+whose closest segment switches) and minima sit on them, where the force does not vanish and the
+cg line search stalls ("linesearch alpha is zero"). It is ``converged`` when the last stage
+stopped on its energy or force tolerance; the criteria of all stages are recorded. Any other
+stop (``linesearch alpha is zero``, ``quadratic factors are zero``, ``max iterations``, ``max
+force evaluations``) is recorded with its criterion and flagged ``converged = False``; E_coh has
+kinks where the closest segment switches, so line searches can stall in the last digits: the
+record keeps fnorm and fmax for the caller to judge.
 """
 
 from __future__ import annotations
 
 import ctypes
 import os
-import re
 import signal
 import subprocess
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
 from .bundle import Bundle
 from .decks import communication_cutoff, render_deck
-from .errors import require
+from .errors import LammpsError, require
 from .lammps_io import read_data, write_bundle
 from .minimizer import Minimizer
 from .model import Model
 from .plugin import lammps_binary, lammps_environment, mpirun_binary
+from .record import StepRecord, parse_result
 from .resources import available_cores
-
-CONVERGED_CRITERIA = ("energy tolerance", "force tolerance")
-
-
-class LammpsError(RuntimeError):
-    """LAMMPS failed; the message quotes the end of its log."""
 
 
 class Stopped(Exception):
     """A child process was stopped on request (:func:`run_child`)."""
-
-
-@dataclass(frozen=True)
-class MinimizationRecord:
-    E_total: float
-    E_bend: float
-    E_coh: float
-    stop_criterion: str
-    converged: bool
-    fnorm: float
-    fmax: float
-    iterations: int
-    evaluations: int
-    E_initial: float
-    stage_criteria: str
-
-    def as_dict(self) -> dict:
-        return asdict(self)
 
 
 def lammps_command(np_ranks: int = 1) -> list[str]:
@@ -134,39 +114,6 @@ def run_deck(deck_path: Path, workdir: Path, np_ranks: int = 1, log_name: str = 
     return text
 
 
-_FLOAT = r"([-+0-9.eEinfINFnaN]+)"
-
-
-def parse_result(log: str) -> dict:
-    """Energies printed by the deck's LMPBUNDLE_RESULT line (the last one)."""
-    found = re.findall(rf"^LMPBUNDLE_RESULT E_total={_FLOAT} E_bend={_FLOAT} E_coh={_FLOAT}", log, re.M)
-    if not found:
-        raise LammpsError("LAMMPS log has no LMPBUNDLE_RESULT line")
-    e_total, e_bend, e_coh = (float(v) for v in found[-1])
-    return {"E_total": e_total, "E_bend": e_bend, "E_coh": e_coh}
-
-
-def parse_minimization(log: str) -> dict:
-    """Stop criterion, force norms of the last ``Minimization stats`` block; initial energy of
-    the first; iterations and evaluations summed over all stages (main + polish)."""
-    blocks = log.split("Minimization stats:")[1:]
-    if not blocks:
-        raise LammpsError("LAMMPS log has no 'Minimization stats' block")
-    crits, iters, evals = [], 0, 0
-    for b in blocks:
-        crits.append(re.search(r"Stopping criterion = (.+)", b).group(1).strip())
-        it = re.search(r"Iterations, force evaluations = (\d+) (\d+)", b)
-        iters += int(it.group(1))
-        evals += int(it.group(2))
-    e = re.search(rf"Energy initial, next-to-last, final =\s*\n\s*{_FLOAT}\s+{_FLOAT}\s+{_FLOAT}", blocks[0])
-    fn = re.search(rf"Force two-norm initial, final = {_FLOAT} {_FLOAT}", blocks[-1])
-    fm = re.search(rf"Force max component initial, final = {_FLOAT} {_FLOAT}", blocks[-1])
-    return {"stop_criterion": crits[-1], "converged": crits[-1] in CONVERGED_CRITERIA,
-            "stage_criteria": "; ".join(crits),
-            "E_initial": float(e.group(1)), "fnorm": float(fn.group(2)), "fmax": float(fm.group(2)),
-            "iterations": iters, "evaluations": evals}
-
-
 def read_forces(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """IDs and forces (N, 3) from a ``write_dump ... id x y z fx fy fz`` file."""
     lines = Path(path).read_text().splitlines()
@@ -175,7 +122,8 @@ def read_forces(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return arr[:, 0].astype(np.int64), arr[:, 4:7]
 
 
-def _prepare(bundle: Bundle, workdir: Path) -> tuple[Path, Path]:
+def prepare(bundle: Bundle, workdir: Path) -> tuple[Path, Path]:
+    """``workdir`` created and ``bundle`` written to it as ``input.data`` and its topology."""
     workdir.mkdir(parents=True, exist_ok=True)
     return write_bundle(bundle, workdir / "input.data")
 
@@ -183,7 +131,7 @@ def _prepare(bundle: Bundle, workdir: Path) -> tuple[Path, Path]:
 def lammps_energy(bundle: Bundle, model: Model, workdir: Path, np_ranks: int = 1) -> dict:
     """E_bend, E_coh, E_total and forces (N_f, N_v, 3) of ``bundle`` from LAMMPS (``run 0``)."""
     workdir = Path(workdir)
-    data, topo = _prepare(bundle, workdir)
+    data, topo = prepare(bundle, workdir)
     deck = render_deck(data_file=data.name, topology_file=topo.name, model=model,
                        comm_cutoff=communication_cutoff(bundle), mode="energy",
                        forces_file="forces.dump", title="energy evaluation")
@@ -197,7 +145,7 @@ def lammps_energy(bundle: Bundle, model: Model, workdir: Path, np_ranks: int = 1
 
 def lammps_minimize(bundle: Bundle, model: Model, workdir: Path, minimizer: Minimizer | None = None,
                     np_ranks: int = 1, output_data: str = "minimum.data",
-                    dump_file: str | None = None, title: str = "lmpbundle minimum") -> MinimizationRecord:
+                    dump_file: str | None = None, title: str = "lmpbundle minimum") -> StepRecord:
     """Minimise ``bundle`` with LAMMPS; writes the minimum as ``output_data`` and its topology in
     workdir (:func:`lmpbundle.lammps_io.write_bundle`: ``title``, the bundle's records, the box
     margin).
@@ -206,7 +154,7 @@ def lammps_minimize(bundle: Bundle, model: Model, workdir: Path, minimizer: Mini
     any other: a deck with ``minimize`` run by ``lmp``, whose ``dump_file`` holds every iteration."""
     workdir = Path(workdir)
     minimizer = minimizer or Minimizer()
-    data, topo = _prepare(bundle, workdir)
+    data, topo = prepare(bundle, workdir)
     if minimizer.in_process:
         require(np_ranks == 1, "np", np_ranks, "1 with min style lbfgs (LAMMPS in this process)")
         require(dump_file is None, "dump_file", dump_file, "none with min style lbfgs (a LAMMPS min-style feature)")
@@ -223,7 +171,7 @@ def lammps_minimize(bundle: Bundle, model: Model, workdir: Path, minimizer: Mini
                            title="minimisation")
         (workdir / "minimize.in").write_text(deck)
         log = run_deck(workdir / "minimize.in", workdir, np_ranks)
-        rec = {**parse_result(log), **parse_minimization(log)}
+        rec = StepRecord.from_log(log)
         xy = read_data(workdir / output_data).positions[:, :2]      # write_data: 17 digits
     write_bundle(bundle.with_xy(xy), workdir / output_data, title=title)
-    return MinimizationRecord(**rec)
+    return rec

@@ -10,7 +10,10 @@ the same window state, so its numbers depend on its start only (a resumed sweep 
 uninterrupted one bit for bit).
 
 :func:`minimize_lbfgs` is the ``lbfgs`` minimiser: :mod:`lmpbundle.lbfgs` with the
-preconditioner of :mod:`lmpbundle.precondition` on a session's forces.
+preconditioner of :mod:`lmpbundle.precondition` on a session's forces. :func:`run_sweep_job`
+is the child process of the session back-end (:class:`lmpbundle.backends.SessionBackend`):
+the steps of a job file (:func:`write_sweep_job`) by the step contract of
+:class:`lmpbundle.backends.Backend`.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ import json
 import os
 import sys
 import threading
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +36,7 @@ from .minimizer import Minimizer
 from .model import Model
 from .plugin import lammps_environment, preload_mpi
 from .precondition import BundlePreconditioner
+from .record import RESULT_EXPRESSIONS, StepFiles, StepRecord, result_print, step_header
 
 _CREATE = threading.Lock()      # LAMMPS's plugin registry is process-global
 DRIVER_COMMENT = (
@@ -139,11 +144,11 @@ def _q(path: Path | str) -> str:
 
 def minimize_step(session: LammpsSession, start: np.ndarray, minimizer: Minimizer,
                   preconditioner: BundlePreconditioner, log: Path, dump: Path | None = None,
-                  data: Path | None = None, header: str | None = None) -> tuple[dict, np.ndarray]:
+                  data: Path | None = None, header: str | None = None) -> tuple[StepRecord, np.ndarray]:
     """One minimisation with the files a deck's minimisation writes: LAMMPS's ``log`` (the
     ``header`` line, the final ``run 0`` and its LMPBUNDLE_RESULT line; the evaluations
     themselves are not logged), the minimum as a ``dump`` frame (17 digits) and a ``data`` file.
-    Returns the record (keys of :class:`lmpbundle.runner.MinimizationRecord`) and xy."""
+    Returns the record (no gamma or B) and xy."""
     session.command(f"log {_q(log)}")
     if header:
         session.command(f'print "{header}"')
@@ -154,11 +159,11 @@ def minimize_step(session: LammpsSession, start: np.ndarray, minimizer: Minimize
     session.command(f'print "LMPBUNDLE_LBFGS stop={res.stop_criterion} iterations={res.iterations} '
                     f'evaluations={res.evaluations} E_initial={res.E_initial!r}"')
     session.command("run 0")
-    session.command('print "LMPBUNDLE_RESULT E_total=$(pe:%.17g) E_bend=$(c_ebend:%.17g) E_coh=$(f_coh:%.17g)"')
-    energies = {k: float(session.lmp.extract_variable(k)) for k in ("E_total", "E_bend", "E_coh")}
-    rec = {**energies, "stop_criterion": res.stop_criterion,
-           "converged": res.converged, "fnorm": res.fnorm, "fmax": res.fmax, "iterations": res.iterations,
-           "evaluations": res.evaluations, "E_initial": res.E_initial, "stage_criteria": res.stop_criterion}
+    session.command(f'print "{result_print()}"')
+    energies = {k: float(session.lmp.extract_variable(k)) for k, _ in RESULT_EXPRESSIONS}
+    rec = StepRecord(**energies, stop_criterion=res.stop_criterion, converged=res.converged, fnorm=res.fnorm,
+                     fmax=res.fmax, iterations=res.iterations, evaluations=res.evaluations,
+                     E_initial=res.E_initial, stage_criteria=res.stop_criterion)
     if dump is not None:
         session.command(f"write_dump all custom {_q(dump)} id mol type x y z modify sort id format float %.17g")
     if data is not None:
@@ -166,11 +171,21 @@ def minimize_step(session: LammpsSession, start: np.ndarray, minimizer: Minimize
     return rec, res.x.reshape(session.shape)
 
 
+def write_sweep_job(path: Path, *, name: str, data_file: str, topology_file: str, eps: float, l0: float,
+                    bending: str, minimizer: Minimizer, steps: list[tuple[int, float, float]]) -> None:
+    """``job_KKKK.json`` for :func:`run_sweep_job`: the session's name (its deck and log
+    ``NAME.{in,log}``), the start and its topology (names relative to the job's directory),
+    the model but B, the minimiser and the steps as (index, gamma, B)."""
+    job = {"name": name, "data_file": data_file, "topology_file": topology_file, "eps": eps, "l0": l0,
+           "bending": bending, "minimizer": asdict(minimizer),
+           "steps": [{"index": k, "gamma": g, "B": B} for k, g, B in steps]}
+    Path(path).write_text(json.dumps(job, indent=1) + "\n")
+
+
 def run_sweep_job(job_file: Path) -> None:
-    """Every step of a continuation job (``job_KKKK.json`` in a task directory, written by
-    :mod:`lmpbundle.sweep`; file names in it are relative to that directory): one session,
-    each step from the previous minimum at its own B. A step's files are complete when its
-    ``.done`` marker exists: the record ``.json`` and the marker are written last."""
+    """Every step of a continuation job (``job_KKKK.json`` in a task directory,
+    :func:`write_sweep_job`): one session, each step from the previous minimum at its own B, by
+    the step contract of :class:`lmpbundle.backends.Backend` (files: :class:`StepFiles`)."""
     job_file = Path(job_file).resolve()
     job = json.loads(job_file.read_text())
     d = job_file.parent
@@ -183,17 +198,14 @@ def run_sweep_job(job_file: Path) -> None:
     with LammpsSession(bundle, model, d, name=job["name"], data_file=d / job["data_file"],
                        topology_file=d / job["topology_file"]) as session:
         for step in job["steps"]:
+            files = StepFiles(d, step["index"])
             model = Model(B=step["B"], eps=job["eps"], l0=job["l0"], bending=job["bending"])
-            session.set_model(model)
-            header = f"LMPBUNDLE_STEP index={step['index']} gamma={step['gamma']!r} B={step['B']!r}"
-            rec, xy = minimize_step(session, xy, minimizer, base.for_model(model), d / step["log"],
-                                    d / step["dump"], d / step["data"], header=header)
-            rec.update(gamma=step["gamma"], B=step["B"])
-            tmp = d / (step["record"] + ".tmp")
-            tmp.write_text(json.dumps(rec, indent=1) + "\n")
-            os.replace(tmp, d / step["record"])
-            (d / step["done"]).write_text(f"{step['index']}\n")
+            session.set_model(model)                                          # 1. B
+            rec, xy = minimize_step(session, xy, minimizer, base.for_model(model), files.log,    # 2.-5.
+                                    files.dump, files.data, header=step_header(step["index"], step["gamma"], step["B"]))
+            rec.with_(gamma=step["gamma"], B=step["B"]).write(files)          # 6. the record
+            files.mark_done()                                                 # 7. .done
 
 
-if __name__ == "__main__":          # the child process of a sweep task (lmpbundle.sweep)
+if __name__ == "__main__":          # the child process of the session back-end (lmpbundle.backends)
     run_sweep_job(Path(sys.argv[1]))

@@ -17,6 +17,9 @@ Layout::
         stop_criterion, stage_criteria                                             (S,) str
         positions      (S, N_f, N_v, 2) float64   x, y of each minimum (z_n = n l0)
 
+                       one dataset of each field of the step record, with its dtype and units:
+                       :class:`lmpbundle.record.StepRecord` is their only definition
+
     /analysis/<task>/  written by ``lmpbundle analyze RUN_DIR`` (:mod:`lmpbundle.run_analysis`);
                        row k analyses stored step ``step[k]``; fields in the README
 
@@ -41,24 +44,21 @@ import h5py
 import numpy as np
 
 from .model import metastable_previous
+from .record import DTYPES, STORED_FIELDS, StepRecord, fields_of
+from .record import UNITS as STEP_UNITS
 
 SCHEMA_VERSION = 1
-FLOAT_FIELDS = ("gamma", "B", "eps", "E_bend", "E_coh", "E_total", "E_initial", "fnorm", "fmax", "mean_tilt")
-INT_FIELDS = ("iterations", "evaluations")
-STR_FIELDS = ("stop_criterion", "stage_criteria")
-STEP_FIELDS = FLOAT_FIELDS + INT_FIELDS + ("converged",) + STR_FIELDS
+STR_FIELDS = fields_of("str")
+STEP_FIELDS = STORED_FIELDS
 _STR = h5py.string_dtype()
+_DTYPES = {"float": np.float64, "int": np.int64, "bool": bool, "str": _STR}
 
 # the ``units`` attribute of every dataset: LAMMPS lj units with the length unit Delta0 (the
 # preferred filament spacing) and "energy" the lj energy unit; "1": a pure number (counts,
 # indices, flags, gamma); "": text
-_ENERGY = "energy"
 UNITS = {
     "pairs": "1", "initial_xy": "Delta0", "positions": "Delta0",
-    "gamma": "1", "B": "energy Delta0", "eps": "energy / Delta0^2",
-    "E_bend": _ENERGY, "E_coh": _ENERGY, "E_total": _ENERGY, "E_initial": _ENERGY,
-    "fnorm": "energy / Delta0", "fmax": "energy / Delta0", "mean_tilt": "rad",
-    "iterations": "1", "evaluations": "1", "converged": "1", "stop_criterion": "", "stage_criteria": "",
+    **STEP_UNITS,                   # the step record's fields
     # /analysis/<task> (lmpbundle.run_analysis)
     "step": "1", "mean_dtheta": "rad", "reversals": "1", "twist_rate": "rad / Delta0", "radius": "Delta0",
     "theta_r": "rad", "kappa_c": "1 / Delta0", "kappa_c_mean": "1 / Delta0", "kappa_c_max": "1 / Delta0",
@@ -120,13 +120,8 @@ def add_task(path: Path, name: str, attrs: dict, pairs: np.ndarray, initial_xy: 
         g["pairs"] = np.asarray(pairs, np.int64)
         g["initial_xy"] = initial_xy
         nf, nv, _ = initial_xy.shape
-        for k in FLOAT_FIELDS:
-            g.create_dataset(k, (0,), np.float64, maxshape=(None,))
-        for k in INT_FIELDS:
-            g.create_dataset(k, (0,), np.int64, maxshape=(None,))
-        g.create_dataset("converged", (0,), bool, maxshape=(None,))
-        for k in STR_FIELDS:
-            g.create_dataset(k, (0,), _STR, maxshape=(None,))
+        for k in STEP_FIELDS:
+            g.create_dataset(k, (0,), _DTYPES[DTYPES[k]], maxshape=(None,))
         g.create_dataset("positions", (0, nf, nv, 2), np.float64, maxshape=(None, nf, nv, 2),
                          chunks=(1, nf, nv, 2))
         for k, d in g.items():
@@ -142,8 +137,10 @@ def task_progress(path: Path, name: str) -> tuple[int, dict, list[int]]:
         return n, last, [int(k) for k in np.flatnonzero(~g["converged"][()])]
 
 
-def append_step(path: Path, name: str, index: int, record: dict, xy: np.ndarray) -> None:
-    """Write step ``index`` (must be the next row) of task ``name``."""
+def append_step(path: Path, name: str, index: int, step: StepRecord, xy: np.ndarray) -> None:
+    """Write step ``index`` (must be the next row) of task ``name``: every field of the record
+    (all set: :meth:`lmpbundle.record.StepRecord.stored`) and the positions ``xy``."""
+    row = step.stored()
     with _writing(path) as f:
         g = f["tasks"][name]
         n = g["gamma"].shape[0]
@@ -151,12 +148,12 @@ def append_step(path: Path, name: str, index: int, record: dict, xy: np.ndarray)
             raise ValueError(f"task {name}: step {index} appended after {n} stored steps")
         for k in STEP_FIELDS:
             g[k].resize((n + 1,))
-            g[k][n] = record[k]
+            g[k][n] = row[k]
         g["positions"].resize((n + 1,) + g["positions"].shape[1:])
         g["positions"][n] = xy
         if n > 0:
             prev = {k: float(g[k][n - 1]) for k in ("B", "E_total", "E_bend", "E_coh")}
-            if np.isfinite(prev["B"]) and metastable_previous(prev, record):
+            if np.isfinite(prev["B"]) and metastable_previous(prev, row):
                 g.attrs["metastable_steps"] = json.dumps(metastable_steps(g) + [n - 1])
 
 

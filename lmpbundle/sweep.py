@@ -22,7 +22,8 @@ Run directory ``<dir>/``::
 
 A step is complete when its ``.done`` marker exists; LAMMPS (or the session) writes the marker
 after the step's log is closed and its dump, data file (and record) are written
-(``templates/sweep.in.j2``, :func:`lmpbundle.session.run_sweep_job`).
+(``templates/sweep.in.j2``, :func:`lmpbundle.session.run_sweep_job`; the files and the record:
+:mod:`lmpbundle.record`).
 
 The driver (the Dask client) submits every unfinished task to the cluster of ``[cluster]``
 (:mod:`lmpbundle.cluster`); a worker runs it (:func:`run_task`) from the last complete step it
@@ -43,7 +44,6 @@ import fcntl
 import json
 import logging
 import os
-import re
 import shutil
 import signal
 import socket
@@ -52,7 +52,7 @@ import threading
 import time
 import uuid
 from contextlib import ExitStack, contextmanager
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from datetime import datetime
 from importlib import metadata
 from pathlib import Path
@@ -68,12 +68,13 @@ from . import __version__, cluster, storage
 from .analysis import mean_tilt
 from .config import RunConfig, Task
 from .decks import SweepStep, communication_cutoff, render_sweep_deck
-from .errors import InputError, require
+from .errors import InputError, LammpsError, require
 from .lammps_io import format_dump_frame, read_dump_positions, write_bundle
 from .model import Model
 from .protocols import bending_values, initial_bundle, minimize_rigid_checked
+from .record import StepFiles, StepRecord, complete_steps
 from .resources import available_cores
-from .runner import LammpsError, Stopped, parse_minimization, parse_result, run_child, run_deck
+from .runner import Stopped, run_child, run_deck
 
 POLL_S = 0.25          # the driver looks for new steps and finished tasks this often
 WIDE = 200             # console columns when stderr is not a terminal (no table cut at 80)
@@ -109,18 +110,6 @@ class TaskState:
     attempt: dict = field(default_factory=dict)     # worker.json of the running attempt
     last: dict = field(default_factory=dict)
     non_converged: list = field(default_factory=list)
-
-
-def _step_name(k: int) -> str:
-    return f"step_{k:04d}"
-
-
-def complete_steps(d: Path, n_total: int) -> int:
-    """How many steps of the task directory ``d`` are complete in a row from step 0."""
-    k = 0
-    while k < n_total and (d / f"{_step_name(k)}.done").exists():
-        k += 1
-    return k
 
 
 def _write_json(path: Path, obj: dict) -> None:
@@ -265,25 +254,13 @@ def _initialise(run: RunDirectory) -> list[TaskState]:
 
 # ---- reading one complete step ---------------------------------------------------------------
 
-def _read_step(state: TaskState, k: int, eps: float) -> tuple[dict, np.ndarray] | None:
+def _read_step(state: TaskState, k: int) -> tuple[StepRecord, np.ndarray] | None:
     """The record and positions (N, 3) of step k if its done marker exists, else None."""
-    d = state.directory
-    name = _step_name(k)
-    if not (d / f"{name}.done").exists():
+    files = StepFiles(state.directory, k)
+    if not files.complete():
         return None
-    _, pos = read_dump_positions(d / f"{name}.dump")
-    rec_json = d / f"{name}.json"
-    if rec_json.exists():                                  # rigid protocol (scipy), lmpbundle L-BFGS
-        rec = json.loads(rec_json.read_text())
-    else:                                                  # LAMMPS step log
-        log = (d / f"{name}.log").read_text()
-        rec = {**parse_result(log), **parse_minimization(log)}
-        head = re.search(r"^LMPBUNDLE_STEP index=(\d+) gamma=(\S+) B=(\S+)$", log, re.M)
-        if head is None or int(head.group(1)) != k:
-            raise LammpsError(f"{d / name}.log does not record step {k}")
-        rec["gamma"], rec["B"] = float(head.group(2)), float(head.group(3))
-    rec["eps"] = eps
-    return rec, pos
+    _, pos = read_dump_positions(files.dump)
+    return StepRecord.read(files), pos
 
 
 def _wall_time(d: Path, k: int) -> float | None:
@@ -295,8 +272,8 @@ def _wall_time(d: Path, k: int) -> float | None:
         except FileNotFoundError:
             return None
 
-    end = mtime(d / f"{_step_name(k)}.done")
-    starts = [t for t in (mtime(d / f"{_step_name(k - 1)}.done") if k else None, mtime(d / "worker.json"))
+    end = mtime(StepFiles(d, k).done)
+    starts = [t for t in (mtime(StepFiles(d, k - 1).done) if k else None, mtime(d / "worker.json"))
               if t is not None and end is not None and t <= end]
     return end - max(starts) if starts else None
 
@@ -317,7 +294,7 @@ def _ingest(run: RunDirectory, state: TaskState, log: logging.Logger) -> int:
     added = 0
     while state.n_stored < state.n_total:
         k = state.n_stored
-        got = _read_step(state, k, cfg.model.eps)
+        got = _read_step(state, k)
         if got is None:
             break
         rec, pos = got
@@ -325,21 +302,21 @@ def _ingest(run: RunDirectory, state: TaskState, log: logging.Logger) -> int:
             with open(state.directory / "initial.topology") as fh:
                 shape = tuple(int(v) for v in next(ln for ln in fh if not ln.startswith("#")).split())
         xy = pos[:, :2].reshape(shape[0], shape[1], 2)
-        rec["mean_tilt"] = mean_tilt(xy, state.task.l0)
+        rec = rec.with_(eps=cfg.model.eps, mean_tilt=mean_tilt(xy, state.task.l0))
         storage.append_step(run.results, state.task.name, k, rec, xy)
-        topo = state.directory / f"{_step_name(k)}.topology"
+        topo = StepFiles(state.directory, k).topology
         if not topo.exists():
             shutil.copyfile(state.directory / "initial.topology", topo)
         state.n_stored += 1
-        state.last = rec
+        state.last = rec.stored()
         wall = _wall_time(state.directory, k)
         log.info("task %s step %d (%d/%d): gamma=%.6g E_total=%.10g E_coh=%.10g evaluations=%d stop=%r wall=%s",
-                 state.task.name, k, k + 1, state.n_total, rec["gamma"], rec["E_total"], rec["E_coh"],
-                 rec["evaluations"], rec["stop_criterion"], "-" if wall is None else f"{wall:.1f}s")
-        if not rec["converged"]:
+                 state.task.name, k, k + 1, state.n_total, rec.gamma, rec.E_total, rec.E_coh,
+                 rec.evaluations, rec.stop_criterion, "-" if wall is None else f"{wall:.1f}s")
+        if not rec.converged:
             state.non_converged.append(k)
             log.warning("task %s step %d (gamma=%.6g) not converged: %s (fnorm=%.3g)", state.task.name, k,
-                        rec["gamma"], rec["stop_criterion"], rec["fnorm"])
+                        rec.gamma, rec.stop_criterion, rec.fnorm)
         added += 1
     return added
 
@@ -353,8 +330,9 @@ def _stop_name(run_id: str) -> str:
 def run_task(root: str, config: RunConfig, task: Task, run_id: str) -> None:
     """On a Dask worker: the remaining steps of one task, from the last complete step in its
     directory, so a task run again after its worker died goes on where it stopped (the step in
-    progress is computed again, nothing before it). Records the worker in ``worker.json``.
-    Does nothing once the run's stop event is set; ends its child process when it is set."""
+    progress is computed again, nothing before it: its files are deleted first). Records the
+    worker in ``worker.json``. Does nothing once the run's stop event is set; ends its child
+    process when it is set."""
     stop = Event(_stop_name(run_id))
     if stop.is_set():
         return
@@ -368,6 +346,8 @@ def run_task(root: str, config: RunConfig, task: Task, run_id: str) -> None:
         return
     _write_json(d / "worker.json", {"run": run_id, "host": socket.gethostname(), "pid": os.getpid(),
                                     "start_step": start})
+    for k in range(start, n_total):            # stale files of an interrupted step
+        StepFiles(d, k).remove()
     try:
         if config.protocol.kind == "rigid":
             _run_rigid(config, task, d)
@@ -386,14 +366,10 @@ def _run_sweep(cfg: RunConfig, task: Task, d: Path, start: int, stop) -> None:
     if start == 0:
         data = "initial.data"
     else:                                       # resume from the stored minimum, all digits
-        _, pos = read_dump_positions(d / f"{_step_name(start - 1)}.dump")
+        _, pos = read_dump_positions(StepFiles(d, start - 1).dump)
         data = f"restart_{start:04d}.data"
         write_bundle(seed.with_xy(pos[:, :2]), d / data, title=f"lmpbundle {cfg.name} {task.name} restart")
-    for k in range(start, len(gammas)):        # stale files of an interrupted step
-        for suffix in (".log", ".dump", ".data", ".json", ".done"):
-            (d / f"{_step_name(k)}{suffix}").unlink(missing_ok=True)
-    steps = [SweepStep(k, gammas[k], float(Bs[k]), f"{_step_name(k)}.log", f"{_step_name(k)}.dump",
-                       f"{_step_name(k)}.data", f"{_step_name(k)}.done") for k in range(start, len(gammas))]
+    steps = [SweepStep(k, gammas[k], float(Bs[k])) for k in range(start, len(gammas))]
     if cfg.minimizer.in_process:
         _run_session_job(cfg, task, d, start, data, steps, stop)
         return
@@ -418,14 +394,16 @@ def _run_session_job(cfg: RunConfig, task: Task, d: Path, start: int, data: str,
     Python process (:func:`lmpbundle.session.run_sweep_job`), which writes ``session_KKKK.in``
     (its LAMMPS deck), ``session_KKKK.log`` and per step the files of the module docstring plus
     ``step_KKKK.json`` (the minimiser's record)."""
-    job = {"name": f"session_{start:04d}", "data_file": data, "topology_file": "initial.topology",
-           "eps": cfg.model.eps, "l0": task.l0, "bending": cfg.model.bending, "minimizer": asdict(cfg.minimizer),
-           "steps": [{**asdict(s), "record": f"{_step_name(s.index)}.json"} for s in steps]}
+    from .session import write_sweep_job
+
+    name = f"session_{start:04d}"
     job_path = d / f"job_{start:04d}.json"
-    job_path.write_text(json.dumps(job, indent=1) + "\n")
+    write_sweep_job(job_path, name=name, data_file=data, topology_file="initial.topology", eps=cfg.model.eps,
+                    l0=task.l0, bending=cfg.model.bending, minimizer=cfg.minimizer,
+                    steps=[(s.index, s.gamma, s.B) for s in steps])
     proc = run_child([sys.executable, "-m", "lmpbundle.session", job_path.name], d, stop)
     if proc.returncode != 0:
-        log = d / f"{job['name']}.log"
+        log = d / f"{name}.log"
         tail = "\n".join(log.read_text().strip().splitlines()[-15:]) if log.exists() else ""
         raise LammpsError(f"lmpbundle L-BFGS in {d} failed (exit code {proc.returncode}):\n"
                           f"{proc.stderr.strip()[-3000:]}\n--- end of {log.name} ---\n{tail}")
@@ -448,16 +426,15 @@ def _run_rigid(cfg: RunConfig, task: Task, d: Path) -> None:
 
         res, checks = minimize_rigid_checked(seed, task.R, cohesion, cfg.minimizer, p.restarts,
                                              p.amplitude, p.counter_amplitude, seed=task.seed)
-    name = _step_name(0)
+    files = StepFiles(d, 0)
     out = seed.with_xy(res.xy)
-    write_bundle(out, d / f"{name}.data", title=f"lmpbundle {cfg.name} {task.name} rigid minimum")
-    (d / f"{name}.dump").write_text(format_dump_frame(out))
-    rec = {"gamma": 0.0, "B": float("inf"), "E_bend": 0.0, "E_coh": res.E_coh, "E_total": res.E_coh,
-           "E_initial": res.E_initial, "stop_criterion": res.stop_criterion, "stage_criteria": res.stop_criterion,
-           "converged": res.converged, "fnorm": res.fnorm, "fmax": res.fmax, "iterations": res.iterations,
-           "evaluations": res.evaluations, "checks": checks}
-    (d / f"{name}.json").write_text(json.dumps(rec, indent=1) + "\n")
-    (d / f"{name}.done").write_text("0\n")
+    write_bundle(out, files.data, title=f"lmpbundle {cfg.name} {task.name} rigid minimum")
+    files.dump.write_text(format_dump_frame(out))
+    StepRecord(E_total=res.E_coh, E_bend=0.0, E_coh=res.E_coh, stop_criterion=res.stop_criterion,
+               converged=res.converged, fnorm=res.fnorm, fmax=res.fmax, iterations=res.iterations,
+               evaluations=res.evaluations, E_initial=res.E_initial, stage_criteria=res.stop_criterion,
+               gamma=0.0, B=float("inf"), extra={"checks": checks}).write(files)
+    files.mark_done()
 
 
 # ---- driver ------------------------------------------------------------------------------

@@ -26,6 +26,7 @@ from MDAnalysis.analysis.base import AnalysisBase
 from . import analysis as an
 from .errors import InputError
 from .lammps_io import read_bundle
+from .record import StepFiles
 from .storage import read_results
 
 ATOM_STYLE = "id resid type x y z"          # LAMMPS atom_style molecular
@@ -98,7 +99,7 @@ def load(path: str | Path, task: str | None = None):
     for n in names:
         t = res["tasks"][n]
         for k in range(len(t["gamma"])):
-            frames.append(path / "tasks" / n / f"step_{k:04d}.dump")
+            frames.append(StepFiles(path / "tasks" / n, k).dump)
             for key, v in (("task", n), ("step", k), ("seed", t["attrs"]["seed"]), ("gamma", t["gamma"][k]),
                            ("B", t["B"][k]), ("E_total", t["E_total"][k]), ("converged", t["converged"][k])):
                 meta[key].append(v)
