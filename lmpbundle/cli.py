@@ -146,8 +146,8 @@ def energy(data, topology, gamma, R, B, eps, bending, np_ranks, as_json, engine)
 def minimize(data, topology, gamma, R, B, eps, bending, np_ranks, as_json, min_style, etol, ftol,
              maxiter, maxeval, output):
     """One minimisation on LAMMPS's forces; writes OUT.data and OUT.topology."""
+    from .backends import minimize as lammps_minimize
     from .minimizer import Minimizer
-    from .runner import lammps_minimize
 
     try:
         bundle = read_bundle(data, topology)

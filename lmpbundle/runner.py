@@ -1,8 +1,8 @@
 """Run LAMMPS as a real process (``lmp``, or ``mpirun -np K lmp``) and read its log.
 
 :func:`run_deck` runs one deck in a child process that dies with its parent
-(:func:`run_child`); :func:`lammps_energy` evaluates a bundle (``run 0``),
-:func:`lammps_minimize` minimises one; records: :mod:`lmpbundle.record`.
+(:func:`run_child`); :func:`lammps_energy` evaluates a bundle (``run 0``). Minimisations are
+the back-ends' (:mod:`lmpbundle.backends`), their records :mod:`lmpbundle.record`'s.
 
 Convergence of a deck's minimisation: it runs the caller's style (cg by default) and then, by
 default, a ``hftn`` polish stage from its result: E_coh has convex kinks (a compressed contact
@@ -29,11 +29,10 @@ import numpy as np
 from .bundle import Bundle
 from .decks import communication_cutoff, render_deck
 from .errors import LammpsError, require
-from .lammps_io import read_data, write_bundle
-from .minimizer import Minimizer
+from .lammps_io import write_bundle
 from .model import Model
 from .plugin import lammps_binary, lammps_environment, mpirun_binary
-from .record import StepRecord, parse_result
+from .record import parse_result
 from .resources import available_cores
 
 
@@ -141,37 +140,3 @@ def lammps_energy(bundle: Bundle, model: Model, workdir: Path, np_ranks: int = 1
     ids, f = read_forces(workdir / "forces.dump")
     out["forces"] = f[np.argsort(ids)].reshape(bundle.n_filaments, bundle.n_layers, 3)
     return out
-
-
-def lammps_minimize(bundle: Bundle, model: Model, workdir: Path, minimizer: Minimizer | None = None,
-                    np_ranks: int = 1, output_data: str = "minimum.data",
-                    dump_file: str | None = None, title: str = "lmpbundle minimum") -> StepRecord:
-    """Minimise ``bundle`` with LAMMPS; writes the minimum as ``output_data`` and its topology in
-    workdir (:func:`lmpbundle.lammps_io.write_bundle`: ``title``, the bundle's records, the box
-    margin).
-    Style ``lbfgs`` (the default): lmpbundle's L-BFGS on an in-process LAMMPS, one rank
-    (``minimize.in``/``minimize.log`` are then the session's deck and the minimisation's log);
-    any other: a deck with ``minimize`` run by ``lmp``, whose ``dump_file`` holds every iteration."""
-    workdir = Path(workdir)
-    minimizer = minimizer or Minimizer()
-    data, topo = prepare(bundle, workdir)
-    if minimizer.in_process:
-        require(np_ranks == 1, "np", np_ranks, "1 with min style lbfgs (LAMMPS in this process)")
-        require(dump_file is None, "dump_file", dump_file, "none with min style lbfgs (a LAMMPS min-style feature)")
-        from .precondition import BundlePreconditioner
-        from .session import LammpsSession, minimize_step
-
-        with LammpsSession(bundle, model, workdir, name="minimize", data_file=data, topology_file=topo) as s:
-            rec, xy = minimize_step(s, bundle.xy, minimizer, BundlePreconditioner.for_bundle(bundle, model),
-                                    workdir / "minimize.log")
-    else:
-        deck = render_deck(data_file=data.name, topology_file=topo.name, model=model,
-                           comm_cutoff=communication_cutoff(bundle), mode="minimize",
-                           minimizer=minimizer, output_data=output_data, dump_file=dump_file,
-                           title="minimisation")
-        (workdir / "minimize.in").write_text(deck)
-        log = run_deck(workdir / "minimize.in", workdir, np_ranks)
-        rec = StepRecord.from_log(log)
-        xy = read_data(workdir / output_data).positions[:, :2]      # write_data: 17 digits
-    write_bundle(bundle.with_xy(xy), workdir / output_data, title=title)
-    return rec

@@ -20,14 +20,14 @@ Run directory ``<dir>/``::
                             step_KKKK.{log,dump,data,topology,done}   one per minimum
                             step_KKKK.json           its record (lbfgs and rigid)
 
-A step is complete when its ``.done`` marker exists; LAMMPS (or the session) writes the marker
-after the step's log is closed and its dump, data file (and record) are written
-(``templates/sweep.in.j2``, :func:`lmpbundle.session.run_sweep_job`; the files and the record:
-:mod:`lmpbundle.record`).
+A step is complete when its ``.done`` marker exists; the back-end writes the marker after the
+step's log is closed and its dump, data file and record are written (the step contract of
+:class:`lmpbundle.backends.Backend`; the files and the record: :mod:`lmpbundle.record`).
 
 The driver (the Dask client) submits every unfinished task to the cluster of ``[cluster]``
 (:mod:`lmpbundle.cluster`); a worker runs it (:func:`run_task`) from the last complete step it
-finds on disk, with the task's child process in the task directory. Only the driver writes
+finds on disk, with the task's back-end (:func:`lmpbundle.backends.backend_for`: which one, the
+driver does not know) and its child process in the task directory. Only the driver writes
 ``results.h5``: it appends complete steps as they appear. A worker lost mid-task costs the
 step in progress: Dask runs the task again and it resumes after the last complete step.
 SIGINT or SIGTERM to the driver cancels the queued tasks and ends the running ones' child
@@ -66,15 +66,14 @@ from rich.table import Table
 
 from . import __version__, cluster, storage
 from .analysis import mean_tilt
+from .backends import backend_for
 from .config import RunConfig, Task
-from .decks import SweepStep, communication_cutoff, render_sweep_deck
-from .errors import InputError, LammpsError, require
-from .lammps_io import format_dump_frame, read_dump_positions, write_bundle
-from .model import Model
-from .protocols import bending_values, initial_bundle, minimize_rigid_checked
+from .errors import InputError, require
+from .lammps_io import read_dump_positions, write_bundle
+from .protocols import initial_bundle
 from .record import StepFiles, StepRecord, complete_steps
 from .resources import available_cores
-from .runner import Stopped, run_child, run_deck
+from .runner import Stopped
 
 POLL_S = 0.25          # the driver looks for new steps and finished tasks this often
 WIDE = 200             # console columns when stderr is not a terminal (no table cut at 80)
@@ -332,7 +331,8 @@ def run_task(root: str, config: RunConfig, task: Task, run_id: str) -> None:
     directory, so a task run again after its worker died goes on where it stopped (the step in
     progress is computed again, nothing before it: its files are deleted first). Records the
     worker in ``worker.json``. Does nothing once the run's stop event is set; ends its child
-    process when it is set."""
+    process when it is set. The task's back-end (:func:`lmpbundle.backends.backend_for`)
+    computes the steps."""
     stop = Event(_stop_name(run_id))
     if stop.is_set():
         return
@@ -349,92 +349,9 @@ def run_task(root: str, config: RunConfig, task: Task, run_id: str) -> None:
     for k in range(start, n_total):            # stale files of an interrupted step
         StepFiles(d, k).remove()
     try:
-        if config.protocol.kind == "rigid":
-            _run_rigid(config, task, d)
-        else:
-            _run_sweep(config, task, d, start, stop.is_set)
+        backend_for(config).run_task(task, d, start, stop.is_set)
     except Stopped:
         return
-
-
-def _run_sweep(cfg: RunConfig, task: Task, d: Path, start: int, stop) -> None:
-    """Steps ``start`` .. of one continuation path in one child process (LAMMPS, or the
-    lmpbundle L-BFGS session); ``stop()`` True ends it (:func:`lmpbundle.runner.run_child`)."""
-    gammas = cfg.protocol.gamma.values
-    Bs = bending_values(cfg, task)
-    seed = initial_bundle(cfg, task)
-    if start == 0:
-        data = "initial.data"
-    else:                                       # resume from the stored minimum, all digits
-        _, pos = read_dump_positions(StepFiles(d, start - 1).dump)
-        data = f"restart_{start:04d}.data"
-        write_bundle(seed.with_xy(pos[:, :2]), d / data, title=f"lmpbundle {cfg.name} {task.name} restart")
-    steps = [SweepStep(k, gammas[k], float(Bs[k])) for k in range(start, len(gammas))]
-    if cfg.minimizer.in_process:
-        _run_session_job(cfg, task, d, start, data, steps, stop)
-        return
-    model = Model(B=float(Bs[start]), eps=cfg.model.eps, l0=task.l0, bending=cfg.model.bending)
-    main_log = f"log_{start:04d}.lammps"
-    deck = render_sweep_deck(data_file=data, topology_file="initial.topology", model=model,
-                             comm_cutoff=communication_cutoff(seed), steps=steps, minimizer=cfg.minimizer,
-                             main_log=main_log, title=f"{cfg.name} {task.name} from step {start}")
-    deck_path = d / f"deck_{start:04d}.in"
-    deck_path.write_text(deck)
-    try:
-        run_deck(deck_path, d, cfg.resources.ranks_per_run, log_name=main_log, stop=stop)
-    except LammpsError as exc:
-        logs = sorted(d.glob("step_*.log"))
-        tail = "\n".join(logs[-1].read_text().strip().splitlines()[-15:]) if logs else ""
-        raise LammpsError(f"{exc}\n--- end of {logs[-1].name if logs else 'step log'} ---\n{tail}") from None
-
-
-def _run_session_job(cfg: RunConfig, task: Task, d: Path, start: int, data: str, steps: list[SweepStep],
-                     stop) -> None:
-    """The steps of a task with lmpbundle's L-BFGS: ``job_KKKK.json`` (the inputs) run by a child
-    Python process (:func:`lmpbundle.session.run_sweep_job`), which writes ``session_KKKK.in``
-    (its LAMMPS deck), ``session_KKKK.log`` and per step the files of the module docstring plus
-    ``step_KKKK.json`` (the minimiser's record)."""
-    from .session import write_sweep_job
-
-    name = f"session_{start:04d}"
-    job_path = d / f"job_{start:04d}.json"
-    write_sweep_job(job_path, name=name, data_file=data, topology_file="initial.topology", eps=cfg.model.eps,
-                    l0=task.l0, bending=cfg.model.bending, minimizer=cfg.minimizer,
-                    steps=[(s.index, s.gamma, s.B) for s in steps])
-    proc = run_child([sys.executable, "-m", "lmpbundle.session", job_path.name], d, stop)
-    if proc.returncode != 0:
-        log = d / f"{name}.log"
-        tail = "\n".join(log.read_text().strip().splitlines()[-15:]) if log.exists() else ""
-        raise LammpsError(f"lmpbundle L-BFGS in {d} failed (exit code {proc.returncode}):\n"
-                          f"{proc.stderr.strip()[-3000:]}\n--- end of {log.name} ---\n{tail}")
-
-
-def _run_rigid(cfg: RunConfig, task: Task, d: Path) -> None:
-    """One rigid-filament minimisation (scipy over straight lines on the plugin's cohesion, an
-    in-process LAMMPS with B = 0: ``rigid.{in,log}``); writes the step files."""
-    from .session import LammpsSession
-
-    seed, p = initial_bundle(cfg, task), cfg.protocol
-    model = Model(B=0.0, eps=cfg.model.eps, l0=task.l0, bending=cfg.model.bending)
-    with LammpsSession(seed, model, d, name="rigid", data_file=d / "initial.data",
-                       topology_file=d / "initial.topology") as session:
-        session.reset()
-
-        def cohesion(xy):
-            e, g = session.energy_gradient(np.ascontiguousarray(xy).ravel())
-            return e, g.reshape(xy.shape)
-
-        res, checks = minimize_rigid_checked(seed, task.R, cohesion, cfg.minimizer, p.restarts,
-                                             p.amplitude, p.counter_amplitude, seed=task.seed)
-    files = StepFiles(d, 0)
-    out = seed.with_xy(res.xy)
-    write_bundle(out, files.data, title=f"lmpbundle {cfg.name} {task.name} rigid minimum")
-    files.dump.write_text(format_dump_frame(out))
-    StepRecord(E_total=res.E_coh, E_bend=0.0, E_coh=res.E_coh, stop_criterion=res.stop_criterion,
-               converged=res.converged, fnorm=res.fnorm, fmax=res.fmax, iterations=res.iterations,
-               evaluations=res.evaluations, E_initial=res.E_initial, stage_criteria=res.stop_criterion,
-               gamma=0.0, B=float("inf"), extra={"checks": checks}).write(files)
-    files.mark_done()
 
 
 # ---- driver ------------------------------------------------------------------------------

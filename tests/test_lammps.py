@@ -10,12 +10,13 @@ import pytest
 from scipy.optimize import minimize
 
 from lmpbundle import reference
+from lmpbundle.backends import minimize as lammps_minimize
 from lmpbundle.decks import communication_cutoff, render_deck
 from lmpbundle.lammps_io import read_bundle, write_bundle
 from lmpbundle.minimizer import Minimizer
 from lmpbundle.model import Model
 from lmpbundle.record import parse_result
-from lmpbundle.runner import LammpsError, lammps_energy, lammps_minimize, read_forces, run_deck
+from lmpbundle.runner import LammpsError, lammps_energy, read_forces, run_deck
 
 from conftest import wrinkled_bundle
 
