@@ -85,3 +85,100 @@ def test_cli_bad_input_writes_nothing(tmp_path, args, message):
     assert r.returncode != 0
     assert message in r.stderr
     assert list(tmp_path.iterdir()) == []
+
+
+# ---- the step record and its files (lmpbundle.record) ---------------------------------------
+
+LBFGS_JSON = """{
+ "E_total": 5.036468978991166,
+ "E_bend": 0.03348884362475822,
+ "E_coh": 5.002980135366408,
+ "stop_criterion": "energy tolerance",
+ "converged": true,
+ "fnorm": 0.004928247634085636,
+ "fmax": 0.0007365789039197753,
+ "iterations": 276,
+ "evaluations": 283,
+ "E_initial": 19.775489585987252,
+ "stage_criteria": "energy tolerance",
+ "gamma": 25000.0,
+ "B": 0.0064
+}
+"""
+RIGID_JSON = """{"gamma": 0.0, "B": Infinity, "E_bend": 0.0, "E_coh": 1.0437919732781131,
+ "E_total": 1.0437919732781131, "E_initial": 6.675841690120104,
+ "stop_criterion": "CONVERGENCE: RELATIVE REDUCTION OF F <= FACTR*EPSMCH",
+ "stage_criteria": "CONVERGENCE: RELATIVE REDUCTION OF F <= FACTR*EPSMCH", "converged": true,
+ "fnorm": 3.0302158891485502e-05, "fmax": 8.917467836854973e-06, "iterations": 108, "evaluations": 114,
+ "checks": {"start_energies": [1.0438378122324543, 1.0437919732781131], "kicks": [1.0437920006613066],
+            "rng_seed": 0, "saddle_escapes": 0}}
+"""
+# a deck's step log (cg, then the hftn polish), as LAMMPS writes it, thermo lines left out
+DECK_LOG = """print           "LMPBUNDLE_STEP index=1 gamma=316.2277660168379 B=0.12649110640673517"
+LMPBUNDLE_STEP index=1 gamma=316.2277660168379 B=0.12649110640673517
+Minimization stats:
+  Stopping criterion = linesearch alpha is zero
+  Energy initial, next-to-last, final = 
+           1.9255652703470569        1.7690886134806012        1.7690886134805996
+  Search direction = conjugate gradient
+  Iterations, force evaluations = 226 534
+
+  Force two-norm initial, final = 0.81992103879244727 0.00089466311776072822
+  Force max component initial, final = 0.16768688715291435 0.00056441372171367465
+  Final line search alpha = 0.25
+Minimization stats:
+  Stopping criterion = energy tolerance
+  Energy initial, next-to-last, final = 
+           1.7690886134805996        1.7690886134805990        1.7690886134805980
+  Search direction = Hessian-free truncated Newton
+  Iterations, force evaluations = 3 40
+
+  Force two-norm initial, final = 0.00089466311776072822 1.25e-07
+  Force max component initial, final = 0.00056441372171367465 5e-08
+print           "LMPBUNDLE_RESULT E_total=$(pe:%.17g) E_bend=$(c_ebend:%.17g) E_coh=$(f_coh:%.17g)"
+LMPBUNDLE_RESULT E_total=1.7690886134805999 E_bend=0.43571274689554773 E_coh=1.3333758665850521
+"""
+
+
+def test_step_records_of_every_back_end_read_back_and_lbfgs_json_round_trips(tmp_path):
+    from lmpbundle.errors import LammpsError
+    from lmpbundle.record import StepFiles, StepRecord, complete_steps, result_print, step_header
+
+    d = tmp_path / "task"
+    d.mkdir()
+    lbfgs, rigid, deck = StepFiles(d, 0), StepFiles(d, 1), StepFiles(d, 2)
+    assert (lbfgs.dump.name, rigid.record.name, deck.done.name) == ("step_0000.dump", "step_0001.json", "step_0002.done")
+    lbfgs.record.write_text(LBFGS_JSON)
+    rigid.record.write_text(RIGID_JSON)
+    deck.log.write_text(DECK_LOG.replace("index=1", "index=2"))
+    # the session's record: every field back, and written again byte for byte
+    rec = StepRecord.read(lbfgs)
+    assert rec.as_dict() == json.loads(LBFGS_JSON) and rec.converged is True and rec.iterations == 276
+    rec.write(lbfgs)
+    assert lbfgs.record.read_text() == LBFGS_JSON
+    # the rigid protocol's: B = inf and its checks kept as an extra of the JSON
+    rec = StepRecord.read(rigid)
+    assert rec.B == float("inf") and rec.extra["checks"]["rng_seed"] == 0
+    assert rec.as_dict() == json.loads(RIGID_JSON)
+    # a LAMMPS deck's: the step log (stop of the last stage, counts summed, E_initial of the first)
+    rec = StepRecord.read(deck)
+    assert (rec.gamma, rec.B, rec.E_total) == (316.2277660168379, 0.12649110640673517, 1.7690886134805999)
+    assert rec.stop_criterion == "energy tolerance" and rec.converged
+    assert rec.stage_criteria == "linesearch alpha is zero; energy tolerance"
+    assert (rec.iterations, rec.evaluations, rec.E_initial, rec.fnorm) == (229, 574, 1.9255652703470569, 1.25e-07)
+    with pytest.raises(LammpsError, match="does not record step 1"):
+        StepRecord.from_log(DECK_LOG.replace("index=1", "index=2"), 1)
+    # stored rows need what the driver adds
+    with pytest.raises(ValueError, match="eps, mean_tilt"):
+        rec.stored()
+    assert rec.with_(eps=1.0, mean_tilt=0.1).stored()["mean_tilt"] == 0.1
+    # the printed lines are the ones the decks have always printed
+    assert result_print() == "LMPBUNDLE_RESULT E_total=$(pe:%.17g) E_bend=$(c_ebend:%.17g) E_coh=$(f_coh:%.17g)"
+    assert step_header(3, 0.1, 2.0) == "LMPBUNDLE_STEP index=3 gamma=0.10000000000000001 B=2"
+    # completeness: the markers in a row from step 0; remove() clears an interrupted step
+    assert complete_steps(d, 3) == 0
+    lbfgs.mark_done()
+    rigid.mark_done()
+    assert complete_steps(d, 3) == 2 and lbfgs.done.read_text() == "0\n"
+    rigid.remove()
+    assert complete_steps(d, 3) == 1 and not rigid.record.exists()
