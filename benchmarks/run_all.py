@@ -25,8 +25,12 @@ from lmpbundle.bench import markdown, run, time_to_minimum, ttm_cases, ttm_markd
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results"))
-    ap.add_argument("--minimize-size", choices=("small", "medium", "paper", "none"), default="small",
-                    help="size of the time-to-minimum comparison (none: skip it)")
+    ap.add_argument(
+        "--minimize-size",
+        choices=("small", "medium", "paper", "none"),
+        default="small",
+        help="size of the time-to-minimum comparison (none: skip it)",
+    )
     ap.add_argument(
         "--time-to-minimum", choices=("small", "medium", "paper"), help="one time-to-minimum case only"
     )
@@ -38,8 +42,12 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     if args.time_to_minimum:
         size = args.time_to_minimum
-        t = time_to_minimum(ttm_cases(size)[args.case], args.out / f"work_ttm_{size}_{args.case}",
-                            minimizer=ttm_minimizer(args.maxiter, args.maxeval), scipy_wall_s=args.scipy_wall)
+        t = time_to_minimum(
+            ttm_cases(size)[args.case],
+            args.out / f"work_ttm_{size}_{args.case}",
+            minimizer=ttm_minimizer(args.maxiter, args.maxeval),
+            scipy_wall_s=args.scipy_wall,
+        )
         (args.out / f"time_to_minimum_{size}_{args.case}.json").write_text(json.dumps(t, indent=2) + "\n")
         print(ttm_markdown(t), flush=True)
         return

@@ -55,15 +55,16 @@ def twist_rate(xy: np.ndarray, l0: float) -> np.ndarray:
     rel = xy - centreline(xy)[None]
     mid = 0.5 * (rel[:, 1:] + rel[:, :-1])
     d = np.diff(rel, axis=1) / l0
-    cross = mid[..., 0] * d[..., 1] - mid[..., 1] * d[..., 0]          # r t_phi
+    cross = mid[..., 0] * d[..., 1] - mid[..., 1] * d[..., 0]  # r t_phi
     return cross.sum(axis=0) / np.maximum((mid**2).sum(axis=(0, 2)), 1e-300)
 
 
-REVERSAL_MIN_TILT = 1e-5   # radians: below this azimuthal tilt a layer counts as untwisted
+REVERSAL_MIN_TILT = 1e-5  # radians: below this azimuthal tilt a layer counts as untwisted
 
 
-def twist_reversals(xy: np.ndarray, l0: float, threshold: float = 0.05,
-                    min_tilt: float = REVERSAL_MIN_TILT) -> int:
+def twist_reversals(
+    xy: np.ndarray, l0: float, threshold: float = 0.05, min_tilt: float = REVERSAL_MIN_TILT
+) -> int:
     """Number of sign changes of the twist rate w along z, ignoring segment layers where |w| is
     below ``threshold`` times its maximum (nodes of the pattern) or where the azimuthal tilt it
     gives at the rms radius about the centreline, |w| r_rms, is below ``min_tilt`` radians
@@ -110,8 +111,9 @@ def contact_lengths(points: np.ndarray, tangents3d: np.ndarray, a: np.ndarray, b
     return 0.5 * (perp(tangents3d[a]) + perp(tangents3d[b]))
 
 
-def angle_deficit_curvature(simplices: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray,
-                            n: int, boundary: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def angle_deficit_curvature(
+    simplices: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray, n: int, boundary: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """K = 3 (2 pi - sum psi) / A per vertex of a triangle mesh given only its side lengths
     (a, b, c opposite the vertices of each simplex; law of cosines, Heron's areas), NaN on the
     boundary; also the angle deficits (2 pi - sum psi)."""
@@ -205,12 +207,23 @@ def observables(xy: np.ndarray, l0: float, layers=None) -> dict:
     r, theta = tilt_profile(xy, l0)
     dtw, spl = twist_splay(xy, l0, layers)
     kappa = centreline_curvature(xy, l0)
-    return {"mean_tilt": mean_tilt(xy, l0), "mean_dtheta": mean_dtheta(xy, l0),
-            "reversals": twist_reversals(xy, l0), "twist_rate": twist_rate(xy, l0),
-            "radius": r, "theta_r": theta, "kappa_c": kappa,
-            "kappa_c_mean": float(kappa.mean()), "kappa_c_max": float(kappa.max()),
-            "keff_layer_total": totals, "keff_mid": K[:, xy.shape[1] // 2],
-            "keff_maps": K[:, layers], "double_twist_maps": dtw, "splay_maps": spl, "map_layers": layers}
+    return {
+        "mean_tilt": mean_tilt(xy, l0),
+        "mean_dtheta": mean_dtheta(xy, l0),
+        "reversals": twist_reversals(xy, l0),
+        "twist_rate": twist_rate(xy, l0),
+        "radius": r,
+        "theta_r": theta,
+        "kappa_c": kappa,
+        "kappa_c_mean": float(kappa.mean()),
+        "kappa_c_max": float(kappa.max()),
+        "keff_layer_total": totals,
+        "keff_mid": K[:, xy.shape[1] // 2],
+        "keff_maps": K[:, layers],
+        "double_twist_maps": dtw,
+        "splay_maps": spl,
+        "map_layers": layers,
+    }
 
 
 def summary(xy: np.ndarray, l0: float) -> dict:
@@ -219,10 +232,12 @@ def summary(xy: np.ndarray, l0: float) -> dict:
     K, totals = keff(xy, l0)
     mid = K[:, xy.shape[1] // 2]
     kappa = centreline_curvature(xy, l0)
-    return {"mean_tilt_deg": float(np.degrees(mean_tilt(xy, l0))),
-            "mean_dtheta_deg": float(np.degrees(mean_dtheta(xy, l0))),
-            "reversals": twist_reversals(xy, l0),
-            "centreline_curvature": float(kappa.mean()),
-            "centreline_curvature_max": float(kappa.max()),
-            "keff_layer_total": [float(v) for v in totals],
-            "keff_mid": [None if np.isnan(v) else float(v) for v in mid]}
+    return {
+        "mean_tilt_deg": float(np.degrees(mean_tilt(xy, l0))),
+        "mean_dtheta_deg": float(np.degrees(mean_dtheta(xy, l0))),
+        "reversals": twist_reversals(xy, l0),
+        "centreline_curvature": float(kappa.mean()),
+        "centreline_curvature_max": float(kappa.max()),
+        "keff_layer_total": [float(v) for v in totals],
+        "keff_mid": [None if np.isnan(v) else float(v) for v in mid],
+    }

@@ -25,9 +25,9 @@ from .crosssection import DEFECTS, CrossSection, validate_geometry
 from .errors import InputError, require
 from .model import validate_l0
 
-SEED_MODES = (0, 100)          # allowed twist-seed modes n (handedness reversals), inclusive
-SEED_AMPLITUDES = (0.0, 2.0)   # allowed seed amplitudes A (azimuthal tilt slope at the rim), inclusive
-SEED_AMPLITUDE = 1.0           # the default A (docs/model.md, "Twist seeds")
+SEED_MODES = (0, 100)  # allowed twist-seed modes n (handedness reversals), inclusive
+SEED_AMPLITUDES = (0.0, 2.0)  # allowed seed amplitudes A (azimuthal tilt slope at the rim), inclusive
+SEED_AMPLITUDE = 1.0  # the default A (docs/model.md, "Twist seeds")
 
 
 @dataclass(frozen=True)
@@ -59,12 +59,20 @@ class BundleInfo:
                 if isinstance(defects, str)
                 else tuple((float(x), float(y), int(q)) for x, y, q in defects)
             )
-            info = cls(defects, float(d["R"]), float(d["length_ratio"]), float(d["l0"]), float(d["r_d"]),
-                       None if d["seed_n"] is None else int(d["seed_n"]),
-                       None if d["seed_A"] is None else float(d["seed_A"]))
+            info = cls(
+                defects,
+                float(d["R"]),
+                float(d["length_ratio"]),
+                float(d["l0"]),
+                float(d["r_d"]),
+                None if d["seed_n"] is None else int(d["seed_n"]),
+                None if d["seed_A"] is None else float(d["seed_A"]),
+            )
         except (KeyError, TypeError, ValueError):
-            raise InputError(f"{source}: the lmpbundle bundle record {d} is garbled; allowed the keys "
-                             "defects, R, length_ratio, l0, r_d, seed_n, seed_A") from None
+            raise InputError(
+                f"{source}: the lmpbundle bundle record {d} is garbled; allowed the keys "
+                "defects, R, length_ratio, l0, r_d, seed_n, seed_A"
+            ) from None
         require(
             isinstance(info.defects, tuple) or info.defects in DEFECTS + ("points",),
             f"{source}: bundle defects",
@@ -116,8 +124,12 @@ class Bundle:
                 raise InputError(f"{source} does not record the bundle's R: give R (--R)")
             validate_geometry(R)
             return float(R)
-        require(R is None or np.isclose(R, self.info.R, rtol=1e-12, atol=0), "R", R,
-                f"the bundle's R = {self.info.R:g} recorded in {source} (or leave R out)")
+        require(
+            R is None or np.isclose(R, self.info.R, rtol=1e-12, atol=0),
+            "R",
+            R,
+            f"the bundle's R = {self.info.R:g} recorded in {source} (or leave R out)",
+        )
         return self.info.R
 
 
@@ -145,8 +157,12 @@ def validate_seed(n: int, A: float) -> None:
     """Seed mode ``n``: an integer in :data:`SEED_MODES`; amplitude ``A`` (radians of tilt at
     the rim, as a slope): in :data:`SEED_AMPLITUDES`."""
     lo, hi = SEED_MODES
-    require(isinstance(n, (int, np.integer)) and not isinstance(n, bool) and lo <= n <= hi, "seed n", n,
-            f"integer {lo} <= n <= {hi}")
+    require(
+        isinstance(n, (int, np.integer)) and not isinstance(n, bool) and lo <= n <= hi,
+        "seed n",
+        n,
+        f"integer {lo} <= n <= {hi}",
+    )
     a_lo, a_hi = SEED_AMPLITUDES
     require(
         np.isfinite(A) and a_lo <= A <= a_hi,

@@ -47,27 +47,55 @@ def _model(bundle, data, gamma, R, B, eps, bending) -> tuple[Model, float | None
 
 
 def _describe(bundle, model, radius) -> dict:
-    out = {"N_f": bundle.n_filaments, "N_v": bundle.n_layers, "B": model.B, "eps": model.eps, "l0": model.l0,
-           "bending": model.bending, "R": radius,
-           "gamma": model.gamma(radius) if radius is not None and model.B > 0 else None}
+    out = {
+        "N_f": bundle.n_filaments,
+        "N_v": bundle.n_layers,
+        "B": model.B,
+        "eps": model.eps,
+        "l0": model.l0,
+        "bending": model.bending,
+        "R": radius,
+        "gamma": model.gamma(radius) if radius is not None and model.B > 0 else None,
+    }
     return out | {"bundle": bundle.info.as_dict() if bundle.info else None}
 
 
 def _model_options(f):
-    for opt in reversed([
-        click.option("--topology", type=click.Path(path_type=Path), default=None,
-                     help="Topology file (default: the data file's stem + .topology)."),
-        click.option("--gamma", type=float, default=None, help="fil-vK number (with --R)."),
-        click.option("--R", "R", type=float, default=None,
-                     help="Bundle radius in Delta0 (with --gamma), if the data file does not record it; "
-                          "must equal the recorded one."),
-        click.option("--B", "B", type=float, default=None, help="Bending stiffness (instead of --gamma)."),
-        click.option("--eps", type=float, default=1.0, show_default=True, help="Cohesive stiffness."),
-        click.option("--bending", type=click.Choice(BENDING_VARIANTS), default="paper", show_default=True),
-        click.option("--np", "np_ranks", type=int, default=1, show_default=True,
-                     help="MPI ranks for LAMMPS (at most the cores available)."),
-        click.option("--json", "as_json", is_flag=True, help="Print one JSON object."),
-    ]):
+    for opt in reversed(
+        [
+            click.option(
+                "--topology",
+                type=click.Path(path_type=Path),
+                default=None,
+                help="Topology file (default: the data file's stem + .topology).",
+            ),
+            click.option("--gamma", type=float, default=None, help="fil-vK number (with --R)."),
+            click.option(
+                "--R",
+                "R",
+                type=float,
+                default=None,
+                help="Bundle radius in Delta0 (with --gamma), if the data file does not record it; "
+                "must equal the recorded one.",
+            ),
+            click.option(
+                "--B", "B", type=float, default=None, help="Bending stiffness (instead of --gamma)."
+            ),
+            click.option("--eps", type=float, default=1.0, show_default=True, help="Cohesive stiffness."),
+            click.option(
+                "--bending", type=click.Choice(BENDING_VARIANTS), default="paper", show_default=True
+            ),
+            click.option(
+                "--np",
+                "np_ranks",
+                type=int,
+                default=1,
+                show_default=True,
+                help="MPI ranks for LAMMPS (at most the cores available).",
+            ),
+            click.option("--json", "as_json", is_flag=True, help="Print one JSON object."),
+        ]
+    ):
         f = opt(f)
     return f
 
@@ -84,8 +112,12 @@ def main():
 @click.option("--length-ratio", type=float, default=2.0, show_default=True, help="L / R.")
 @click.option("--l0", type=float, default=0.2, show_default=True, help="Layer spacing (Delta0).")
 @click.option("--rd", type=float, default=0.0, show_default=True, help="Defect distance from the axis.")
-@click.option("--seed-n", type=int, default=None,
-              help=f"Twist seed: number of handedness reversals n, {SEED_MODES[0]}..{SEED_MODES[1]}.")
+@click.option(
+    "--seed-n",
+    type=int,
+    default=None,
+    help=f"Twist seed: number of handedness reversals n, {SEED_MODES[0]}..{SEED_MODES[1]}.",
+)
 @click.option(
     "--seed-A",
     "seed_A",
@@ -119,8 +151,10 @@ def build(defect, R, length_ratio, l0, rd, seed_n, seed_A, output):
     except InputError as exc:
         _fail(exc)
     content = cs.defect_content()
-    click.echo(f"wrote {data} and {topo}: N_f={bundle.n_filaments} N_v={bundle.n_layers} "
-               f"topological charge {content['net_charge']:+d} (units of pi/3)")
+    click.echo(
+        f"wrote {data} and {topo}: N_f={bundle.n_filaments} N_v={bundle.n_layers} "
+        f"topological charge {content['net_charge']:+d} (units of pi/3)"
+    )
 
 
 @main.command()
@@ -164,11 +198,26 @@ def energy(data, topology, gamma, R, B, eps, bending, np_ranks, as_json, engine)
 @click.option("--maxiter", type=int, default=20000, show_default=True)
 @click.option("--maxeval", type=int, default=200000, show_default=True)
 @click.option("-o", "output", type=click.Path(path_type=Path), required=True, help="OUT.data")
-def minimize(data, topology, gamma, R, B, eps, bending, np_ranks, as_json, min_style, etol, ftol,
-             maxiter, maxeval, output):
+def minimize(
+    data,
+    topology,
+    gamma,
+    R,
+    B,
+    eps,
+    bending,
+    np_ranks,
+    as_json,
+    min_style,
+    etol,
+    ftol,
+    maxiter,
+    maxeval,
+    output,
+):
     """One minimisation on LAMMPS's forces; writes OUT.data and OUT.topology."""
-    from .decks import Minimizer
-    from .runner import lammps_minimize
+    from .backends import minimize as lammps_minimize
+    from .minimizer import Minimizer
 
     try:
         bundle = read_bundle(data, topology)
@@ -177,8 +226,14 @@ def minimize(data, topology, gamma, R, B, eps, bending, np_ranks, as_json, min_s
         require_writable(output, "-o")
         require_writable(topology_path(output), "-o")
         with tempfile.TemporaryDirectory(prefix="lmpbundle-min-") as tmp:
-            rec = lammps_minimize(bundle, model, Path(tmp), minimizer, np_ranks,
-                                  title=f"lmpbundle minimum ({min_style}, B={model.B:.6g}) of {data.name}")
+            rec = lammps_minimize(
+                bundle,
+                model,
+                Path(tmp),
+                minimizer,
+                np_ranks,
+                title=f"lmpbundle minimum ({min_style}, B={model.B:.6g}) of {data.name}",
+            )
             output.parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(Path(tmp) / "minimum.data", output)
             shutil.copyfile(Path(tmp) / "minimum.topology", topology_path(output))
@@ -205,12 +260,20 @@ def _execute(config, out, force, quiet):
 
 @main.command()
 @click.argument("config", type=click.Path(path_type=Path))
-@click.option("--out", type=click.Path(path_type=Path), default=None,
-              help="Run directory (default: runs/<name> in the current directory).")
+@click.option(
+    "--out",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Run directory (default: runs/<name> in the current directory).",
+)
 @click.option("--force", is_flag=True, help="Delete an existing run of this name and start over.")
 @click.option("--quiet", is_flag=True, help="No progress bar, progress lines or summary table.")
-@click.option("--scheduler", default=None, metavar="ADDRESS",
-              help="Run the tasks on the Dask scheduler at ADDRESS (tcp://HOST:PORT) instead of [cluster].")
+@click.option(
+    "--scheduler",
+    default=None,
+    metavar="ADDRESS",
+    help="Run the tasks on the Dask scheduler at ADDRESS (tcp://HOST:PORT) instead of [cluster].",
+)
 def run(config, out, force, quiet, scheduler):
     """Run (or resume) the sweeps of CONFIG.toml into a run directory with results.h5, on a
     Dask cluster: by default a local one of resources.parallel_runs worker processes."""
@@ -229,7 +292,7 @@ def run(config, out, force, quiet, scheduler):
         _fail(exc)
 
 
-DEMO_RUNS = ("demo-5fold", "demo-7fold", "demo-rigid", "demo-offcentre")   # lmpbundle/configs/<name>.toml
+DEMO_RUNS = ("demo-5fold", "demo-7fold", "demo-rigid", "demo-offcentre")  # lmpbundle/configs/<name>.toml
 
 
 @main.command()
@@ -272,14 +335,20 @@ def status(run_dir, as_json):
 
 
 @main.command()
-@click.option("--out", type=click.Path(path_type=Path), default=Path("runs/demo"), show_default=True,
-              help=f"Directory for the {len(DEMO_RUNS)} demo runs and their figures.")
+@click.option(
+    "--out",
+    type=click.Path(path_type=Path),
+    default=Path("runs/demo"),
+    show_default=True,
+    help=f"Directory for the {len(DEMO_RUNS)} demo runs and their figures.",
+)
 @click.option("--quiet", is_flag=True, help="No progress bar or summary table.")
 def demo(out, quiet):
     """The built-in demo, analysed (results.h5 /analysis), with every figure including the
     equivalent surfaces: a small 5-fold sweep (two seeds), a tiny 7-fold sweep, a rigid-filament
     L/R scan and an off-centre r_d scan. Running it again on the same directory resumes or does
     nothing."""
+    import tomllib
     from importlib import resources
 
     from .config import parse_config
@@ -293,16 +362,22 @@ def demo(out, quiet):
             _execute(cfg, out / name, False, quiet)
             analyze_run(out / name, quiet=quiet)
             figures = plot_run(out / name, out / name / "figures", surfaces=True)
-            click.echo(f"{name}: results and analysis in {out / name / 'results.h5'}, "
-                       f"{len(figures)} figures in {out / name / 'figures'}")
+            click.echo(
+                f"{name}: results and analysis in {out / name / 'results.h5'}, "
+                f"{len(figures)} figures in {out / name / 'figures'}"
+            )
     except InputError as exc:
         _fail(exc)
 
 
 @main.command()
 @click.argument("path", type=click.Path(path_type=Path))
-@click.option("--topology", type=click.Path(path_type=Path), default=None,
-              help="Topology file of PATH.data (default: the data file's stem + .topology).")
+@click.option(
+    "--topology",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Topology file of PATH.data (default: the data file's stem + .topology).",
+)
 @click.option("--json", "as_json", is_flag=True, help="PATH.data: print one JSON object.")
 @click.option("--quiet", is_flag=True, help="RUN_DIR: no progress bar.")
 def analyze(path, topology, as_json, quiet):
@@ -345,16 +420,41 @@ def analyze(path, topology, as_json, quiet):
 @click.option(
     "--out", type=click.Path(path_type=Path), default=None, help="Figure directory (default RUN_DIR/figures)."
 )
-@click.option("--step", type=int, default=-1, show_default=True,
-              help="Stored minimum of each task shown in maps, renderings and surfaces (-1: the last).")
-@click.option("--trim", type=float, default=0.0, show_default=True, help="Fraction of L cut off each end in 3D renderings.")
-@click.option("--highlight", type=int, default=6, show_default=True, help="Outer filaments drawn thick in renderings.")
-@click.option("--colour", type=click.Choice(["tilt", "keff"]), default="tilt", show_default=True,
-              help="Colour of the filaments in 3D renderings.")
-@click.option("--heights", default=None,
-              help="Map heights z in Delta0, comma-separated (default: the analysis's quarter, middle, three quarters).")
-@click.option("--surfaces", is_flag=True,
-              help="Also the equivalent surfaces (the slow part; those `analyze RUN_DIR` stored are reused).")
+@click.option(
+    "--step",
+    type=int,
+    default=-1,
+    show_default=True,
+    help="Stored minimum of each task shown in maps, renderings and surfaces (-1: the last).",
+)
+@click.option(
+    "--trim",
+    type=float,
+    default=0.0,
+    show_default=True,
+    help="Fraction of L cut off each end in 3D renderings.",
+)
+@click.option(
+    "--highlight", type=int, default=6, show_default=True, help="Outer filaments drawn thick in renderings."
+)
+@click.option(
+    "--colour",
+    type=click.Choice(["tilt", "keff"]),
+    default="tilt",
+    show_default=True,
+    help="Colour of the filaments in 3D renderings.",
+)
+@click.option(
+    "--heights",
+    default=None,
+    help="Map heights z in Delta0, comma-separated "
+    "(default: the analysis's quarter, middle, three quarters).",
+)
+@click.option(
+    "--surfaces",
+    is_flag=True,
+    help="Also the equivalent surfaces (the slow part; those `analyze RUN_DIR` stored are reused).",
+)
 def plot(run_dir, out, step, trim, highlight, colour, heights, surfaces):
     """Every figure of RUN_DIR (PNG and PDF): energies and tilt vs gamma with fits, theta(r),
     K_eff/double-twist/splay maps, 3D renderings, L/R and r_d scans, and with --surfaces the
@@ -368,8 +468,16 @@ def plot(run_dir, out, step, trim, highlight, colour, heights, surfaces):
             z = None if heights is None else [float(v) for v in heights.split(",")]
         except ValueError:
             raise InputError(f"--heights {heights!r} is not a comma-separated list of numbers") from None
-        paths = plot_run(run_dir, out, step=step, trim=trim, highlight=highlight, colour=colour, heights=z,
-                         surfaces=surfaces)
+        paths = plot_run(
+            run_dir,
+            out,
+            step=step,
+            trim=trim,
+            highlight=highlight,
+            colour=colour,
+            heights=z,
+            surfaces=surfaces,
+        )
     except InputError as exc:
         _fail(exc)
     click.echo(f"{len(paths)} figures in {paths[0].parent if paths else out}")
@@ -393,8 +501,13 @@ def plot(run_dir, out, step, trim, highlight, colour, heights, surfaces):
     show_default=True,
     help="Filament colour: local tilt (degrees) or K_eff.",
 )
-@click.option("--trim", type=float, default=0.0, show_default=True,
-              help="Fraction of L hidden at each end at first (the page's buttons change it).")
+@click.option(
+    "--trim",
+    type=float,
+    default=0.0,
+    show_default=True,
+    help="Fraction of L hidden at each end at first (the page's buttons change it).",
+)
 @click.option("-o", "output", type=click.Path(path_type=Path), required=True, help="bundle.html")
 def view(path, task, step, colour, trim, output):
     """One self-contained HTML page (opens with no network) with RUN_DIR's task or PATH.data in
@@ -416,8 +529,13 @@ def view(path, task, step, colour, trim, output):
 
 
 @main.command()
-@click.option("--size", type=click.Choice(["small", "medium", "paper"]), default="small", show_default=True,
-              help="5-fold bundle, L/R = 8, l0 = 0.2, R = 5 / 7 / 10.")
+@click.option(
+    "--size",
+    type=click.Choice(["small", "medium", "paper"]),
+    default="small",
+    show_default=True,
+    help="5-fold bundle, L/R = 8, l0 = 0.2, R = 5 / 7 / 10.",
+)
 @click.option(
     "--minimize",
     "with_minimize",
@@ -425,15 +543,32 @@ def view(path, task, step, colour, trim, output):
     help="Also time the default minimiser (bundle/lbfgs, 1 and 2 ranks) and the Python L-BFGS to a minimum "
     "(5-fold gamma = 100, 7-fold gamma = 3000).",
 )
-@click.option("--all-methods", is_flag=True,
-              help="With --minimize: also LAMMPS cg, fire, hftn, scipy L-BFGS-B and the numpy-reference arms "
-                   "(hours at paper size).")
-@click.option("--maxiter", type=click.IntRange(min=1), default=30000, show_default=True,
-              help="With --minimize: iteration cap of every method.")
-@click.option("--maxeval", type=click.IntRange(min=1), default=60000, show_default=True,
-              help="With --minimize: force-evaluation cap of every method.")
-@click.option("--scipy-wall", type=click.FloatRange(min=0, min_open=True), default=None,
-              help="With --minimize: wall-time cap of the scipy arm in seconds.")
+@click.option(
+    "--all-methods",
+    is_flag=True,
+    help="With --minimize: also LAMMPS cg, fire, hftn, scipy L-BFGS-B and the numpy-reference arms "
+    "(hours at paper size).",
+)
+@click.option(
+    "--maxiter",
+    type=click.IntRange(min=1),
+    default=30000,
+    show_default=True,
+    help="With --minimize: iteration cap of every method.",
+)
+@click.option(
+    "--maxeval",
+    type=click.IntRange(min=1),
+    default=60000,
+    show_default=True,
+    help="With --minimize: force-evaluation cap of every method.",
+)
+@click.option(
+    "--scipy-wall",
+    type=click.FloatRange(min=0, min_open=True),
+    default=None,
+    help="With --minimize: wall-time cap of the scipy arm in seconds.",
+)
 @click.option("--scaling", is_flag=True, help="Also measure cost against vertex count (R = 3 ... 10).")
 @click.option(
     "--workdir", type=click.Path(path_type=Path), default=None, help="Keep the benchmark's files here."
@@ -447,8 +582,15 @@ def bench(size, with_minimize, all_methods, maxiter, maxeval, scipy_wall, scalin
     memory; optionally time to a minimum and scaling. All measured in this one call."""
     from .bench import markdown, run, ttm_minimizer
 
-    result = run(size, workdir, minimize=with_minimize, scale=scaling,
-                 minimizer=ttm_minimizer(maxiter, maxeval), scipy_wall_s=scipy_wall, all_methods=all_methods)
+    result = run(
+        size,
+        workdir,
+        minimize=with_minimize,
+        scale=scaling,
+        minimizer=ttm_minimizer(maxiter, maxeval),
+        scipy_wall_s=scipy_wall,
+        all_methods=all_methods,
+    )
     if md_path is not None:
         md_path.write_text(markdown(result))
     click.echo(json.dumps(result, indent=None if as_json else 2) if as_json else markdown(result))
@@ -465,8 +607,12 @@ def bench(size, with_minimize, all_methods, maxiter, maxeval, scipy_wall, scalin
 @click.option("--nu", type=float, default=1 / 3, show_default=True, help="2D Poisson ratio (-1 < nu < 1).")
 @click.option("--resolution", type=int, default=64, show_default=True, help="Chebyshev nodes in t = ln r.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
-@click.option("--plot", type=click.Path(path_type=Path), default=None,
-              help="Draw the stability map of both defects (both modes) to FILE (.png/.pdf).")
+@click.option(
+    "--plot",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Draw the stability map of both defects (both modes) to FILE (.png/.pdf).",
+)
 def stability(defect, mode, kR_min, kR_max, points, nu, resolution, as_json, plot):
     """Continuum linear stability: gamma_c(kR) of the splay or torsional mode."""
     from .continuum import MODES, Grid, stability_curve, validate
@@ -525,9 +671,20 @@ def filvk(diameter, radius, bending, cohesion, range_, as_json):
                 "give all of --diameter --radius --bending --cohesion --range, or none (table only)"
             )
         gamma = estimate(*given) if diameter is not None else None
-        table = [{"class": m.name, "gamma_min": m.gamma_range()[0], "gamma_max": m.gamma_range()[1],
-                  "diameter": m.diameter, "radius": m.radius, "bending": m.bending, "cohesion": m.cohesion,
-                  "range": m.range_, "note": m.note} for m in MATERIALS]
+        table = [
+            {
+                "class": m.name,
+                "gamma_min": m.gamma_range()[0],
+                "gamma_max": m.gamma_range()[1],
+                "diameter": m.diameter,
+                "radius": m.radius,
+                "bending": m.bending,
+                "cohesion": m.cohesion,
+                "range": m.range_,
+                "note": m.note,
+            }
+            for m in MATERIALS
+        ]
     except InputError as exc:
         _fail(exc)
     if as_json:
@@ -539,18 +696,31 @@ def filvk(diameter, radius, bending, cohesion, range_, as_json):
     for col in ("class", "gamma", "d", "R", "B", "eps", "sigma"):
         t.add_column(col)
     for row in table:
-        t.add_row(row["class"], f"{row['gamma_min']:.2g} - {row['gamma_max']:.2g}",
-                  *[" - ".join(row[k]) for k in ("diameter", "radius", "bending", "cohesion", "range")])
+        t.add_row(
+            row["class"],
+            f"{row['gamma_min']:.2g} - {row['gamma_max']:.2g}",
+            *[" - ".join(row[k]) for k in ("diameter", "radius", "bending", "cohesion", "range")],
+        )
     Console().print(t)
     click.echo(MACROSCOPIC_NOTE)
 
 
 @main.command()
 @click.argument("figures", nargs=-1, required=True)
-@click.option("--size", type=click.Choice(["reduced", "paper"]), default="reduced", show_default=True,
-              help="reduced: the same protocol at a small size; paper: the paper's sizes.")
-@click.option("--out", type=click.Path(path_type=Path, file_okay=False), default=Path("runs/reproduce"),
-              show_default=True, help="Where reproduction.md, its figures and compact data go.")
+@click.option(
+    "--size",
+    type=click.Choice(["reduced", "paper"]),
+    default="reduced",
+    show_default=True,
+    help="reduced: the same protocol at a small size; paper: the paper's sizes.",
+)
+@click.option(
+    "--out",
+    type=click.Path(path_type=Path, file_okay=False),
+    default=Path("runs/reproduce"),
+    show_default=True,
+    help="Where reproduction.md, its figures and compact data go.",
+)
 @click.option(
     "--runs",
     "runs_dir",
@@ -559,8 +729,11 @@ def filvk(diameter, radius, bending, cohesion, range_, as_json):
     show_default=True,
     help="Where the run directories go (resumable).",
 )
-@click.option("--from-results", is_flag=True,
-              help="Run nothing: panels and report from the compact data already in OUT/reproduction/data.")
+@click.option(
+    "--from-results",
+    is_flag=True,
+    help="Run nothing: panels and report from the compact data already in OUT/reproduction/data.",
+)
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 def reproduce(figures, size, out, runs_dir, from_results, quiet):
     """Recompute the paper's FIGURES (fivefold, sevenfold-rigid, sevenfold, offcentre, continuum,
@@ -573,8 +746,10 @@ def reproduce(figures, size, out, runs_dir, from_results, quiet):
     except InputError as exc:
         _fail(exc)
     verdicts = [r["verdict"] for r in report["rows"]]
-    click.echo(f"{out / 'reproduction.md'}: {len(verdicts)} claims, {verdicts.count('agrees')} agree, "
-               f"{verdicts.count('differs')} differ, {verdicts.count('not run')} not run")
+    click.echo(
+        f"{out / 'reproduction.md'}: {len(verdicts)} claims, {verdicts.count('agrees')} agree, "
+        f"{verdicts.count('differs')} differ, {verdicts.count('not run')} not run"
+    )
 
 
 if __name__ == "__main__":

@@ -91,9 +91,15 @@ def connect(spec: ClusterSpec, resources: Resources, n_tasks: int, log_directory
             yield client, f"scheduler {spec.address}"
         return
     if spec.kind == "local":
-        cluster = LocalCluster(n_workers=resources.parallel_runs, threads_per_worker=1, processes=True,
-                               resources={RESOURCE: resources.ranks_per_run}, silence_logs=logging.ERROR,
-                               dashboard_address=":0", preload=[__name__])
+        cluster = LocalCluster(
+            n_workers=resources.parallel_runs,
+            threads_per_worker=1,
+            processes=True,
+            resources={RESOURCE: resources.ranks_per_run},
+            silence_logs=logging.ERROR,
+            dashboard_address=":0",
+            preload=[__name__],
+        )
         n = resources.parallel_runs
         what = f"LocalCluster of {n} worker process{'es' if n > 1 else ''}"
     else:
@@ -104,7 +110,7 @@ def connect(spec: ClusterSpec, resources: Resources, n_tasks: int, log_directory
                 f"on PATH; allowed: a batch system this machine submits to, or kind = 'local'"
             )
         cluster = jobqueue_cluster(spec, resources, log_directory)
-        assert spec.cores is not None    # required for a jobqueue kind (config.py)
+        assert spec.cores is not None  # required for a jobqueue kind (config.py)
         per_job = spec.cores // resources.ranks_per_run
         jobs = spec.adapt_max or max(1, math.ceil(n_tasks / per_job))
         cluster.adapt(minimum_jobs=spec.adapt_min, maximum_jobs=jobs)

@@ -27,8 +27,10 @@ import numpy as np
 
 from .bundle import SEED_AMPLITUDE, SEED_AMPLITUDES, SEED_MODES
 from .crosssection import DEFECTS, multi_disclination
-from .decks import DEFAULT_POLISH, DEFAULT_STYLE, LAMMPS_MIN_STYLES, MIN_STYLES, Minimizer
 from .errors import InputError, require
+from .errors import integer as _integer
+from .errors import number as _number
+from .minimizer import Minimizer
 from .model import BENDING_VARIANTS
 from .resources import footprint, require_run_fits
 
@@ -82,9 +84,9 @@ class ProtocolSpec:
     seeds: tuple[int, ...] = (0,)
     amplitude: float = SEED_AMPLITUDE
     gamma: GammaPath = GammaPath((25000.0,))
-    pattern: str = "twist"              # rigid only: "twist" or "counter-twist"
-    counter_amplitude: float = 0.0      # rigid counter-twist: dtheta (slope units)
-    restarts: int = 0                   # rigid only: extra random counter-twist starts
+    pattern: str = "twist"  # rigid only: "twist" or "counter-twist"
+    counter_amplitude: float = 0.0  # rigid counter-twist: dtheta (slope units)
+    restarts: int = 0  # rigid only: extra random counter-twist starts
 
 
 @dataclass(frozen=True)
@@ -192,8 +194,11 @@ _SCHEMA = {
         "adapt_max",
     },
 }
-_CLUSTER_KEYS = {"local": {"kind"}, "scheduler": {"kind", "address"},
-                 **{k: _SCHEMA["cluster"] - {"address"} for k in JOBQUEUE_KINDS}}
+_CLUSTER_KEYS = {
+    "local": {"kind"},
+    "scheduler": {"kind", "address"},
+    **{k: _SCHEMA["cluster"] - {"address"} for k in JOBQUEUE_KINDS},
+}
 
 
 def _check_keys(section: str, table) -> dict:
@@ -205,17 +210,6 @@ def _check_keys(section: str, table) -> dict:
             f"unknown key {unknown[0]!r} in {where}: allowed {', '.join(sorted(_SCHEMA[section]))}"
         )
     return table
-
-
-def _number(field_name: str, v, allowed: str, ok) -> float:
-    is_num = isinstance(v, (int, float)) and not isinstance(v, bool)
-    require(is_num and np.isfinite(v) and ok(float(v)), field_name, v, allowed)
-    return float(v)
-
-
-def _integer(field_name: str, v, allowed: str, ok) -> int:
-    require(isinstance(v, int) and not isinstance(v, bool) and ok(v), field_name, v, allowed)
-    return int(v)
 
 
 def _numbers(field_name: str, v, allowed: str, ok) -> tuple[float, ...]:
@@ -255,14 +249,22 @@ def _gamma_path(t: dict) -> GammaPath:
 
     if "values" in t:
         extra = sorted(set(t) & {"start", "stop", "steps", "spacing"})
-        require(not extra, f"protocol.gamma.{extra[0]}" if extra else "", "given with values",
-                "either values = [...] or start/stop/steps/spacing, not both")
+        require(
+            not extra,
+            f"protocol.gamma.{extra[0]}" if extra else "",
+            "given with values",
+            "either values = [...] or start/stop/steps/spacing, not both",
+        )
         vals = _numbers("protocol.gamma.values", t["values"], "gamma > 0", pos)
     else:
         start = _number("protocol.gamma.start", t.get("start", 25000.0), "gamma > 0", pos)
         stop = _number("protocol.gamma.stop", t.get("stop", start), "gamma > 0", pos)
-        steps = _integer("protocol.gamma.steps", t.get("steps", 0), "integer 0 <= steps <= 10000",
-                         lambda s: 0 <= s <= 10000)
+        steps = _integer(
+            "protocol.gamma.steps",
+            t.get("steps", 0),
+            "integer 0 <= steps <= 10000",
+            lambda s: 0 <= s <= 10000,
+        )
         require(steps > 0 or start == stop, "protocol.gamma.steps", steps, ">= 1 when start != stop")
         spacing = t.get("spacing", "log")
         require(spacing in SPACINGS, "protocol.gamma.spacing", spacing, " or ".join(SPACINGS))
@@ -271,8 +273,12 @@ def _gamma_path(t: dict) -> GammaPath:
     path = GammaPath(vals)
     if "direction" in t:
         require(t["direction"] in ("up", "down"), "protocol.gamma.direction", t["direction"], "up or down")
-        require(path.direction in (t["direction"], "single"), "protocol.gamma.direction", t["direction"],
-                f"'{path.direction}' for a path from {vals[0]:g} to {vals[-1]:g}")
+        require(
+            path.direction in (t["direction"], "single"),
+            "protocol.gamma.direction",
+            t["direction"],
+            f"'{path.direction}' for a path from {vals[0]:g} to {vals[-1]:g}",
+        )
     return path
 
 
@@ -292,27 +298,39 @@ def parse_config(data: dict, default_name: str = "run", source_text: str = "") -
     bundle = BundleSpec(
         defects=defects,
         R=_numbers("bundle.R", b.get("R", 10.0), "1 <= R <= 100 (units of Delta0)", lambda x: 1 <= x <= 100),
-        length_ratio=_numbers("bundle.length_ratio", b.get("length_ratio", 8.0), "0 < L/R <= 1000",
-                              lambda x: 0 < x <= 1000),
+        length_ratio=_numbers(
+            "bundle.length_ratio", b.get("length_ratio", 8.0), "0 < L/R <= 1000", lambda x: 0 < x <= 1000
+        ),
         l0=_numbers("bundle.l0", b.get("l0", 0.2), "0 < l0 <= 1 (units of Delta0)", lambda x: 0 < x <= 1),
-        r_d=_numbers("bundle.r_d", b.get("r_d", 0.0), "r_d >= 0 (units of Delta0)", lambda x: x >= 0))
+        r_d=_numbers("bundle.r_d", b.get("r_d", 0.0), "r_d >= 0 (units of Delta0)", lambda x: x >= 0),
+    )
     for R in bundle.R:
         for rd in bundle.r_d:
             require(rd < R, "bundle.r_d", rd, f"0 <= r_d < R = {R:g}")
-    require(not isinstance(defects, tuple) or bundle.r_d == (0.0,), "bundle.r_d", list(bundle.r_d),
-            "0 when bundle.defects is a list of positioned disclinations")
+    require(
+        not isinstance(defects, tuple) or bundle.r_d == (0.0,),
+        "bundle.r_d",
+        list(bundle.r_d),
+        "0 when bundle.defects is a list of positioned disclinations",
+    )
     require(
         defects != "none" or bundle.r_d == (0.0,), "bundle.r_d", list(bundle.r_d), "0 for defects = 'none'"
     )
     for R in bundle.R:
         for lr in bundle.length_ratio:
             for l0 in bundle.l0:
-                require(round(lr * R / l0) >= 2, "bundle.length_ratio", lr,
-                        f"L = L/R * R >= 2 l0 (R = {R:g}, l0 = {l0:g})")
+                require(
+                    round(lr * R / l0) >= 2,
+                    "bundle.length_ratio",
+                    lr,
+                    f"L = L/R * R >= 2 l0 (R = {R:g}, l0 = {l0:g})",
+                )
 
     m = _check_keys("model", data.get("model", {}))
-    model = ModelSpec(eps=_number("model.eps", m.get("eps", 1.0), "eps > 0", lambda x: x > 0),
-                      bending=m.get("bending", "paper"))
+    model = ModelSpec(
+        eps=_number("model.eps", m.get("eps", 1.0), "eps > 0", lambda x: x > 0),
+        bending=m.get("bending", "paper"),
+    )
     require(model.bending in BENDING_VARIANTS, "model.bending", model.bending, " or ".join(BENDING_VARIANTS))
 
     p = _check_keys("protocol", data.get("protocol", {}))
@@ -320,15 +338,23 @@ def parse_config(data: dict, default_name: str = "run", source_text: str = "") -
     require(kind in PROTOCOLS, "protocol.kind", kind, " or ".join(PROTOCOLS))
     seeds = p.get("seeds", [0])
     seeds = seeds if isinstance(seeds, list) else [seeds]
-    require(len(seeds) >= 1 and len(set(map(str, seeds))) == len(seeds), "protocol.seeds", seeds,
-            "a non-empty list of distinct integers n >= 0")
+    require(
+        len(seeds) >= 1 and len(set(map(str, seeds))) == len(seeds),
+        "protocol.seeds",
+        seeds,
+        "a non-empty list of distinct integers n >= 0",
+    )
     (n_lo, n_hi), (a_lo, a_hi) = SEED_MODES, SEED_AMPLITUDES
     seeds = tuple(
         _integer("protocol.seeds", n, f"integers {n_lo} <= n <= {n_hi}", lambda x: n_lo <= x <= n_hi)
         for n in seeds
     )
-    amplitude = _number("protocol.amplitude", p.get("amplitude", SEED_AMPLITUDE),
-                        f"{a_lo:g} <= A <= {a_hi:g} (tilt slope at the rim)", lambda x: a_lo <= x <= a_hi)
+    amplitude = _number(
+        "protocol.amplitude",
+        p.get("amplitude", SEED_AMPLITUDE),
+        f"{a_lo:g} <= A <= {a_hi:g} (tilt slope at the rim)",
+        lambda x: a_lo <= x <= a_hi,
+    )
     if kind == "rigid":
         require(
             "gamma" not in p, "protocol.gamma", p.get("gamma"), "absent for the rigid protocol (gamma -> 0)"
@@ -341,48 +367,50 @@ def parse_config(data: dict, default_name: str = "run", source_text: str = "") -
     require(
         pattern == "twist" or kind == "rigid", "protocol.pattern", pattern, "twist for the sweep protocol"
     )
-    counter = _number("protocol.counter_amplitude", p.get("counter_amplitude", 0.0),
-                      "0 <= dtheta <= 2 (counter-twist slope)", lambda x: 0 <= x <= 2)
-    restarts = _integer("protocol.restarts", p.get("restarts", 0), "integer 0 <= restarts <= 100",
-                        lambda x: 0 <= x <= 100)
+    counter = _number(
+        "protocol.counter_amplitude",
+        p.get("counter_amplitude", 0.0),
+        "0 <= dtheta <= 2 (counter-twist slope)",
+        lambda x: 0 <= x <= 2,
+    )
+    restarts = _integer(
+        "protocol.restarts", p.get("restarts", 0), "integer 0 <= restarts <= 100", lambda x: 0 <= x <= 100
+    )
     for key in ("counter_amplitude", "restarts"):
         require(
             key not in p or kind == "rigid", f"protocol.{key}", p.get(key), "absent for the sweep protocol"
         )
     protocol = ProtocolSpec(kind, seeds, amplitude, gamma, pattern, counter, restarts)
 
-    mn = _check_keys("minimizer", data.get("minimizer", {}))
-    style = mn.get("style", DEFAULT_STYLE)
-    require(style in MIN_STYLES, "minimizer.style", style, ", ".join(MIN_STYLES))
-    polish = mn.get("polish", DEFAULT_POLISH[style] or "none")
-    require(polish in LAMMPS_MIN_STYLES + ("none",), "minimizer.polish", polish,
-            "none or " + ", ".join(LAMMPS_MIN_STYLES))
-    require(
-        style != "lbfgs" or polish == "none", "minimizer.polish", polish, "none with minimizer.style = lbfgs"
-    )
-    minimizer = Minimizer(
-        style=style, polish=None if polish == "none" else polish,
-        etol=_number("minimizer.etol", mn.get("etol", 1e-12), "0 <= etol < 1", lambda x: 0 <= x < 1),
-        ftol=_number("minimizer.ftol", mn.get("ftol", 1e-8), "ftol >= 0", lambda x: x >= 0),
-        maxiter=_integer("minimizer.maxiter", mn.get("maxiter", 20000), "integer >= 1", lambda x: x >= 1),
-        maxeval=_integer("minimizer.maxeval", mn.get("maxeval", 200000), "integer >= 1", lambda x: x >= 1))
+    minimizer = Minimizer(**_check_keys("minimizer", data.get("minimizer", {})))  # validates itself
 
     r = _check_keys("resources", data.get("resources", {}))
     resources = Resources(
-        ranks_per_run=_integer("resources.ranks_per_run", r.get("ranks_per_run", 1), "integer >= 1",
-                               lambda x: x >= 1),
-        parallel_runs=_integer("resources.parallel_runs", r.get("parallel_runs", 1), "integer >= 1",
-                               lambda x: x >= 1))
+        ranks_per_run=_integer(
+            "resources.ranks_per_run", r.get("ranks_per_run", 1), "integer >= 1", lambda x: x >= 1
+        ),
+        parallel_runs=_integer(
+            "resources.parallel_runs", r.get("parallel_runs", 1), "integer >= 1", lambda x: x >= 1
+        ),
+    )
     if minimizer.in_process and kind != "rigid":
-        require(resources.ranks_per_run == 1, "resources.ranks_per_run", resources.ranks_per_run,
-                "1 with minimizer.style = lbfgs (LAMMPS in the lmpbundle process; bundle/lbfgs, the same "
-                "L-BFGS inside LAMMPS, runs on more ranks)")
+        require(
+            resources.ranks_per_run == 1,
+            "resources.ranks_per_run",
+            resources.ranks_per_run,
+            "1 with minimizer.style = lbfgs (LAMMPS in the lmpbundle process; bundle/lbfgs, the same "
+            "L-BFGS inside LAMMPS, runs on more ranks)",
+        )
     if kind == "rigid":
-        require(resources.ranks_per_run == 1, "resources.ranks_per_run", resources.ranks_per_run,
-                "1 for the rigid protocol (scipy over straight lines on an in-process LAMMPS)")
+        require(
+            resources.ranks_per_run == 1,
+            "resources.ranks_per_run",
+            resources.ranks_per_run,
+            "1 for the rigid protocol (scipy over straight lines on an in-process LAMMPS)",
+        )
     _require_fits(bundle, len(seeds), resources.parallel_runs)
     if isinstance(defects, tuple):
-        for R in bundle.R:          # the construction's own checks (overlapping wedges, sites too close)
+        for R in bundle.R:  # the construction's own checks (overlapping wedges, sites too close)
             try:
                 multi_disclination(R, defects)
             except InputError as exc:
@@ -394,8 +422,12 @@ def parse_config(data: dict, default_name: str = "run", source_text: str = "") -
 def scheduler_address(field_name: str, v) -> str:
     """A Dask scheduler address, ``tcp://HOST:PORT`` (or tls://, ws://, wss://, or HOST:PORT)."""
     m = _ADDRESS.match(v) if isinstance(v, str) else None
-    require(m is not None and 1 <= int(m.group(3)) <= 65535, field_name, v,
-            "a scheduler address tcp://HOST:PORT (or tls://, ws://, wss://), 1 <= PORT <= 65535")
+    require(
+        m is not None and 1 <= int(m.group(3)) <= 65535,
+        field_name,
+        v,
+        "a scheduler address tcp://HOST:PORT (or tls://, ws://, wss://), 1 <= PORT <= 65535",
+    )
     return v
 
 
@@ -430,9 +462,13 @@ def parse_cluster(t: dict, resources: Resources) -> ClusterSpec:
     ranks = resources.ranks_per_run
     for key in ("cores", "memory"):
         require(key in t, f"cluster.{key}", None, f"given with cluster.kind = {kind!r} (per job)")
-    cores = _integer("cluster.cores", t["cores"], f"integer {ranks} <= cores <= 4096, a multiple of "
-                     f"resources.ranks_per_run = {ranks} (cores of one job)",
-                     lambda x: ranks <= x <= 4096 and x % ranks == 0)
+    cores = _integer(
+        "cluster.cores",
+        t["cores"],
+        f"integer {ranks} <= cores <= 4096, a multiple of "
+        f"resources.ranks_per_run = {ranks} (cores of one job)",
+        lambda x: ranks <= x <= 4096 and x % ranks == 0,
+    )
 
     def size(s):
         try:
@@ -445,8 +481,12 @@ def parse_cluster(t: dict, resources: Resources) -> ClusterSpec:
     walltime = t.get("walltime")
     if walltime is not None:
         pattern = r"\d+:[0-5]\d" if hhmm else r"\d+:[0-5]\d:[0-5]\d"
-        walltime = _text("cluster.walltime", walltime, "HH:MM (LSF)" if hhmm else "HH:MM:SS",
-                         lambda s: re.fullmatch(pattern, s) is not None)
+        walltime = _text(
+            "cluster.walltime",
+            walltime,
+            "HH:MM (LSF)" if hhmm else "HH:MM:SS",
+            lambda s: re.fullmatch(pattern, s) is not None,
+        )
     queue = t.get("queue")
     queue = None if queue is None else _text("cluster.queue", queue, "a queue (partition) name")
     account = t.get("account")

@@ -40,7 +40,7 @@ from .errors import InputError, require
 
 MODES = ("splay", "torsion")
 CHARGES = {"5": np.pi / 3, "7": -np.pi / 3}
-NU_MODEL = 1.0 / 3.0          # the discrete model's Poisson ratio (docs/model.md section 1)
+NU_MODEL = 1.0 / 3.0  # the discrete model's Poisson ratio (docs/model.md section 1)
 
 
 def validate(mode: str, nu: float) -> None:
@@ -88,7 +88,7 @@ class Grid:
         require(np.isfinite(self.T) and self.T >= 4, "truncation T", self.T, "T >= 4")
 
     def nodes(self) -> np.ndarray:
-        x = np.cos(np.pi * np.arange(self.n + 1) / self.n)        # x_0 = 1 (t = 0) ... x_n = -1
+        x = np.cos(np.pi * np.arange(self.n + 1) / self.n)  # x_0 = 1 (t = 0) ... x_n = -1
         return 0.5 * self.T * (x - 1.0)
 
     def derivative(self) -> np.ndarray:
@@ -107,8 +107,8 @@ def _derivative(n: int, T: float) -> np.ndarray:
 @dataclass(frozen=True)
 class GroundState:
     E: float
-    t: np.ndarray            # nodes (t = ln r)
-    u: np.ndarray            # eigenfunction on the nodes, u(1) > 0, max |u| = 1
+    t: np.ndarray  # nodes (t = ln r)
+    u: np.ndarray  # eigenfunction on the nodes, u(1) > 0, max |u| = 1
     nodes_in_interior: int
 
 
@@ -119,8 +119,8 @@ def ground_state(p: float, q: float, beta: float, grid: Grid = Grid()) -> Ground
     w = np.exp(2 * t)
     A = -0.5 * (D @ D - np.eye(len(t))) + np.diag(w * (p * t + q))
     B = np.diag(w)
-    A[0], B[0] = D[0] + beta * np.eye(len(t))[0], 0.0             # Robin at t = 0 (r = 1)
-    keep = np.arange(len(t) - 1)                                 # u(-T) = 0: drop the last node
+    A[0], B[0] = D[0] + beta * np.eye(len(t))[0], 0.0  # Robin at t = 0 (r = 1)
+    keep = np.arange(len(t) - 1)  # u(-T) = 0: drop the last node
     A, B = A[np.ix_(keep, keep)], B[np.ix_(keep, keep)]
     vals, vecs = linalg.eig(A, B)
     finite = np.isfinite(vals) & (np.abs(vals.imag) < 1e-8 * (1 + np.abs(vals.real)))
@@ -129,7 +129,7 @@ def ground_state(p: float, q: float, beta: float, grid: Grid = Grid()) -> Ground
     u = u / u[np.argmax(np.abs(u))]
     if u[0] < 0:
         u = -u
-    inner = u[1:-1][np.abs(u[1:-1]) > 1e-6]            # ignore round-off where the state has decayed
+    inner = u[1:-1][np.abs(u[1:-1]) > 1e-6]  # ignore round-off where the state has decayed
     nodes = int(np.sum(np.diff(np.sign(inner)) != 0))
     return GroundState(float(vals[k].real), t, u, nodes)
 
@@ -146,8 +146,10 @@ def eigenvalue(mode: str, defect, kR: float, nu: float = NU_MODEL, grid: Grid = 
         if gs.nodes_in_interior == 0:
             return gs.E
         if n >= 8 * grid.n:
-            raise RuntimeError(f"{mode} ground state at kR = {kR:g} keeps {gs.nodes_in_interior} node(s) "
-                               f"up to n = {n}: raise the resolution")
+            raise RuntimeError(
+                f"{mode} ground state at kR = {kR:g} keeps {gs.nodes_in_interior} node(s) "
+                f"up to n = {n}: raise the resolution"
+            )
         n *= 2
 
 
@@ -163,9 +165,9 @@ class StabilityCurve:
     defect: str
     nu: float
     kR: np.ndarray
-    gamma_c: np.ndarray           # nan where never unstable
-    minimum: tuple[float, float] | None     # (kR, gamma_c) of the minimum over the range
-    stable_ranges: list           # [(kR_lo, kR_hi), ...] with no instability (grid resolution)
+    gamma_c: np.ndarray  # nan where never unstable
+    minimum: tuple[float, float] | None  # (kR, gamma_c) of the minimum over the range
+    stable_ranges: list  # [(kR_lo, kR_hi), ...] with no instability (grid resolution)
 
     def as_dict(self) -> dict:
         return {
@@ -178,8 +180,16 @@ class StabilityCurve:
         }
 
 
-def stability_curve(mode: str, defect: str, kR_min: float = 0.05, kR_max: float = 30.0, points: int = 200,
-                    nu: float = NU_MODEL, grid: Grid = Grid(), log: bool = True) -> StabilityCurve:
+def stability_curve(
+    mode: str,
+    defect: str,
+    kR_min: float = 0.05,
+    kR_max: float = 30.0,
+    points: int = 200,
+    nu: float = NU_MODEL,
+    grid: Grid = Grid(),
+    log: bool = True,
+) -> StabilityCurve:
     """gamma_c on a kR grid (log-spaced by default), its minimum (refined by a bounded scalar
     minimisation around the best grid point) and the kR ranges with no instability."""
     validate(mode, nu)
@@ -194,6 +204,7 @@ def stability_curve(mode: str, defect: str, kR_min: float = 0.05, kR_max: float 
         i = int(np.nanargmin(g))
         lo, hi = ks[max(i - 1, 0)], ks[min(i + 1, len(ks) - 1)]
         if 0 < i < len(ks) - 1 and np.isfinite(g[i - 1]) and np.isfinite(g[i + 1]):
+
             def f(k):
                 return gamma_c(mode, defect, k, nu, grid) or np.inf
 
@@ -202,8 +213,8 @@ def stability_curve(mode: str, defect: str, kR_min: float = 0.05, kR_max: float 
             )
             minimum = (float(res.x), float(res.fun))
         else:
-            minimum = (float(ks[i]), float(g[i]))            # at the edge of the range
-    edges = np.diff(np.concatenate([[0], np.isnan(g).astype(int), [0]]))   # runs of "never unstable"
+            minimum = (float(ks[i]), float(g[i]))  # at the edge of the range
+    edges = np.diff(np.concatenate([[0], np.isnan(g).astype(int), [0]]))  # runs of "never unstable"
     ranges = [(ks[a], ks[b - 1]) for a, b in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1))]
     return StabilityCurve(mode, str(defect), float(nu), ks, g, minimum, ranges)
 

@@ -65,8 +65,13 @@ class CrossSection:
             "n_interior": int(interior.sum()),
             "net_charge": int(np.sum(6 - z[interior])),
             "defects": [
-                {"site": int(k), "coordination": int(z[k]), "charge": int(6 - z[k]),
-                 "x": float(self.positions[k, 0]), "y": float(self.positions[k, 1])}
+                {
+                    "site": int(k),
+                    "coordination": int(z[k]),
+                    "charge": int(6 - z[k]),
+                    "x": float(self.positions[k, 0]),
+                    "y": float(self.positions[k, 1]),
+                }
                 for k in defects
             ],
         }
@@ -155,13 +160,13 @@ def _multi_disclination(R: float, defects_key: tuple) -> CrossSection:
     for x, y, c in defects:
         require(c in (-1, 1), "defect charge", c, "+1 (5-fold) or -1 (7-fold)")
         require(np.hypot(x, y) < R - 1, "defect position", (x, y), f"|r| < R - 1 = {R - 1:g}")
-    cs = _volterra(R, defects, f"{len(defects)} disclinations, R={R:g}",
-                   origin=defects[0][:2])
+    cs = _volterra(R, defects, f"{len(defects)} disclinations, R={R:g}", origin=defects[0][:2])
     content = cs.defect_content()
     if content["net_charge"] != cs.requested_charge:
         raise InputError(
             f"defects = {defects}: the construction gave topological charge {content['net_charge']} "
-            f"instead of {cs.requested_charge}; allowed: defects farther apart and from the edge")
+            f"instead of {cs.requested_charge}; allowed: defects farther apart and from the edge"
+        )
     return replace(cs, defects=tuple(defects))
 
 
@@ -208,8 +213,10 @@ def _volterra(R, defects, description, origin=(0.0, 0.0)) -> CrossSection:
         sheets = np.array(np.meshgrid(*sheet_options[1:], indexing="ij")).reshape(K, -1).T if K else [()]
         for sh in sheets:
             if sum(sh) > 1:
-                raise InputError(f"defects = {defects}: wedges overlap; allowed: defects "
-                                 "whose wedges (pointing away from the axis) do not overlap")
+                raise InputError(
+                    f"defects = {defects}: wedges overlap; allowed: defects "
+                    "whose wedges (pointing away from the axis) do not overlap"
+                )
             keys.append((int(a), int(b), *map(int, sh)))
     index = {key: n for n, key in enumerate(keys)}
     karr = np.array(keys)
@@ -229,8 +236,11 @@ def _volterra(R, defects, description, origin=(0.0, 0.0)) -> CrossSection:
         centre = pos[index[(int(centres[k][0]), int(centres[k][1]), *([0] * K))]]
         first = centres[k] + _rotate_ab(np.array([1, 0]), turns[k])
         start_key = (int(first[0]), int(first[1]), *([0] * K))
-        alpha0 = np.arctan2(*(pos[index[start_key]] - centre)[::-1]) if start_key in index \
+        alpha0 = (
+            np.arctan2(*(pos[index[start_key]] - centre)[::-1])
+            if start_key in index
             else turns[k] * np.pi / 3
+        )
         rel = pos - centre
         r = np.hypot(rel[:, 0], rel[:, 1])
         Psi_ref = np.array([extended(np.array(key[:2]), key[2:], k) for key in keys])
@@ -253,10 +263,11 @@ def _volterra(R, defects, description, origin=(0.0, 0.0)) -> CrossSection:
     positions = pos[keep]
     close = cKDTree(positions).query_pairs(0.3)
     if close:
-        raise InputError(f"defects = {defects}: the Volterra maps put sites closer than 0.3 "
-                         "Delta0; allowed: defects farther apart")
-    return CrossSection(positions, old_to_new[all_pairs[both]], description,
-                        sum(q for *_, q in defects))
+        raise InputError(
+            f"defects = {defects}: the Volterra maps put sites closer than 0.3 "
+            "Delta0; allowed: defects farther apart"
+        )
+    return CrossSection(positions, old_to_new[all_pairs[both]], description, sum(q for *_, q in defects))
 
 
 def relax_network(pos: np.ndarray, pairs: np.ndarray) -> np.ndarray:
@@ -327,9 +338,9 @@ def _covering_pairs(keys, index, centres, spans, turns, ext_angle, extended, K):
     return np.unique(np.sort(np.array([src, dst]).T, axis=1), axis=0)
 
 
-
-def from_points(points, max_edge: float = 1.45, min_distance: float = 0.5,
-                description: str = "user points") -> CrossSection:
+def from_points(
+    points, max_edge: float = 1.45, min_distance: float = 0.5, description: str = "user points"
+) -> CrossSection:
     """Cross-section from arbitrary 2D points: Delaunay topology, edges longer than
     ``max_edge`` (units of Delta0) removed. Points closer than ``min_distance`` are rejected."""
     pts = np.asarray(points, dtype=float)
@@ -342,11 +353,10 @@ def from_points(points, max_edge: float = 1.45, min_distance: float = 0.5,
         a, b = sorted(close)[0]
         raise InputError(
             f"points {a} and {b} are {np.linalg.norm(pts[a] - pts[b]):.3g} apart (duplicate or "
-            f"overlapping): allowed separations >= {min_distance} Delta0")
+            f"overlapping): allowed separations >= {min_distance} Delta0"
+        )
     tri = Delaunay(pts)
     s = tri.simplices
     edges = np.unique(np.sort(np.concatenate([s[:, [0, 1]], s[:, [1, 2]], s[:, [0, 2]]]), axis=1), axis=0)
     length = np.linalg.norm(pts[edges[:, 0]] - pts[edges[:, 1]], axis=1)
     return CrossSection(pts, edges[length <= max_edge], description)
-
-

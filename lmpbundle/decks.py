@@ -1,8 +1,15 @@
-"""LAMMPS input decks rendered from the Jinja2 templates in ``templates/``."""
+"""LAMMPS input decks rendered from the Jinja2 templates in ``templates/``.
+
+The templates take what they print from Python, so that it has one definition: the angle
+coefficient (:func:`lmpbundle.model.angle_coefficient`, a template function), the
+``LMPBUNDLE_RESULT`` and ``LMPBUNDLE_STEP`` lines (:func:`lmpbundle.record.result_print`,
+:func:`lmpbundle.record.step_header`) and the minimiser's settings (:class:`Minimizer`).
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import jinja2
 import numpy as np
@@ -10,64 +17,15 @@ import numpy as np
 from . import __version__
 from .bundle import Bundle
 from .errors import require
-from .model import Model
+from .minimizer import Minimizer
+from .model import Model, angle_coefficient
 from .plugin import templates_directory
-
-LAMMPS_MIN_STYLES = ("cg", "sd", "fire", "hftn", "quickmin")
-PLUGIN_MIN_STYLE = "bundle/lbfgs"       # the plugin's bundle/minimize command in a deck
-DECK_STYLES = (PLUGIN_MIN_STYLE,) + LAMMPS_MIN_STYLES
-MIN_STYLES = DECK_STYLES + ("lbfgs",)
-DEFAULT_STYLE = PLUGIN_MIN_STYLE
-DEFAULT_POLISH = {"lbfgs": None, PLUGIN_MIN_STYLE: None, **{s: "hftn" for s in LAMMPS_MIN_STYLES}}
-
-
-@dataclass(frozen=True)
-class Minimizer:
-    """How each minimum is found. ``style``:
-
-    * ``bundle/lbfgs`` (the default): the plugin's ``bundle/minimize`` command in a deck, the
-      preconditioned L-BFGS inside LAMMPS, on any number of ranks;
-    * ``lbfgs``: the same algorithm in Python (:mod:`lmpbundle.lbfgs`) on an in-process LAMMPS,
-      one rank: the reference that ``bundle/lbfgs`` is tested against;
-    * a LAMMPS ``min_style`` (cg, fire, hftn, ...): ``minimize etol ftol maxiter maxeval`` in a deck.
-
-    ``polish``: an optional second stage (a LAMMPS style) after a deck style; ``"auto"``: hftn
-    after a LAMMPS style, none after the L-BFGS styles."""
-
-    style: str = DEFAULT_STYLE
-    etol: float = 1e-12
-    ftol: float = 1e-8
-    maxiter: int = 20000
-    maxeval: int = 200000
-    polish: str | None = "auto"
-
-    def __post_init__(self):
-        require(self.style in MIN_STYLES, "min_style", self.style, ", ".join(MIN_STYLES))
-        if self.polish == "auto":
-            object.__setattr__(self, "polish", DEFAULT_POLISH[self.style])
-        require(self.polish in (None,) + LAMMPS_MIN_STYLES, "polish", self.polish,
-                "none or " + ", ".join(LAMMPS_MIN_STYLES))
-        require(self.style in DECK_STYLES or self.polish is None, "polish", self.polish,
-                "none with min style lbfgs")
-        require(0 <= self.etol < 1, "etol", self.etol, "0 <= etol < 1")
-        require(self.ftol >= 0, "ftol", self.ftol, "ftol >= 0")
-        require(
-            int(self.maxiter) == self.maxiter and self.maxiter >= 1, "maxiter", self.maxiter, "integer >= 1"
-        )
-        require(
-            int(self.maxeval) == self.maxeval and self.maxeval >= 1, "maxeval", self.maxeval, "integer >= 1"
-        )
-
-    @property
-    def in_process(self) -> bool:
-        """True for ``lbfgs``: driven from Python, not by a LAMMPS ``minimize`` command."""
-        return self.style not in DECK_STYLES
+from .record import StepFiles, result_print, step_header
 
 
 def angle_coeff_command(model: Model) -> str:
-    """The ``angle_coeff`` line of ``model``'s bending (the decks' ``_system.in.j2`` writes the same)."""
-    K = model.B if model.bending == "paper" else model.B / model.l0
-    return f"angle_coeff 1 {K!r}"
+    """The ``angle_coeff`` line of ``model``'s bending (the decks' ``_system.in.j2`` writes the same K)."""
+    return f"angle_coeff 1 {model.angle_coefficient!r}"
 
 
 def communication_cutoff(bundle: Bundle) -> float:
@@ -83,19 +41,42 @@ def communication_cutoff(bundle: Bundle) -> float:
 
 
 def _environment() -> jinja2.Environment:
-    return jinja2.Environment(loader=jinja2.FileSystemLoader(str(templates_directory())),
-                              undefined=jinja2.StrictUndefined, keep_trailing_newline=True)
+    env = jinja2.Environment(
+        loader=jinja2.FileSystemLoader(str(templates_directory())),
+        undefined=jinja2.StrictUndefined,
+        keep_trailing_newline=True,
+    )
+    env.globals.update(
+        angle_coefficient=angle_coefficient, step_header=step_header, result_print=result_print()
+    )
+    return env
 
 
 def _minimizer_vars(minimizer: Minimizer) -> dict:
-    return dict(min_style=minimizer.style, etol=minimizer.etol, ftol=minimizer.ftol, polish=minimizer.polish,
-                maxiter=int(minimizer.maxiter), maxeval=int(minimizer.maxeval))
+    return dict(
+        min_style=minimizer.style,
+        etol=minimizer.etol,
+        ftol=minimizer.ftol,
+        polish=minimizer.polish,
+        maxiter=int(minimizer.maxiter),
+        maxeval=int(minimizer.maxeval),
+    )
 
 
 def _system_vars(data_file: str, topology_file: str, model: Model, comm_cutoff: float, title: str) -> dict:
-    return dict(title=title, version=__version__, data_file=data_file, topology_file=topology_file,
-                bending=model.bending, B=model.B, l0=model.l0, eps=model.eps, comm_cutoff=comm_cutoff,
-                skin=0.3, thermo_every=100)
+    return dict(
+        title=title,
+        version=__version__,
+        data_file=data_file,
+        topology_file=topology_file,
+        bending=model.bending,
+        B=model.B,
+        l0=model.l0,
+        eps=model.eps,
+        comm_cutoff=comm_cutoff,
+        skin=0.3,
+        thermo_every=100,
+    )
 
 
 def render_deck(
@@ -116,38 +97,80 @@ def render_deck(
     "minimize"``) or just evaluates (``mode = "energy"``: ``run 0``); ``comment``: lines said
     at the top, after the title."""
     require(mode in ("minimize", "energy"), "mode", mode, "minimize or energy")
-    return _environment().get_template("minimize.in.j2").render(
-        **_system_vars(data_file, topology_file, model, comm_cutoff, title),
-        **_minimizer_vars(minimizer or Minimizer()), mode=mode,
-        output_data=output_data, dump_file=dump_file, forces_file=forces_file, comment=comment)
+    return (
+        _environment()
+        .get_template("minimize.in.j2")
+        .render(
+            **_system_vars(data_file, topology_file, model, comm_cutoff, title),
+            **_minimizer_vars(minimizer or Minimizer()),
+            mode=mode,
+            output_data=output_data,
+            dump_file=dump_file,
+            forces_file=forces_file,
+            comment=comment,
+        )
+    )
 
 
 @dataclass(frozen=True)
 class SweepStep:
-    """One step of a continuation deck and the files it writes (names relative to the run)."""
+    """One step of a continuation deck; its files (:class:`lmpbundle.record.StepFiles`) by
+    name, relative to the task directory the deck runs in."""
 
     index: int
     gamma: float
     B: float
-    log: str
-    dump: str
-    data: str
-    done: str
+
+    @property
+    def files(self) -> StepFiles:
+        return StepFiles(Path(), self.index)
+
+    @property
+    def log(self) -> str:
+        return self.files.log.name
+
+    @property
+    def dump(self) -> str:
+        return self.files.dump.name
+
+    @property
+    def data(self) -> str:
+        return self.files.data.name
+
+    @property
+    def done(self) -> str:
+        return self.files.done.name
 
 
-def render_sweep_deck(*, data_file: str, topology_file: str, model: Model, comm_cutoff: float,
-                      steps: list[SweepStep], minimizer: Minimizer | None = None,
-                      main_log: str = "log.lammps", title: str = "continuation sweep") -> str:
+def render_sweep_deck(
+    *,
+    data_file: str,
+    topology_file: str,
+    model: Model,
+    comm_cutoff: float,
+    steps: list[SweepStep],
+    minimizer: Minimizer | None = None,
+    main_log: str = "log.lammps",
+    title: str = "continuation sweep",
+) -> str:
     """Text of a deck that minimises at each step's B in turn, in one LAMMPS process, starting
     from ``data_file`` (``model.B`` is replaced by each step's B; eps, l0, bending are kept)."""
     require(len(steps) >= 1, "steps", len(steps), ">= 1")
-    return _environment().get_template("sweep.in.j2").render(
-        **_system_vars(data_file, topology_file, model, comm_cutoff, title),
-        **_minimizer_vars(minimizer or Minimizer()), steps=steps, main_log=main_log)
+    return (
+        _environment()
+        .get_template("sweep.in.j2")
+        .render(
+            **_system_vars(data_file, topology_file, model, comm_cutoff, title),
+            **_minimizer_vars(minimizer or Minimizer()),
+            steps=steps,
+            main_log=main_log,
+        )
+    )
 
 
-def render_external_deck(*, data_file: str, comm_cutoff: float, thermo_every: int = 1000,
-                         title: str = "fix external") -> str:
+def render_external_deck(
+    *, data_file: str, comm_cutoff: float, thermo_every: int = 1000, title: str = "fix external"
+) -> str:
     """Text of a deck whose only forces come from ``fix ext`` (``external pf/callback``): the
     caller registers a Python callback (used by the benchmarks to run the numpy reference
     inside LAMMPS)."""

@@ -89,8 +89,18 @@ def fit_tilt(gamma, theta, sigma=None) -> TiltFit:
     err = np.sqrt(np.diag(cov))
     ok, reason = tilt_fit_verdict(p, err, gs[-1] - gs[0])
     (theta0, zeta, gamma_c), (theta0_err, zeta_err, gamma_c_err) = map(float, p), map(float, err)
-    return TiltFit(theta0, zeta, gamma_c, theta0_err, zeta_err, gamma_c_err, chi2 / max(len(g) - 3, 1),
-                   int(len(g)), ok, reason)
+    return TiltFit(
+        theta0,
+        zeta,
+        gamma_c,
+        theta0_err,
+        zeta_err,
+        gamma_c_err,
+        chi2 / max(len(g) - 3, 1),
+        int(len(g)),
+        ok,
+        reason,
+    )
 
 
 def tilt_fit_record(gamma, theta) -> dict:

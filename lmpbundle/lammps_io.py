@@ -67,22 +67,24 @@ def _records(lines, source: str) -> tuple[BundleInfo | None, str | None]:
         ln = ln.strip()
         if ln.startswith(_INFO_TAG):
             try:
-                record = json.loads(ln[len(_INFO_TAG):])
+                record = json.loads(ln[len(_INFO_TAG) :])
             except json.JSONDecodeError:
                 raise InputError(f"{source}: the line '{_INFO_TAG} ...' is not JSON") from None
             require(isinstance(record, dict), f"{source}: bundle record", record, "a JSON object")
             info = BundleInfo.from_dict(record, source)
         elif ln.startswith(_FINGERPRINT_TAG):
-            fingerprint = ln[len(_FINGERPRINT_TAG):].strip()
+            fingerprint = ln[len(_FINGERPRINT_TAG) :].strip()
     return info, fingerprint
 
 
 def format_topology(
     n_filaments: int, n_layers: int, pairs: np.ndarray, info: BundleInfo | None = None
 ) -> str:
-    lines = ["# lmpbundle neighbour topology: N_f N_v, then 1-based filament pairs i < j",
-             *_record_lines(info, topology_fingerprint(n_filaments, n_layers, pairs)),
-             f"{n_filaments} {n_layers}"]
+    lines = [
+        "# lmpbundle neighbour topology: N_f N_v, then 1-based filament pairs i < j",
+        *_record_lines(info, topology_fingerprint(n_filaments, n_layers, pairs)),
+        f"{n_filaments} {n_layers}",
+    ]
     p = np.sort(np.asarray(pairs), axis=1) + 1
     lines += [f"{a} {b}" for a, b in p]
     return "\n".join(lines) + "\n"
@@ -139,8 +141,10 @@ def _atom_rows(bundle: Bundle) -> list[str]:
     """``id mol type x y z`` per vertex in ID order (17 digits), as data files and dumps hold them."""
     nf, nv = bundle.n_filaments, bundle.n_layers
     mol = np.repeat(np.arange(1, nf + 1), nv)
-    return [f"{i} {m} 1 {x:.17g} {y:.17g} {z:.17g}"
-            for i, m, (x, y, z) in zip(range(1, nf * nv + 1), mol, bundle.positions3d().reshape(-1, 3))]
+    return [
+        f"{i} {m} 1 {x:.17g} {y:.17g} {z:.17g}"
+        for i, m, (x, y, z) in zip(range(1, nf * nv + 1), mol, bundle.positions3d().reshape(-1, 3))
+    ]
 
 
 def format_data(bundle: Bundle, title: str = "lmpbundle bundle") -> str:
@@ -154,12 +158,29 @@ def format_data(bundle: Bundle, title: str = "lmpbundle bundle") -> str:
     grid = ids.reshape(nf, nv)
     bonds = np.stack([grid[:, :-1].ravel(), grid[:, 1:].ravel()], axis=1)
     angles = np.stack([grid[:, :-2].ravel(), grid[:, 1:-1].ravel(), grid[:, 2:].ravel()], axis=1)
-    out = [f"{title} (N_f={nf} N_v={nv} l0={bundle.l0:.17g})",
-           *_record_lines(bundle.info, topology_fingerprint(nf, nv, bundle.pairs)), "",
-           f"{nf * nv} atoms", f"{len(bonds)} bonds", f"{len(angles)} angles", "",
-           "1 atom types", "1 bond types", "1 angle types", "",
-           f"{lo[0]:.17g} {hi[0]:.17g} xlo xhi", f"{lo[1]:.17g} {hi[1]:.17g} ylo yhi",
-           f"{zlo:.17g} {zhi:.17g} zlo zhi", "", "Masses", "", "1 1.0", "", "Atoms # molecular", ""]
+    out = [
+        f"{title} (N_f={nf} N_v={nv} l0={bundle.l0:.17g})",
+        *_record_lines(bundle.info, topology_fingerprint(nf, nv, bundle.pairs)),
+        "",
+        f"{nf * nv} atoms",
+        f"{len(bonds)} bonds",
+        f"{len(angles)} angles",
+        "",
+        "1 atom types",
+        "1 bond types",
+        "1 angle types",
+        "",
+        f"{lo[0]:.17g} {hi[0]:.17g} xlo xhi",
+        f"{lo[1]:.17g} {hi[1]:.17g} ylo yhi",
+        f"{zlo:.17g} {zhi:.17g} zlo zhi",
+        "",
+        "Masses",
+        "",
+        "1 1.0",
+        "",
+        "Atoms # molecular",
+        "",
+    ]
     out += _atom_rows(bundle)
     out += ["", "Bonds", ""]
     out += [f"{k} 1 {a} {b}" for k, (a, b) in enumerate(bonds, 1)]
@@ -180,8 +201,10 @@ def require_writable(path: str | Path, field: str = "output") -> None:
         with tempfile.TemporaryFile(dir=where):
             pass
     except OSError as exc:
-        raise InputError(f"{field} = {str(path)!r} is invalid: no file can be written in {where} "
-                         f"({exc.strerror}); allowed: a writable location") from None
+        raise InputError(
+            f"{field} = {str(path)!r} is invalid: no file can be written in {where} "
+            f"({exc.strerror}); allowed: a writable location"
+        ) from None
     require(not path.exists() or os.access(path, os.W_OK), field, str(path), "a writable file")
 
 
@@ -213,7 +236,7 @@ class DataFile:
 def _section_rows(lines: list[str], start: int, count: int) -> list[str]:
     """The first ``count`` data rows after line ``start`` (comments stripped, blanks skipped),
     stopping at the next section keyword."""
-    body = (ln.split("#")[0] for ln in lines[start + 1:])
+    body = (ln.split("#")[0] for ln in lines[start + 1 :])
     rows = (ln for ln in body if ln.strip())
     return list(itertools.islice(itertools.takewhile(lambda ln: ln.split()[0] not in _SECTIONS, rows), count))
 
@@ -244,10 +267,12 @@ def read_data(data_path: str | Path) -> DataFile:
     for section, fields in (("Atoms", 6), ("Bonds", 4), ("Angles", 5)):
         n = counts.get(section.lower(), 0)
         rows = _section_rows(lines, starts[section], n) if section in starts else []
-        complete = len(rows) - int(bool(rows) and len(rows[-1].split()) < fields)   # a cut ends a row short
+        complete = len(rows) - int(bool(rows) and len(rows[-1].split()) < fields)  # a cut ends a row short
         if complete < n:
-            raise InputError(f"data file {data_path} is truncated: its {section} section holds {complete} "
-                             f"complete rows of the {n} its header declares")
+            raise InputError(
+                f"data file {data_path} is truncated: its {section} section holds {complete} "
+                f"complete rows of the {n} its header declares"
+            )
         if section == "Atoms":
             try:
                 arr = np.loadtxt(rows, usecols=range(6), ndmin=2)
@@ -260,7 +285,7 @@ def read_data(data_path: str | Path) -> DataFile:
             f"data file {data_path}: atom {int(arr[k, 0])} has coordinates {arr[k, 3:6].tolist()}; "
             "allowed: finite numbers"
         )
-    head = [ln for ln in lines[1:min(starts.values())] if ln.lstrip().startswith("#")]
+    head = [ln for ln in lines[1 : min(starts.values())] if ln.lstrip().startswith("#")]
     info, fingerprint = _records(head, f"data file {data_path}")
     order = np.argsort(arr[:, 0])
     return DataFile(arr[order, 0].astype(np.int64), arr[order, 3:6], info, fingerprint)
@@ -327,8 +352,10 @@ def read_bundle(data_path: str | Path, topology: str | Path | None = None) -> Bu
     nf, nv, pairs = topo.n_filaments, topo.n_layers, topo.pairs
     ids, pos = data.ids, data.positions
     if len(ids) != nf * nv:
-        raise InputError(f"data file {data_path} has {len(ids)} atoms but topology {topology} "
-                         f"says N_f * N_v = {nf} * {nv} = {nf * nv}")
+        raise InputError(
+            f"data file {data_path} has {len(ids)} atoms but topology {topology} "
+            f"says N_f * N_v = {nf} * {nv} = {nf * nv}"
+        )
     if not np.array_equal(ids, np.arange(1, nf * nv + 1)):
         raise InputError(f"data file {data_path}: atom IDs are not 1..{nf * nv}")
     if data.fingerprint is not None and data.fingerprint != topo.fingerprint:
@@ -338,18 +365,26 @@ def read_bundle(data_path: str | Path, topology: str | Path | None = None) -> Bu
             "the topology written with the data file"
         )
     if data.info is not None and topo.info is not None and data.info != topo.info:
-        raise InputError(f"topology file {topology} does not belong to data file {data_path}: it records the "
-                         f"bundle {topo.info.as_dict()}, the data file {data.info.as_dict()}")
+        raise InputError(
+            f"topology file {topology} does not belong to data file {data_path}: it records the "
+            f"bundle {topo.info.as_dict()}, the data file {data.info.as_dict()}"
+        )
     pos = pos.reshape(nf, nv, 3)
     z = pos[..., 2]
     l0 = (z[:, -1] - z[:, 0]).mean() / (nv - 1)
     if l0 <= 0 or np.max(np.abs(z - np.arange(nv)[None, :] * l0 - z[:, :1])) > 1e-6 * max(1.0, l0 * nv):
-        raise InputError(f"data file {data_path}: z of atom (i-1)*N_v+n+1 is not n*l0 for N_v = {nv}; "
-                         "allowed: the lmpbundle layout of fixed z-layers")
+        raise InputError(
+            f"data file {data_path}: z of atom (i-1)*N_v+n+1 is not n*l0 for N_v = {nv}; "
+            "allowed: the lmpbundle layout of fixed z-layers"
+        )
     info = data.info or topo.info
     if info is not None:
-        require(abs(l0 - info.l0) <= 1e-9 * info.l0, f"data file {data_path}: layer spacing", float(l0),
-                f"the recorded l0 = {info.l0:g}")
+        require(
+            abs(l0 - info.l0) <= 1e-9 * info.l0,
+            f"data file {data_path}: layer spacing",
+            float(l0),
+            f"the recorded l0 = {info.l0:g}",
+        )
         l0 = info.l0
     xy = pos[..., :2].copy()
     far = _pair_distances(xy, pairs) > MAX_PAIR_DISTANCE

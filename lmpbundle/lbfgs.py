@@ -28,7 +28,8 @@ import numpy as np
 from scipy.linalg.blas import daxpy, ddot
 from scipy.optimize import line_search
 
-CONVERGED_CRITERIA = ("energy tolerance", "force tolerance")
+from .record import CONVERGED_CRITERIA
+
 _EPS_ENERGY = 1e-8
 
 
@@ -69,9 +70,18 @@ class _Counted:
         return self(x)[1]
 
 
-def minimize(fun: Callable, x0: np.ndarray, precondition: Callable, *, etol: float, ftol: float,
-             maxiter: int, maxeval: int, memory: int = 8,
-             callback: Callable | None = None) -> LbfgsResult:
+def minimize(
+    fun: Callable,
+    x0: np.ndarray,
+    precondition: Callable,
+    *,
+    etol: float,
+    ftol: float,
+    maxiter: int,
+    maxeval: int,
+    memory: int = 8,
+    callback: Callable | None = None,
+) -> LbfgsResult:
     """Minimise ``fun(x) -> (E, grad)`` from ``x0`` (flat); ``precondition(g)`` applies P^-1
     (symmetric positive definite). ``callback(iteration, E, evaluations)`` after every iteration."""
     f = _Counted(fun)
@@ -92,9 +102,9 @@ def minimize(fun: Callable, x0: np.ndarray, precondition: Callable, *, etol: flo
         alpha = None
         for attempt in ("memory", "cleared", "backtracking"):
             if attempt != "memory":
-                stored = 0                       # start afresh along -P^-1 grad E
+                stored = 0  # start afresh along -P^-1 grad E
             d = -_two_loop(g, S, Y, rho, stored, newest, precondition)
-            if not np.dot(d, g) < 0:             # lost descent in the last bits
+            if not np.dot(d, g) < 0:  # lost descent in the last bits
                 continue
             alpha = _backtrack(f, x, d, E, g) if attempt == "backtracking" else _wolfe(f, x, d, E, g)
             if alpha is not None:
@@ -106,7 +116,7 @@ def minimize(fun: Callable, x0: np.ndarray, precondition: Callable, *, etol: flo
         E_new, g_new = f(x_new)
         s, y = x_new - x, g_new - g
         sy = float(np.dot(s, y))
-        if sy > 1e-12 * np.linalg.norm(s) * np.linalg.norm(y):    # curvature pair (kinks can break it)
+        if sy > 1e-12 * np.linalg.norm(s) * np.linalg.norm(y):  # curvature pair (kinks can break it)
             newest = (newest + 1) % memory
             S[newest], Y[newest], rho[newest] = s, y, 1.0 / sy
             stored = min(stored + 1, memory)
@@ -118,15 +128,22 @@ def minimize(fun: Callable, x0: np.ndarray, precondition: Callable, *, etol: flo
             stop = "force tolerance"
         elif attempt != "backtracking" and abs(E - E_old) <= etol * 0.5 * (abs(E) + abs(E_old) + _EPS_ENERGY):
             stop = "energy tolerance"
-    return LbfgsResult(x=x, E=float(E), E_initial=float(E0), fnorm=float(np.linalg.norm(g)),
-                       fmax=float(np.abs(g).max()) if n else 0.0, iterations=it, evaluations=f.count,
-                       stop_criterion=stop)
+    return LbfgsResult(
+        x=x,
+        E=float(E),
+        E_initial=float(E0),
+        fnorm=float(np.linalg.norm(g)),
+        fmax=float(np.abs(g).max()) if n else 0.0,
+        iterations=it,
+        evaluations=f.count,
+        stop_criterion=stop,
+    )
 
 
 def _wolfe(f: _Counted, x, d, E, g) -> float | None:
     """A step satisfying the strong Wolfe conditions (scipy), or None."""
     with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", "The line search algorithm did not converge")   # None says it
+        warnings.filterwarnings("ignore", "The line search algorithm did not converge")  # None says it
         return line_search(f.f, f.fprime, x, d, gfk=g, old_fval=E, c2=0.9, maxiter=20)[0]
 
 
@@ -147,7 +164,7 @@ def _two_loop(g, S, Y, rho, stored, newest, precondition):
     (in-place BLAS updates: no temporaries of the vector size)."""
     q = g.copy()
     memory = len(rho)
-    order = [(newest - k) % memory for k in range(stored)]      # newest first
+    order = [(newest - k) % memory for k in range(stored)]  # newest first
     alpha = np.empty(stored)
     for k, i in enumerate(order):
         alpha[k] = rho[i] * ddot(S[i], q)
@@ -155,7 +172,7 @@ def _two_loop(g, S, Y, rho, stored, newest, precondition):
     r = precondition(q)
     if stored:
         i = order[0]
-        r *= 1.0 / (rho[i] * ddot(Y[i], precondition(Y[i])))   # gamma = s.y / (y.P^-1 y)
+        r *= 1.0 / (rho[i] * ddot(Y[i], precondition(Y[i])))  # gamma = s.y / (y.P^-1 y)
     for k in reversed(range(stored)):
         i = order[k]
         r = daxpy(S[i], r, a=alpha[k] - rho[i] * ddot(Y[i], r))

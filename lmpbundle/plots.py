@@ -26,13 +26,14 @@ from . import analysis as an
 from .errors import InputError, require
 from .fits import fit_power_law, tilt_fit_record, tilt_model
 
-FONT = 9            # pt: panel titles and axis labels
-LEGEND_FONT = 8     # pt: legends and notes in the panels (the smallest text of a figure)
+FONT = 9  # pt: panel titles and axis labels
+LEGEND_FONT = 8  # pt: legends and notes in the panels (the smallest text of a figure)
 MARKERS = "osD^v<>ph*"
 PROFILE_GAMMAS = 5  # gamma values the tilt profile shows at most
 
 
 # ---- the writer and the common style -----------------------------------------------------------
+
 
 def write(fig: Figure, paths: list[Path]) -> list[Path]:
     """Write ``fig`` to each path (format from the suffix; 150 dpi for raster output)."""
@@ -90,8 +91,12 @@ def ticks_at(axis, values) -> None:
 def series_style(k: int) -> dict:
     """Marker style of the k-th curve of a panel: a different marker for each, odd ones open and
     larger, so that curves on top of each other (seeds with equal energies) stay visible."""
-    return {"marker": MARKERS[k % len(MARKERS)], "ms": 7.5 if k % 2 else 4.5, "mfc": "none" if k % 2 else None,
-            "mew": 1.2}
+    return {
+        "marker": MARKERS[k % len(MARKERS)],
+        "ms": 7.5 if k % 2 else 4.5,
+        "mfc": "none" if k % 2 else None,
+        "mew": 1.2,
+    }
 
 
 def legend(ax, **kw):
@@ -104,7 +109,7 @@ _PARAMS = (("R", "R"), ("length_ratio", "L/R"), ("l0", "$l_0$"), ("r_d", "$r_d$"
 
 
 def defect_text(defects) -> str:
-    """"5-fold", "7-fold", "no defect" or "2 disclinations (q = +1, -1)" from the task attribute."""
+    """ "5-fold", "7-fold", "no defect" or "2 disclinations (q = +1, -1)" from the task attribute."""
     d = json.loads(defects) if isinstance(defects, str) else defects
     if d in ("5", "7"):
         return f"{d}-fold"
@@ -118,7 +123,7 @@ def _stored(results: dict) -> dict:
 
 
 def _protocol_text(results: dict) -> str:
-    """"sweep gamma down", "sweep gamma up", "gamma = 1,600" or "rigid filaments"."""
+    """ "sweep gamma down", "sweep gamma up", "gamma = 1,600" or "rigid filaments"."""
     tasks = list(_stored(results).values())
     if tasks and tasks[0]["attrs"].get("protocol", results["attrs"].get("protocol")) == "rigid":
         return "rigid filaments"
@@ -154,19 +159,24 @@ def bundle_labels(results: dict) -> tuple[str, dict[str, str]]:
 
 
 def _gamma_text(t: dict, step: int) -> str:
-    """", gamma = 1,600" for a step of a sweep; nothing for rigid filaments (gamma = 0, B = inf)."""
+    """ ", gamma = 1,600" for a step of a sweep; nothing for rigid filaments (gamma = 0, B = inf)."""
     return "" if t["attrs"].get("protocol") == "rigid" else f", $\\gamma$ = {tidy(t['gamma'][step])}"
 
 
 def _sweep_tasks(results: dict) -> dict:
     """The sweep tasks, if any of them visits more than one gamma (else nothing is drawn
     against gamma: a scan at one gamma has its own figures)."""
-    tasks = {n: t for n, t in _stored(results).items() if np.isfinite(t["gamma"]).all()
-             and t["attrs"].get("protocol", results["attrs"].get("protocol")) == "sweep"}
+    tasks = {
+        n: t
+        for n, t in _stored(results).items()
+        if np.isfinite(t["gamma"]).all()
+        and t["attrs"].get("protocol", results["attrs"].get("protocol")) == "sweep"
+    }
     return tasks if any(len(np.unique(t["gamma"])) > 1 for t in tasks.values()) else {}
 
 
 # ---- figures -----------------------------------------------------------------------------------
+
 
 def energy_tilt_figure(results: dict) -> Figure | None:
     """E_total, E_coh and E_bend (left) and <theta> (right) against gamma for every sweep task;
@@ -182,7 +192,7 @@ def energy_tilt_figure(results: dict) -> Figure | None:
         order = np.argsort(t["gamma"])
         g = t["gamma"][order]
         style = series_style(k)
-        line, = ax_e.plot(g, t["E_total"][order], "-", lw=1, **style)
+        (line,) = ax_e.plot(g, t["E_total"][order], "-", lw=1, **style)
         colour = line.get_color()
         ax_e.plot(g, t["E_coh"][order], "--", lw=1, color=colour, **style)
         ax_e.plot(g, t["E_bend"][order], ":", lw=1.2, color=colour, **style)
@@ -194,8 +204,14 @@ def energy_tilt_figure(results: dict) -> Figure | None:
                 ax.plot(t["gamma"][bad], y[bad], "o", mfc="none", mec="red", ms=11, mew=1.2)
     if any((~t["converged"].astype(bool)).any() for t in tasks.values()):
         handles.append(Line2D([], [], ls="", marker="o", mfc="none", mec="red", ms=9, label="not converged"))
-    kinds = [Line2D([], [], ls=ls, color="k", lw=1.2, label=lab) for ls, lab in
-             (("-", "$E_\\mathrm{total}$"), ("--", "$E_\\mathrm{coh}$"), (":", "$E_\\mathrm{bend}$"))]
+    kinds = [
+        Line2D([], [], ls=ls, color="k", lw=1.2, label=lab)
+        for ls, lab in (
+            ("-", "$E_\\mathrm{total}$"),
+            ("--", "$E_\\mathrm{coh}$"),
+            (":", "$E_\\mathrm{bend}$"),
+        )
+    ]
     legend(ax_e, handles=handles + kinds, ncol=2)
     legend(ax_t, handles=handles)
     for ax in (ax_e, ax_t):
@@ -240,21 +256,42 @@ def tilt_fit_figure(results: dict, fits: dict) -> Figure | None:
         order = np.argsort(t["gamma"])
         g, th = t["gamma"][order], np.degrees(t["mean_tilt"][order])
         fit = fits.get(name, {"ok": False})
-        pts, = ax.plot(g, th, ls="", **series_style(k),
-                       label=labels[name] + ("" if fit["ok"] else (" (no reliable fit)" if "theta0" in fit else " (no fit)")))
+        (pts,) = ax.plot(
+            g,
+            th,
+            ls="",
+            **series_style(k),
+            label=labels[name]
+            + ("" if fit["ok"] else (" (no reliable fit)" if "theta0" in fit else " (no fit)")),
+        )
         if fit["ok"]:
             gg = np.geomspace(g.min(), g.max(), 300)
-            gc = 0.0 if abs(fit["gamma_c"]) < 1e-9 * g.max() else fit["gamma_c"]   # at its bound, to round-off
-            ax.plot(gg, np.degrees(tilt_model(gg, fit["theta0"], fit["zeta"], fit["gamma_c"])), "-",
-                    color=pts.get_color(), lw=1,
-                    label=(f"fit: $\\theta_0$ = {tidy(np.degrees(fit['theta0']))} $\\pm$ "
-                           f"{tidy(np.degrees(fit['theta0_err']), 2)}$^\\circ$, "
-                           f"$\\zeta$ = {tidy(fit['zeta'])} $\\pm$ {tidy(fit['zeta_err'], 2)}, "
-                           f"$\\gamma_c$ = {tidy(gc)} $\\pm$ {tidy(fit['gamma_c_err'], 2)}"))
+            gc = 0.0 if abs(fit["gamma_c"]) < 1e-9 * g.max() else fit["gamma_c"]  # at its bound, to round-off
+            ax.plot(
+                gg,
+                np.degrees(tilt_model(gg, fit["theta0"], fit["zeta"], fit["gamma_c"])),
+                "-",
+                color=pts.get_color(),
+                lw=1,
+                label=(
+                    f"fit: $\\theta_0$ = {tidy(np.degrees(fit['theta0']))} $\\pm$ "
+                    f"{tidy(np.degrees(fit['theta0_err']), 2)}$^\\circ$, "
+                    f"$\\zeta$ = {tidy(fit['zeta'])} $\\pm$ {tidy(fit['zeta_err'], 2)}, "
+                    f"$\\gamma_c$ = {tidy(gc)} $\\pm$ {tidy(fit['gamma_c_err'], 2)}"
+                ),
+            )
     notes = tilt_fit_notes(results, fits)
     if notes:
-        ax.text(0.02, 0.98, "\n".join(notes), transform=ax.transAxes, va="top", fontsize=LEGEND_FONT,
-                color="firebrick", wrap=True)
+        ax.text(
+            0.02,
+            0.98,
+            "\n".join(notes),
+            transform=ax.transAxes,
+            va="top",
+            fontsize=LEGEND_FONT,
+            color="firebrick",
+            wrap=True,
+        )
     ax.set_xscale("log")
     plain_log(ax)
     ax.set_xlabel(r"fil-vK number $\gamma$", fontsize=FONT)
@@ -304,7 +341,7 @@ def tilt_profile_figure(results: dict, profiles: dict) -> Figure | None:
         ax.set_xlabel(r"distance from the centreline $r$ ($\Delta_0$)", fontsize=FONT)
         ax.set_ylabel(r"filament tilt $\theta$ (degrees)", fontsize=FONT)
         ax.label_outer()
-    for ax in axes[len(names):]:
+    for ax in axes[len(names) :]:
         ax.set_visible(False)
     fig.suptitle(f"tilt profile, {title}", fontsize=FONT + 1)
     return fig
@@ -337,9 +374,11 @@ def map_scale(values: np.ndarray, diverging: str, sequential: str = "viridis") -
     return Normalize(lo, hi), sequential
 
 
-MAP_ROWS = (("keff_maps", r"$K_\mathrm{eff}$ ($\Delta_0^{-2}$)", "RdBu_r"),
-            ("double_twist_maps", r"double twist $\partial_x t_y - \partial_y t_x$ ($\Delta_0^{-1}$)", "PuOr_r"),
-            ("splay_maps", r"splay $\nabla\cdot t$ ($\Delta_0^{-1}$)", "BrBG"))
+MAP_ROWS = (
+    ("keff_maps", r"$K_\mathrm{eff}$ ($\Delta_0^{-2}$)", "RdBu_r"),
+    ("double_twist_maps", r"double twist $\partial_x t_y - \partial_y t_x$ ($\Delta_0^{-1}$)", "PuOr_r"),
+    ("splay_maps", r"splay $\nabla\cdot t$ ($\Delta_0^{-1}$)", "BrBG"),
+)
 
 
 def maps_figure(results: dict, name: str, step: int, layers, maps: dict) -> Figure:
@@ -369,13 +408,16 @@ def maps_figure(results: dict, name: str, step: int, layers, maps: dict) -> Figu
             ax.label_outer()
         fig.colorbar(pc, ax=axes[r].tolist(), label=label, shrink=0.9, extend="both")
     nc = "" if t["converged"][step] else ", not converged"
-    fig.suptitle(f"{title}\n{labels[name]}, step {step}{_gamma_text(t, step)}{nc} "
-                 f"(grey: boundary, K undefined)", fontsize=FONT + 1)
+    fig.suptitle(
+        f"{title}\n{labels[name]}, step {step}{_gamma_text(t, step)}{nc} (grey: boundary, K undefined)",
+        fontsize=FONT + 1,
+    )
     return fig
 
 
-def bundle_3d_figure(results: dict, name: str, step: int, trim: float = 0.0, highlight: int = 6,
-                     colour: str = "tilt") -> Figure:
+def bundle_3d_figure(
+    results: dict, name: str, step: int, trim: float = 0.0, highlight: int = 6, colour: str = "tilt"
+) -> Figure:
     """3D rendering of one minimum: filaments as lines coloured by segment tilt or by K_eff
     (``colour``; the mean of the segment's two vertices, grey where undefined), ``highlight``
     outer filaments drawn thick in black, ``trim`` (fraction of L) cut off each end."""
@@ -387,7 +429,9 @@ def bundle_3d_figure(results: dict, name: str, step: int, trim: float = 0.0, hig
     cut = int(round(trim * (nv - 1)))
     keep = slice(cut, nv - cut) if nv - 2 * cut >= 2 else slice(None)
     z = np.arange(nv)[keep] * l0
-    pts = np.concatenate([xy[:, keep], np.broadcast_to(z[None, :, None], xy[:, keep].shape[:2] + (1,))], axis=-1)
+    pts = np.concatenate(
+        [xy[:, keep], np.broadcast_to(z[None, :, None], xy[:, keep].shape[:2] + (1,))], axis=-1
+    )
     segs = np.stack([pts[:, :-1], pts[:, 1:]], axis=2).reshape(-1, 2, 3)
     if colour == "keff":
         K = an.keff(xy, l0)[0][:, keep]
@@ -406,7 +450,9 @@ def bundle_3d_figure(results: dict, name: str, step: int, trim: float = 0.0, hig
     ax.add_collection(lc)
     _, boundary = an.layer_triangulation(xy[:, nv // 2])
     outer = np.flatnonzero(boundary)
-    for i in outer[np.linspace(0, len(outer) - 1, min(highlight, len(outer))).astype(int)] if highlight else []:
+    for i in (
+        outer[np.linspace(0, len(outer) - 1, min(highlight, len(outer))).astype(int)] if highlight else []
+    ):
         ax.plot(*pts[i].T, color="k", lw=1.8)
     lo, hi = pts.reshape(-1, 3).min(axis=0), pts.reshape(-1, 3).max(axis=0)
     ax.set_xlim(lo[0], hi[0])
@@ -418,8 +464,11 @@ def bundle_3d_figure(results: dict, name: str, step: int, trim: float = 0.0, hig
     ax.set_zlabel(r"$z$ ($\Delta_0$)", fontsize=FONT)
     fig.colorbar(lc, ax=ax, shrink=0.6, pad=0.12, label=label)
     title, labels = bundle_labels(results)
-    ax.set_title(f"{title}\n{labels[name]}, step {step}{_gamma_text(t, step)}"
-                 + (f", ends trimmed {trim:.0%}" if cut else ""), fontsize=FONT)
+    ax.set_title(
+        f"{title}\n{labels[name]}, step {step}{_gamma_text(t, step)}"
+        + (f", ends trimmed {trim:.0%}" if cut else ""),
+        fontsize=FONT,
+    )
     return fig
 
 
@@ -433,8 +482,9 @@ def surface_figure(results: dict, name: str, step: int, surface: dict) -> Figure
     norm, cmap = map_scale(face_K, "RdBu_r")
     fig = Figure(figsize=(6.8, 5.2))
     ax = fig.add_subplot(projection="3d")
-    surf = ax.plot_trisurf(X[:, 0], X[:, 1], X[:, 2], triangles=faces, cmap=cmap, norm=norm, linewidth=0.2,
-                           edgecolor="0.3")
+    surf = ax.plot_trisurf(
+        X[:, 0], X[:, 1], X[:, 2], triangles=faces, cmap=cmap, norm=norm, linewidth=0.2, edgecolor="0.3"
+    )
     surf.set_array(np.nan_to_num(face_K))
     extent = np.ptp(X, axis=0)
     ax.set_box_aspect((extent[0], extent[1], max(extent[2], 0.3 * extent[:2].max())))
@@ -444,8 +494,11 @@ def surface_figure(results: dict, name: str, step: int, surface: dict) -> Figure
     fig.colorbar(surf, ax=ax, shrink=0.6, pad=0.16, label=r"Gaussian curvature $K$ ($\Delta_0^{-2}$)")
     title, labels = bundle_labels(results)
     ok = "" if surface["converged"] else " (not fully relaxed)"
-    ax.set_title(f"{title}\nequivalent surface of layer {surface['layer']}, {labels[name]}, step {step}"
-                 f"{_gamma_text(t, step)}\nrms strain {surface['strain']:.1e}{ok}", fontsize=FONT)
+    ax.set_title(
+        f"{title}\nequivalent surface of layer {surface['layer']}, {labels[name]}, step {step}"
+        f"{_gamma_text(t, step)}\nrms strain {surface['strain']:.1e}{ok}",
+        fontsize=FONT,
+    )
     return fig
 
 
@@ -464,17 +517,26 @@ def length_scan_figure(results: dict, last: dict) -> Figure | None:
     x, names = scan
     fig = Figure(figsize=(5.8, 4.3), layout="constrained")
     ax = fig.subplots()
-    for k, (values, label) in enumerate((([results["tasks"][n]["mean_tilt"][-1] for n in names], r"$\langle\theta\rangle$"),
-                                         ([last[n]["mean_dtheta"] for n in names], r"$\langle\delta\theta\rangle$"))):
+    for k, (values, label) in enumerate(
+        (
+            ([results["tasks"][n]["mean_tilt"][-1] for n in names], r"$\langle\theta\rangle$"),
+            ([last[n]["mean_dtheta"] for n in names], r"$\langle\delta\theta\rangle$"),
+        )
+    ):
         y = np.degrees(values)
-        pts, = ax.plot(x, y, ls="", label=label, **series_style(k))
+        (pts,) = ax.plot(x, y, ls="", label=label, **series_style(k))
         try:
             law = fit_power_law(x, y)
         except InputError:
             continue
         xx = np.geomspace(x.min(), x.max(), 100)
-        ax.plot(xx, law(xx), "-", color=pts.get_color(),
-                label=f"{label} $\\propto (L/R)^{{{law.exponent:.3f} \\pm {law.exponent_err:.2g}}}$")
+        ax.plot(
+            xx,
+            law(xx),
+            "-",
+            color=pts.get_color(),
+            label=f"{label} $\\propto (L/R)^{{{law.exponent:.3f} \\pm {law.exponent_err:.2g}}}$",
+        )
     ax.set_xscale("log")
     ax.set_yscale("log")
     plain_log(ax)
@@ -506,6 +568,7 @@ def offcentre_scan_figure(results: dict, last: dict) -> Figure | None:
 
 # ---- a run directory ---------------------------------------------------------------------------
 
+
 def _surface(t: dict, step: int, stored: dict | None) -> dict:
     """The middle layer's equivalent surface of step ``step``: the /analysis row if
     ``lmpbundle analyze`` stored it, else relaxed here (:func:`lmpbundle.surface.equivalent_surface`)."""
@@ -513,33 +576,61 @@ def _surface(t: dict, step: int, stored: dict | None) -> dict:
 
     xy, l0 = t["positions"][step], float(t["attrs"]["l0"])
     mid = xy.shape[1] // 2
-    if stored is not None and "surface_vertices" in stored and step < len(stored["step"]) \
-            and int(stored["step"][step]) == step:
-        return {"vertices": stored["surface_vertices"][step], "K": stored["surface_K"][step],
-                "faces": closed_triangles(t["pairs"], len(xy)), "strain": float(stored["surface_strain"][step]),
-                "converged": bool(stored["surface_converged"][step]), "layer": mid}
-    T = an.vertex_tangents(xy[:, mid - 1:mid + 2], l0)[:, 1]
+    if (
+        stored is not None
+        and "surface_vertices" in stored
+        and step < len(stored["step"])
+        and int(stored["step"][step]) == step
+    ):
+        return {
+            "vertices": stored["surface_vertices"][step],
+            "K": stored["surface_K"][step],
+            "faces": closed_triangles(t["pairs"], len(xy)),
+            "strain": float(stored["surface_strain"][step]),
+            "converged": bool(stored["surface_converged"][step]),
+            "layer": mid,
+        }
+    T = an.vertex_tangents(xy[:, mid - 1 : mid + 2], l0)[:, 1]
     s = equivalent_surface(xy[:, mid], T, t["pairs"])
-    return {"vertices": s.vertices, "K": s.K, "faces": s.faces, "strain": s.strain, "converged": s.converged,
-            "layer": mid}
+    return {
+        "vertices": s.vertices,
+        "K": s.K,
+        "faces": s.faces,
+        "strain": s.strain,
+        "converged": s.converged,
+        "layer": mid,
+    }
 
 
-def run_figures(results: dict, step: int = -1, trim: float = 0.0, highlight: int = 6, colour: str = "tilt",
-                heights=None, surfaces: bool = False, stored: dict | None = None) -> dict[str, Figure]:
+def run_figures(
+    results: dict,
+    step: int = -1,
+    trim: float = 0.0,
+    highlight: int = 6,
+    colour: str = "tilt",
+    heights=None,
+    surfaces: bool = False,
+    stored: dict | None = None,
+) -> dict[str, Figure]:
     """Every figure of a run's results (``read_results(..., positions=True)``) by file stem, all
     computed in memory: tilt profiles, maps, scans and fits from the positions; the equivalent
     surfaces only if ``surfaces``, from ``stored`` /analysis rows where there (``read_analysis``).
     ``step``, ``heights``, ``trim``, ``highlight``, ``colour``: as :func:`plot_run`."""
     tasks = _stored(results)
-    figures = {"energy_tilt_vs_gamma": energy_tilt_figure(results),
-               "tilt_fit": tilt_fit_figure(results, tilt_fits(results))}
+    figures = {
+        "energy_tilt_vs_gamma": energy_tilt_figure(results),
+        "tilt_fit": tilt_fit_figure(results, tilt_fits(results)),
+    }
     profiles, last = {}, {}
     for name, t in tasks.items():
         l0 = float(t["attrs"]["l0"])
         profiles[name] = tuple(np.array(v) for v in zip(*(an.tilt_profile(xy, l0) for xy in t["positions"])))
         kappa = an.centreline_curvature(t["positions"][-1], l0)
-        last[name] = {"mean_dtheta": an.mean_dtheta(t["positions"][-1], l0), "kappa_c_mean": float(kappa.mean()),
-                      "kappa_c_max": float(kappa.max())}
+        last[name] = {
+            "mean_dtheta": an.mean_dtheta(t["positions"][-1], l0),
+            "kappa_c_mean": float(kappa.mean()),
+            "kappa_c_max": float(kappa.max()),
+        }
     figures["tilt_profile"] = tilt_profile_figure(results, profiles)
     figures["tilt_vs_length_ratio"] = length_scan_figure(results, last)
     figures["curvature_vs_rd"] = offcentre_scan_figure(results, last)
@@ -548,15 +639,25 @@ def run_figures(results: dict, step: int = -1, trim: float = 0.0, highlight: int
         xy, l0 = t["positions"][k], float(t["attrs"]["l0"])
         layers = an.map_layers(xy.shape[1]) if heights is None else layers_at(heights, l0, xy.shape[1])
         figures[f"maps_{name}"] = maps_figure(results, name, k, layers, an.layer_maps(xy, l0, layers))
-        figures[f"bundle3d_{name}"] = bundle_3d_figure(results, name, k, trim=trim, highlight=highlight, colour=colour)
+        figures[f"bundle3d_{name}"] = bundle_3d_figure(
+            results, name, k, trim=trim, highlight=highlight, colour=colour
+        )
         if surfaces:
             surface = _surface(t, k, (stored or {}).get(name))
             figures[f"surface_{name}"] = surface_figure(results, name, k, surface)
     return {stem: fig for stem, fig in figures.items() if fig is not None}
 
 
-def plot_run(run_dir: str | Path, out_dir: str | Path | None = None, step: int = -1, trim: float = 0.0,
-             highlight: int = 6, colour: str = "tilt", heights=None, surfaces: bool = False) -> list[Path]:
+def plot_run(
+    run_dir: str | Path,
+    out_dir: str | Path | None = None,
+    step: int = -1,
+    trim: float = 0.0,
+    highlight: int = 6,
+    colour: str = "tilt",
+    heights=None,
+    surfaces: bool = False,
+) -> list[Path]:
     """Every figure of a run directory into ``out_dir`` (default RUN_DIR/figures); returns the
     files. Reads results.h5 under the run directory's lock and writes nothing else.
     ``step``: which stored minimum of each task the maps, renderings and surfaces show (default
@@ -575,10 +676,22 @@ def plot_run(run_dir: str | Path, out_dir: str | Path | None = None, step: int =
         stored = read_analysis(results_path) if surfaces else {}
     for name, t in results["tasks"].items():
         n = len(t["gamma"])
-        require(n == 0 or -n <= step < n, "--step", step,
-                f"-{n} <= step < {n} (task {name} has {n} stored minima; -1: the last)")
-    figures = run_figures(results, step=step, trim=trim, highlight=highlight, colour=colour, heights=heights,
-                          surfaces=surfaces, stored=stored)
+        require(
+            n == 0 or -n <= step < n,
+            "--step",
+            step,
+            f"-{n} <= step < {n} (task {name} has {n} stored minima; -1: the last)",
+        )
+    figures = run_figures(
+        results,
+        step=step,
+        trim=trim,
+        highlight=highlight,
+        colour=colour,
+        heights=heights,
+        surfaces=surfaces,
+        stored=stored,
+    )
     return [p for stem, fig in figures.items() for p in save(fig, out_dir, stem)]
 
 
@@ -603,13 +716,20 @@ def stability_figure(curves: list) -> Figure:
                 continue
             colour = colours.get(c.defect, "k")
             ax.plot(c.kR, g, color=colour, label=name)
-            ax.fill_between(c.kR, np.where(np.isfinite(g), g, top), top, where=np.isfinite(g), color=colour,
-                            alpha=0.15)
+            ax.fill_between(
+                c.kR, np.where(np.isfinite(g), g, top), top, where=np.isfinite(g), color=colour, alpha=0.15
+            )
             if c.minimum is not None:
                 ax.plot(*c.minimum, "o", color=colour)
         if stable:
-            ax.text(0.03, 0.03, "\n".join(f"{s}: stable at every kR" for s in stable), transform=ax.transAxes,
-                    fontsize=LEGEND_FONT, va="bottom")
+            ax.text(
+                0.03,
+                0.03,
+                "\n".join(f"{s}: stable at every kR" for s in stable),
+                transform=ax.transAxes,
+                fontsize=LEGEND_FONT,
+                va="bottom",
+            )
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlim(min(c.kR[0] for c in curves), max(c.kR[-1] for c in curves))
@@ -626,4 +746,6 @@ def stability_figure(curves: list) -> Figure:
 def plot_stability_map(curves: list, path: str | Path) -> list[Path]:
     """:func:`stability_figure` written to PATH and its PDF or PNG twin."""
     path = Path(path)
-    return write(stability_figure(curves), [path] + [path.with_suffix(s) for s in (".png", ".pdf") if s != path.suffix])
+    return write(
+        stability_figure(curves), [path] + [path.with_suffix(s) for s in (".png", ".pdf") if s != path.suffix]
+    )

@@ -68,8 +68,11 @@ def lammps_binary() -> Path:
 
 
 def mpirun_binary() -> Path:
-    return Path(sys.executable).parent / "mpirun" if (Path(sys.executable).parent / "mpirun").exists() \
+    return (
+        Path(sys.executable).parent / "mpirun"
+        if (Path(sys.executable).parent / "mpirun").exists()
         else mpi_library_dir().parent / "bin" / "mpirun"
+    )
 
 
 def lammps_environment(base: dict | None = None) -> dict:

@@ -49,11 +49,11 @@ def pair_laplacian(pairs: np.ndarray, n_filaments: int) -> np.ndarray:
 class BundlePreconditioner:
     """P^-1 of the module docstring for gradients of shape (N_f, N_v, 2) (or flat)."""
 
-    U: np.ndarray          # (N_f, N_f) eigenvectors of G, float32
-    V: np.ndarray          # (N_v, N_v) eigenvectors of D^T D, float32
-    lam: np.ndarray        # (N_f,) eigenvalues of G
-    mu: np.ndarray         # (N_v,) eigenvalues of D^T D
-    inverse: np.ndarray    # (N_f, N_v) 1 / (eps/2 lam_i + B/l0^3 mu_j + shift), float32
+    U: np.ndarray  # (N_f, N_f) eigenvectors of G, float32
+    V: np.ndarray  # (N_v, N_v) eigenvectors of D^T D, float32
+    lam: np.ndarray  # (N_f,) eigenvalues of G
+    mu: np.ndarray  # (N_v,) eigenvalues of D^T D
+    inverse: np.ndarray  # (N_f, N_v) 1 / (eps/2 lam_i + B/l0^3 mu_j + shift), float32
 
     @classmethod
     def for_bundle(cls, bundle: Bundle, model: Model, shift: float | None = None) -> BundlePreconditioner:
@@ -61,8 +61,9 @@ class BundlePreconditioner:
         D = second_difference(bundle.n_layers)
         mu, V = np.linalg.eigh((D.T @ D).toarray())
         empty = np.zeros((len(lam), len(mu)), np.float32)
-        return cls(U.astype(np.float32), V.astype(np.float32), np.clip(lam, 0, None), np.clip(mu, 0, None),
-                   empty).for_model(model, shift)
+        return cls(
+            U.astype(np.float32), V.astype(np.float32), np.clip(lam, 0, None), np.clip(mu, 0, None), empty
+        ).for_model(model, shift)
 
     def for_model(self, model: Model, shift: float | None = None) -> BundlePreconditioner:
         """The same bundle with the stiffnesses of ``model`` (a new B along a sweep)."""
@@ -77,7 +78,7 @@ class BundlePreconditioner:
 
     def apply(self, g: np.ndarray) -> np.ndarray:
         """P^-1 g, same shape as g (float64)."""
-        gc = np.asarray(g, dtype=np.float32).reshape(self.shape).transpose(2, 0, 1)   # (2, N_f, N_v)
+        gc = np.asarray(g, dtype=np.float32).reshape(self.shape).transpose(2, 0, 1)  # (2, N_f, N_v)
         modes = self.U.T @ gc @ self.V
         modes *= self.inverse
         return (self.U @ modes @ self.V.T).transpose(1, 2, 0).astype(np.float64).reshape(np.shape(g))

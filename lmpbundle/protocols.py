@@ -24,7 +24,7 @@ from scipy.optimize import minimize
 from .bundle import Bundle, apply_seed, extrude
 from .config import RunConfig, Task
 from .crosssection import CrossSection, disclination, multi_disclination
-from .decks import Minimizer
+from .minimizer import Minimizer
 from .model import bending_from_gamma
 from .reference import cohesion
 
@@ -44,8 +44,9 @@ def initial_bundle(config: RunConfig, task: Task) -> Bundle:
     p = config.protocol
     if p.kind == "rigid" and p.pattern == "counter-twist":
         a = bundle.xy[:, 0]
-        return bundle.with_xy(lines_to_xy(a, counter_twist_slopes(a, task.R, p.amplitude,
-                                                                  p.counter_amplitude), bundle))
+        return bundle.with_xy(
+            lines_to_xy(a, counter_twist_slopes(a, task.R, p.amplitude, p.counter_amplitude), bundle)
+        )
     bundle = apply_seed(bundle, task.R, task.seed, p.amplitude)
     if p.kind == "rigid":
         a, b = fit_lines(bundle)
@@ -118,11 +119,11 @@ def minimize_rigid(bundle: Bundle, energy_gradient, minimizer: Minimizer) -> Rig
     iteration and evaluation limits."""
     a0, b0 = fit_lines(bundle)
     h = _heights(bundle)
-    scale = max(0.5 * bundle.length, bundle.l0)         # b in units of the end displacement
+    scale = max(0.5 * bundle.length, bundle.l0)  # b in units of the end displacement
     nf = bundle.n_filaments
 
     def fun(p):
-        a, c = p[: 2 * nf].reshape(nf, 2), p[2 * nf:].reshape(nf, 2)
+        a, c = p[: 2 * nf].reshape(nf, 2), p[2 * nf :].reshape(nf, 2)
         xy = lines_to_xy(a, c / scale, bundle)
         e, g = energy_gradient(xy)
         g = np.asarray(g).reshape(xy.shape)
@@ -132,19 +133,47 @@ def minimize_rigid(bundle: Bundle, energy_gradient, minimizer: Minimizer) -> Rig
 
     p0 = np.concatenate([a0.ravel(), (b0 * scale).ravel()])
     e0 = fun(p0)[0]
-    res = minimize(fun, p0, jac=True, method="L-BFGS-B",
-                   options=dict(ftol=max(minimizer.etol, 1e-15), gtol=minimizer.ftol,
-                                maxiter=int(minimizer.maxiter), maxfun=int(minimizer.maxeval), maxcor=20))
-    a, c = res.x[: 2 * nf].reshape(nf, 2), res.x[2 * nf:].reshape(nf, 2)
-    grad = np.concatenate([res.jac[: 2 * nf], res.jac[2 * nf:] / scale])
-    return RigidResult(lines_to_xy(a, c / scale, bundle), float(res.fun), float(e0), bool(res.success),
-                       str(res.message), float(np.linalg.norm(grad)), float(np.abs(grad).max()),
-                       int(res.nit), int(res.nfev))
+    res = minimize(
+        fun,
+        p0,
+        jac=True,
+        method="L-BFGS-B",
+        options=dict(
+            ftol=max(minimizer.etol, 1e-15),
+            gtol=minimizer.ftol,
+            maxiter=int(minimizer.maxiter),
+            maxfun=int(minimizer.maxeval),
+            maxcor=20,
+        ),
+    )
+    a, c = res.x[: 2 * nf].reshape(nf, 2), res.x[2 * nf :].reshape(nf, 2)
+    grad = np.concatenate([res.jac[: 2 * nf], res.jac[2 * nf :] / scale])
+    return RigidResult(
+        lines_to_xy(a, c / scale, bundle),
+        float(res.fun),
+        float(e0),
+        bool(res.success),
+        str(res.message),
+        float(np.linalg.norm(grad)),
+        float(np.abs(grad).max()),
+        int(res.nit),
+        int(res.nfev),
+    )
 
 
-def minimize_rigid_checked(bundle: Bundle, R: float, energy_gradient, minimizer: Minimizer, restarts: int,
-                           theta_m: float, dtheta: float, seed: int, checks: int = 2,
-                           kick: float = 0.02, rtol: float = 1e-6) -> tuple[RigidResult, dict]:
+def minimize_rigid_checked(
+    bundle: Bundle,
+    R: float,
+    energy_gradient,
+    minimizer: Minimizer,
+    restarts: int,
+    theta_m: float,
+    dtheta: float,
+    seed: int,
+    checks: int = 2,
+    kick: float = 0.02,
+    rtol: float = 1e-6,
+) -> tuple[RigidResult, dict]:
     """The lowest of several rigid minimisations, checked to be a minimum, not a saddle.
 
     Starts: ``bundle`` and ``restarts`` counter-twist patterns (:func:`counter_twist_slopes`)
@@ -158,8 +187,9 @@ def minimize_rigid_checked(bundle: Bundle, R: float, energy_gradient, minimizer:
     starts = [bundle]
     a0 = bundle.xy[:, 0]
     for _ in range(restarts):
-        slopes = counter_twist_slopes(a0, R, rng.uniform(0, 2 * theta_m), rng.uniform(0, 2 * dtheta),
-                                      rng.uniform(0, 2 * np.pi))
+        slopes = counter_twist_slopes(
+            a0, R, rng.uniform(0, 2 * theta_m), rng.uniform(0, 2 * dtheta), rng.uniform(0, 2 * np.pi)
+        )
         starts.append(bundle.with_xy(lines_to_xy(a0, slopes, bundle)))
     results = [minimize_rigid(b, energy_gradient, minimizer) for b in starts]
     best = min(results, key=lambda r: r.E_coh)
@@ -176,9 +206,7 @@ def minimize_rigid_checked(bundle: Bundle, R: float, energy_gradient, minimizer:
         if again.E_coh < best.E_coh:
             best = again
         tries = 0 if significant else tries + 1
-    record["saddle_escapes"] = sum(
-        1 for e in kicks if e < min(energies) - rtol * abs(e)
-    )
+    record["saddle_escapes"] = sum(1 for e in kicks if e < min(energies) - rtol * abs(e))
     return best, record
 
 

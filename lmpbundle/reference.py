@@ -63,8 +63,8 @@ def _segment_search(xy, l0, i, j, n, offsets):
     m = n[:, None] + offsets[None, :]
     valid = (m >= 0) & (m <= nv - 2)
     mc = np.clip(m, 0, nv - 2)
-    a = xy[j[:, None], mc]                     # segment start, (C, W, 2)
-    e = xy[j[:, None], mc + 1] - a             # edge vector (in-plane part)
+    a = xy[j[:, None], mc]  # segment start, (C, W, 2)
+    e = xy[j[:, None], mc + 1] - a  # edge vector (in-plane part)
     rel = xy[i, n][:, None, :] - a
     relz = (n[:, None] - mc) * l0
     inv = 1.0 / (np.einsum("cwk,cwk->cw", e, e) + l0 * l0)
@@ -75,8 +75,7 @@ def _segment_search(xy, l0, i, j, n, offsets):
     d2 = np.where(valid, d2, np.inf)
     best = np.argmin(d2, axis=1)
     c = np.arange(len(n))
-    return (mc[c, best], t[c, best],
-            np.concatenate([dxy[c, best], dz[c, best, None]], axis=1), d2[c, best])
+    return (mc[c, best], t[c, best], np.concatenate([dxy[c, best], dz[c, best, None]], axis=1), d2[c, best])
 
 
 def _dense_window(xy, l0, pi, pj, k):
@@ -93,7 +92,7 @@ def _dense_window(xy, l0, pi, pj, k):
     tb, dxb, dyb, dzb = (np.zeros(shape) for _ in range(4))
     n = np.arange(nv)
     for o in range(-k, k):
-        lo, hi = max(0, -o), min(nv, nv - 1 - o)   # layers n whose segment n + o exists
+        lo, hi = max(0, -o), min(nv, nv - 1 - o)  # layers n whose segment n + o exists
         if hi <= lo:
             continue
         sl, ms = slice(lo, hi), slice(lo + o, hi + o)
@@ -118,8 +117,9 @@ def _dense_window(xy, l0, pi, pj, k):
     return seg, tb, dxb, dyb, dzb, best
 
 
-def closest_contacts(xy: np.ndarray, pairs: np.ndarray, l0: float, window: int = 2,
-                     exhaustive: bool = False) -> Contacts:
+def closest_contacts(
+    xy: np.ndarray, pairs: np.ndarray, l0: float, window: int = 2, exhaustive: bool = False
+) -> Contacts:
     """Closest point of filament j's polyline to every vertex of i, for every ordered pair."""
     xy = np.asarray(xy, float)
     nf, nv, _ = xy.shape
@@ -129,7 +129,7 @@ def closest_contacts(xy: np.ndarray, pairs: np.ndarray, l0: float, window: int =
     d = np.stack([dx, dy, dz], axis=-1)
     if k < nv:
         steps = np.hypot(*np.moveaxis(np.diff(xy, axis=1), -1, 0))
-        tau = steps.max(axis=1) / l0                     # largest tilt slope of each filament
+        tau = steps.max(axis=1) / l0  # largest tilt slope of each filament
         n = np.arange(nv)[None, :]
         rho = np.hypot(*np.moveaxis(xy[pi] - xy[pj], -1, 0))
         tj = tau[pj][:, None]
@@ -138,7 +138,7 @@ def closest_contacts(xy: np.ndarray, pairs: np.ndarray, l0: float, window: int =
         f2 = np.maximum(0.0, rho - tj * zeta) ** 2 + zeta**2
         covers_all = (n - k <= 0) & (n + k - 1 >= nv - 2)
         pf, nfail = np.nonzero(~(covers_all | ((zeta >= ustar) & (f2 >= d2))))
-        while len(pf):                                   # widen the window where uncertified
+        while len(pf):  # widen the window where uncertified
             k *= 2
             s_, t_, d_, d2_ = _segment_search(xy, l0, pi[pf], pj[pf], nfail, np.arange(-k, k))
             seg[pf, nfail], t[pf, nfail], d[pf, nfail], d2[pf, nfail] = s_, t_, d_, d2_
@@ -147,20 +147,21 @@ def closest_contacts(xy: np.ndarray, pairs: np.ndarray, l0: float, window: int =
             r, tt = rho[pf, nfail], tau[pj[pf]]
             zeta = k * l0
             ok = ((nfail - k <= 0) & (nfail + k - 1 >= nv - 2)) | (
-                (zeta >= r * tt / (1 + tt * tt))
-                & (np.maximum(0.0, r - tt * zeta) ** 2 + zeta**2 >= d2_))
+                (zeta >= r * tt / (1 + tt * tt)) & (np.maximum(0.0, r - tt * zeta) ** 2 + zeta**2 >= d2_)
+            )
             pf, nfail = pf[~ok], nfail[~ok]
     return Contacts(pi, pj, seg, t, d, np.sqrt(d2))
 
 
-def cohesion(xy: np.ndarray, pairs: np.ndarray, l0: float, eps: float,
-             exhaustive: bool = False) -> tuple[float, np.ndarray]:
+def cohesion(
+    xy: np.ndarray, pairs: np.ndarray, l0: float, eps: float, exhaustive: bool = False
+) -> tuple[float, np.ndarray]:
     """E_coh and its gradient (N_f, N_v, 2)."""
     nf, nv, _ = xy.shape
     c = closest_contacts(xy, pairs, l0, exhaustive=exhaustive)
     energy = 0.25 * eps * np.sum((c.dist - DELTA0) ** 2)
-    coef = 0.5 * eps * (c.dist - DELTA0) / c.dist            # dE/dDelta / Delta
-    g = coef[..., None] * c.d[..., :2]                       # gradient on vertex (i, n)
+    coef = 0.5 * eps * (c.dist - DELTA0) / c.dist  # dE/dDelta / Delta
+    g = coef[..., None] * c.d[..., :2]  # gradient on vertex (i, n)
     P = len(c.i)
     owner = sparse.csr_matrix((np.ones(P), (c.i, np.arange(P))), shape=(nf, P))
     grad = np.asarray(owner @ g.reshape(P, nv * 2)).reshape(nf * nv, 2)

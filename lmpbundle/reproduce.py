@@ -35,7 +35,6 @@ from .config import RunConfig, parse_config
 from .continuum import gamma_c as continuum_gamma_c
 from .errors import InputError, require
 from .fits import fit_power_law, tilt_fit_record
-from .plugin import templates_directory
 from .model import metastable_previous
 from .plugin import templates_directory
 from .storage import read_results
@@ -44,8 +43,8 @@ from .surface import equivalent_surface
 FIGURES = ("fivefold", "sevenfold-rigid", "sevenfold", "offcentre", "continuum", "materials")
 SIZES = ("reduced", "paper")
 SIMULATED = ("fivefold", "sevenfold-rigid", "sevenfold", "offcentre")
-PAPER_N0_TILT = {"theta0_deg": 22.1, "zeta": 32.0 / 3.0, "gamma_c": 0.0}    # eq. GammaEstFit, n = 0
-RIGID_EXPONENTS = {"mean_tilt": -1.0 / 3.0, "mean_dtheta": -7.0 / 3.0}       # predicted L/R power laws
+PAPER_N0_TILT = {"theta0_deg": 22.1, "zeta": 32.0 / 3.0, "gamma_c": 0.0}  # eq. GammaEstFit, n = 0
+RIGID_EXPONENTS = {"mean_tilt": -1.0 / 3.0, "mean_dtheta": -7.0 / 3.0}  # predicted L/R power laws
 _RTOL_ENERGY = 1e-7  # equal energies (relative) when ranking branches: minima found with etol <= 1e-10
 
 
@@ -54,23 +53,31 @@ class Claim:
     """One row of the report."""
 
     figure: str
-    paper: str          # the paper's statement or number
-    ours: str           # lmpbundle's number, with its uncertainty
-    protocol: str       # size and protocol used
-    verdict: str        # "agrees", "differs", "reported" (no paper number to compare), "not run"
-    why: str = ""       # the cause where it differs, or how the number was read
+    paper: str  # the paper's statement or number
+    ours: str  # lmpbundle's number, with its uncertainty
+    protocol: str  # size and protocol used
+    verdict: str  # "agrees", "differs", "reported" (no paper number to compare), "not run"
+    why: str = ""  # the cause where it differs, or how the number was read
 
 
 # ---- configurations and runs ------------------------------------------------------------------
+
 
 def config_text(figure: str, size: str) -> str:
     require(figure in SIMULATED, "figure", figure, ", ".join(SIMULATED))
     require(size in SIZES, "--size", size, " or ".join(SIZES))
     path = resources.files("lmpbundle").joinpath("configs", "reproduce", f"{figure}-{size}.toml")
     if not path.is_file():
-        raise InputError(f"figure {figure} has no {size} protocol yet; allowed sizes: "
-                         + ", ".join(s for s in SIZES if resources.files("lmpbundle").joinpath(
-                             "configs", "reproduce", f"{figure}-{s}.toml").is_file()))
+        raise InputError(
+            f"figure {figure} has no {size} protocol yet; allowed sizes: "
+            + ", ".join(
+                s
+                for s in SIZES
+                if resources.files("lmpbundle")
+                .joinpath("configs", "reproduce", f"{figure}-{s}.toml")
+                .is_file()
+            )
+        )
     return path.read_text()
 
 
@@ -93,6 +100,7 @@ def run_figure(figure: str, size: str, runs_dir: Path, quiet: bool = False) -> P
 
 # ---- compact data -----------------------------------------------------------------------------
 
+
 def _write_compact(path: Path, attrs: dict, groups: dict) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".h5.tmp")
@@ -111,8 +119,11 @@ def _write_compact(path: Path, attrs: dict, groups: dict) -> Path:
                 if v.dtype == object:
                     g.create_dataset(k, data=v.astype(str).astype(h5py.string_dtype()))
                 else:
-                    g.create_dataset(k, data=v.astype(np.float32) if v.dtype == np.float32 else v,
-                                     compression="gzip" if v.size > 256 else None)
+                    g.create_dataset(
+                        k,
+                        data=v.astype(np.float32) if v.dtype == np.float32 else v,
+                        compression="gzip" if v.size > 256 else None,
+                    )
     tmp.replace(path)
     return path
 
@@ -151,42 +162,72 @@ def compact_run(figure: str, size: str, run_dir: Path, out_file: Path) -> Path:
     res = read_results(run_dir, positions=True)
     groups = {}
     for name, t in res["tasks"].items():
-        if len(t["gamma"]) == 0:             # a task of an unfinished campaign with no minimum yet
+        if len(t["gamma"]) == 0:  # a task of an unfinished campaign with no minimum yet
             continue
         a = t["attrs"]
         l0 = float(a["l0"])
         pos = t["positions"]
         nv = pos.shape[2]
-        g = {k: t[k] for k in ("gamma", "B", "E_total", "E_bend", "E_coh", "mean_tilt", "converged",
-                               "evaluations", "stop_criterion")}
+        g = {
+            k: t[k]
+            for k in (
+                "gamma",
+                "B",
+                "E_total",
+                "E_bend",
+                "E_coh",
+                "mean_tilt",
+                "converged",
+                "evaluations",
+                "stop_criterion",
+            )
+        }
         g["mean_dtheta"] = np.array([an.mean_dtheta(xy, l0) for xy in pos])
         g["reversals"] = np.array([an.twist_reversals(xy, l0) for xy in pos], np.int64)
         g["kappa_c_mean"] = np.array([an.centreline_curvature(xy, l0).mean() for xy in pos])
         first = pos[0]
         r, theta = an.tilt_profile(first, l0)
         mid = nv // 2
-        T = an.vertex_tangents(first[:, mid - 1:mid + 2], l0)[:, 1]
+        T = an.vertex_tangents(first[:, mid - 1 : mid + 2], l0)[:, 1]
         surf = equivalent_surface(first[:, mid], T, t["pairs"])
-        K_mid, _ = an.layer_keff(first[:, mid], T)          # the middle layer only, same tangents
-        g.update(radius_first=r.astype(np.float32), theta_r_first=theta.astype(np.float32),
-                 mid_layer_first=first[:, mid].astype(np.float32),
-                 keff_mid_first=K_mid.astype(np.float32),
-                 surface_vertices_first=surf.vertices.astype(np.float32),
-                 surface_K_first=surf.K.astype(np.float32))
-        g["attrs"] = {"R": float(a["R"]), "length_ratio": float(a["length_ratio"]), "l0": l0,
-                      "r_d": float(a["r_d"]), "seed": int(a["seed"]), "amplitude": float(a["amplitude"]),
-                      "n_filaments": int(a["n_filaments"]), "n_layers": int(a["n_layers"]),
-                      "n_steps_planned": int(a["n_steps_planned"]), "surface_converged": bool(surf.converged),
-                      "surface_strain": float(surf.strain), "metastable_steps": _metastable(t)}
+        K_mid, _ = an.layer_keff(first[:, mid], T)  # the middle layer only, same tangents
+        g.update(
+            radius_first=r.astype(np.float32),
+            theta_r_first=theta.astype(np.float32),
+            mid_layer_first=first[:, mid].astype(np.float32),
+            keff_mid_first=K_mid.astype(np.float32),
+            surface_vertices_first=surf.vertices.astype(np.float32),
+            surface_K_first=surf.K.astype(np.float32),
+        )
+        g["attrs"] = {
+            "R": float(a["R"]),
+            "length_ratio": float(a["length_ratio"]),
+            "l0": l0,
+            "r_d": float(a["r_d"]),
+            "seed": int(a["seed"]),
+            "amplitude": float(a["amplitude"]),
+            "n_filaments": int(a["n_filaments"]),
+            "n_layers": int(a["n_layers"]),
+            "n_steps_planned": int(a["n_steps_planned"]),
+            "surface_converged": bool(surf.converged),
+            "surface_strain": float(surf.strain),
+            "metastable_steps": _metastable(t),
+        }
         groups[name] = g
-    attrs = {"figure": figure, "size": size, "config_toml": res["attrs"]["config_toml"],
-             "minima_planned": int(sum(int(t["attrs"]["n_steps_planned"]) for t in res["tasks"].values())),
-             "minima_computed": int(sum(len(t["gamma"]) for t in res["tasks"].values())),
-             "versions": json.dumps(res["attrs"]["versions"]), "lmpbundle": __version__}
+    attrs = {
+        "figure": figure,
+        "size": size,
+        "config_toml": res["attrs"]["config_toml"],
+        "minima_planned": int(sum(int(t["attrs"]["n_steps_planned"]) for t in res["tasks"].values())),
+        "minima_computed": int(sum(len(t["gamma"]) for t in res["tasks"].values())),
+        "versions": json.dumps(res["attrs"]["versions"]),
+        "lmpbundle": __version__,
+    }
     return _write_compact(out_file, attrs, groups)
 
 
 # ---- claims -----------------------------------------------------------------------------------
+
 
 def _protocol_text(data: dict) -> str:
     t = next(iter(data["tasks"].values()))["attrs"]
@@ -229,12 +270,15 @@ def fivefold_analysis(data: dict) -> dict:
     out["gamma"] = seeds[out["seeds"][0]]["gamma"][:steps]
     out["n0_lowest"] = (np.abs(E[0] - lowest) <= _RTOL_ENERGY * np.abs(lowest)) if 0 in seeds else None
     # each branch's tilt is fitted where it still is that branch (its n reversals)
-    out["fits"] = {n: tilt_fit_record(t["gamma"][:branch_steps(t)], t["mean_tilt"][:branch_steps(t)])
-                   for n, t in seeds.items()}
+    out["fits"] = {
+        n: tilt_fit_record(t["gamma"][: branch_steps(t)], t["mean_tilt"][: branch_steps(t)])
+        for n, t in seeds.items()
+    }
     out["gamma_star"] = {n: gamma_star(t) for n, t in seeds.items()}
     LR = seeds[out["seeds"][0]]["attrs"]["length_ratio"]
-    out["continuum_gamma_c"] = {n: (0.0 if n == 0 else continuum_gamma_c("torsion", "5", n * np.pi / LR))
-                                for n in seeds}
+    out["continuum_gamma_c"] = {
+        n: (0.0 if n == 0 else continuum_gamma_c("torsion", "5", n * np.pi / LR)) for n in seeds
+    }
     return out
 
 
@@ -385,9 +429,16 @@ def fivefold_claims(data: dict) -> list[Claim]:
     )
     nonconv = {n: int((~t["converged"].astype(bool)).sum()) for n, t in seeds.items()}
     if any(nonconv.values()):
-        rows.append(Claim("fivefold", "(check) every minimisation converged",
-                          ", ".join(f"n = {n}: {c} not converged" for n, c in sorted(nonconv.items()) if c),
-                          proto, "differs", "see the stop criteria in the compact data"))
+        rows.append(
+            Claim(
+                "fivefold",
+                "(check) every minimisation converged",
+                ", ".join(f"n = {n}: {c} not converged" for n, c in sorted(nonconv.items()) if c),
+                proto,
+                "differs",
+                "see the stop criteria in the compact data",
+            )
+        )
     return rows
 
 
@@ -415,14 +466,17 @@ def rigid_scan(data: dict) -> dict:
     return {R: (np.array(x), {k: np.array(v) for k, v in y.items()}) for R, (x, y) in out.items()}
 
 
-RIGID_FIT_MIN_LR = 1.0     # the power laws are predicted for long bundles: fitted from L/R = 1 up
+RIGID_FIT_MIN_LR = 1.0  # the power laws are predicted for long bundles: fitted from L/R = 1 up
 
 
 def rigid_claims(data: dict) -> list[Claim]:
     tasks = list(data["tasks"].values())
     l0s = sorted({t["attrs"]["l0"] for t in tasks})
-    how = (f"l0 = {', '.join(f'{v:g}' for v in l0s)} extrapolated to l0 -> 0 (Richardson)" if len(l0s) > 1
-           else f"l0 = {l0s[0]:g}, not extrapolated to l0 -> 0")
+    how = (
+        f"l0 = {', '.join(f'{v:g}' for v in l0s)} extrapolated to l0 -> 0 (Richardson)"
+        if len(l0s) > 1
+        else f"l0 = {l0s[0]:g}, not extrapolated to l0 -> 0"
+    )
     rows = []
     for R, (x, ys) in rigid_scan(data).items():
         n_f = next(t["attrs"]["n_filaments"] for t in tasks if t["attrs"]["R"] == R)
@@ -484,8 +538,16 @@ def theory_claims(figure: str) -> list[Claim]:
         rows = []
         for m in MATERIALS:
             lo, hi = m.gamma_range()
-            rows.append(Claim("materials", f"{m.name}: gamma estimate", f"{lo:.3g} to {hi:.3g}",
-                              "lmpbundle.materials (ranges of d, R, B, eps, sigma)", "reported", m.note))
+            rows.append(
+                Claim(
+                    "materials",
+                    f"{m.name}: gamma estimate",
+                    f"{lo:.3g} to {hi:.3g}",
+                    "lmpbundle.materials (ranges of d, R, B, eps, sigma)",
+                    "reported",
+                    m.note,
+                )
+            )
         return rows
     return []
 
@@ -501,13 +563,15 @@ NOT_RUN = {
 
 # ---- the command ------------------------------------------------------------------------------
 
+
 def _data_files(data_dir: Path, figure: str) -> list[Path]:
     """The compact data files of a figure present in ``data_dir``, reduced size first."""
     return [p for size in SIZES if (p := data_dir / f"{figure}-{size}.h5").is_file()]
 
 
-def reproduce(figures: list[str], size: str, out: Path, runs_dir: Path, from_results: bool = False,
-              quiet: bool = False) -> dict:
+def reproduce(
+    figures: list[str], size: str, out: Path, runs_dir: Path, from_results: bool = False, quiet: bool = False
+) -> dict:
     """Run (unless ``from_results``), reduce, draw and report ``figures``; returns the report's
     rows and the figure files (module docstring for the layout)."""
     from .paper_figures import PANELS
@@ -530,8 +594,16 @@ def reproduce(figures: list[str], size: str, out: Path, runs_dir: Path, from_res
         if f in CLAIMS:
             paths = _data_files(data_dir, f)
             if not paths:
-                rows.append(Claim(f, NOT_RUN.get(f, f"the {f} figure"), "-", "-", "not run",
-                                  f"no compact data in {data_dir}; run `lmpbundle reproduce {f}`"))
+                rows.append(
+                    Claim(
+                        f,
+                        NOT_RUN.get(f, f"the {f} figure"),
+                        "-",
+                        "-",
+                        "not run",
+                        f"no compact data in {data_dir}; run `lmpbundle reproduce {f}`",
+                    )
+                )
             for path in paths:
                 data = read_compact(path)
                 rows += CLAIMS[f](data)
@@ -546,8 +618,12 @@ def reproduce(figures: list[str], size: str, out: Path, runs_dir: Path, from_res
             rows += theory_claims(f)
             if f in PANELS:
                 files[f] = [str(p.relative_to(out)) for p in PANELS[f](None, fig_dir / f)]
-    report = {"lmpbundle": __version__, "date": date.today().isoformat(), "rows": [asdict(r) for r in rows],
-              "figures": files}
+    report = {
+        "lmpbundle": __version__,
+        "date": date.today().isoformat(),
+        "rows": [asdict(r) for r in rows],
+        "figures": files,
+    }
     (out / "reproduction").mkdir(parents=True, exist_ok=True)
     (out / "reproduction" / "comparison.json").write_text(json.dumps(report, indent=1) + "\n")
     template = jinja2.Environment(

@@ -57,8 +57,13 @@ def _size(n_bytes: float) -> str:
 
 
 def _duration(seconds: float) -> str:
-    return f"{seconds:.2g} s" if seconds < 120 else f"{seconds / 60:.2g} min" if seconds < 7200 \
+    return (
+        f"{seconds:.2g} s"
+        if seconds < 120
+        else f"{seconds / 60:.2g} min"
+        if seconds < 7200
         else f"{seconds / 3600:.2g} h"
+    )
 
 
 @dataclass(frozen=True)
@@ -91,8 +96,10 @@ class Footprint:
         return RUN_BASE_BYTES + RUN_BYTES_PER_VERTEX * self.vertices + RUN_BYTES_PER_DENSE_ENTRY * dense
 
     def describe(self, R: float, length_ratio: float, l0: float) -> str:
-        return (f"R = {R:g}, L/R = {length_ratio:g}, l0 = {l0:g} gives ~{self.n_filaments:,} filaments x "
-                f"{self.n_layers:,} layers = {self.vertices:.3g} vertices")
+        return (
+            f"R = {R:g}, L/R = {length_ratio:g}, l0 = {l0:g} gives ~{self.n_filaments:,} filaments x "
+            f"{self.n_layers:,} layers = {self.vertices:.3g} vertices"
+        )
 
 
 def footprint(defects, R: float, length_ratio: float, l0: float) -> Footprint:

@@ -54,11 +54,15 @@ def step_record(xy: np.ndarray, l0: float, layers: np.ndarray, pairs: np.ndarray
     equivalent surface."""
     obs = an.observables(xy, l0, layers)
     mid = xy.shape[1] // 2
-    T = an.vertex_tangents(xy[:, mid - 1:mid + 2], l0)[:, 1]
+    T = an.vertex_tangents(xy[:, mid - 1 : mid + 2], l0)[:, 1]
     surf = equivalent_surface(xy[:, mid], T, pairs)
     rec = {k: v for k, v in obs.items() if k != "map_layers"}
-    rec.update(surface_vertices=surf.vertices, surface_K=surf.K, surface_strain=surf.strain,
-               surface_converged=surf.converged)
+    rec.update(
+        surface_vertices=surf.vertices,
+        surface_K=surf.K,
+        surface_strain=surf.strain,
+        surface_converged=surf.converged,
+    )
     return rec, surf
 
 
@@ -66,8 +70,10 @@ def results_file(root: str | Path) -> Path:
     """``root/results.h5``, refused unless it is a readable results file."""
     results = Path(root) / "results.h5"
     if not storage.is_readable(results):
-        raise InputError(f"{root}: no readable results.h5; allowed: a run directory of `lmpbundle run` "
-                         "(after an interrupted run, `lmpbundle run` on it again rebuilds results.h5)")
+        raise InputError(
+            f"{root}: no readable results.h5; allowed: a run directory of `lmpbundle run` "
+            "(after an interrupted run, `lmpbundle run` on it again rebuilds results.h5)"
+        )
     return results
 
 

@@ -1,70 +1,54 @@
 """Run LAMMPS as a real process (``lmp``, or ``mpirun -np K lmp``) and read its log.
 
-Convergence: a minimisation runs the caller's style (cg by default) and then, by default, a
-``hftn`` polish stage from its result: E_coh has convex kinks (a compressed contact whose
-closest segment switches) and minima sit on them, where the force does not vanish and the cg
-line search stalls ("linesearch alpha is zero"). It is ``converged`` when the last stage
-stopped on its energy or force tolerance; the criteria of all stages are recorded. Any other stop (``linesearch alpha is zero``, ``quadratic factors are zero``,
-``max iterations``, ``max force evaluations``) is recorded with its criterion and flagged
-``converged = False``; E_coh has kinks where the closest segment switches, so line searches
-can stall in the last digits: the record keeps fnorm and fmax for the caller to judge.
+:func:`run_deck` runs one deck in a child process that dies with its parent
+(:func:`run_child`); :func:`lammps_energy` evaluates a bundle (``run 0``). Minimisations are
+the back-ends' (:mod:`lmpbundle.backends`), their records :mod:`lmpbundle.record`'s.
+
+Convergence of a deck's minimisation: it runs the caller's style (cg by default) and then, by
+default, a ``hftn`` polish stage from its result: E_coh has convex kinks (a compressed contact
+whose closest segment switches) and minima sit on them, where the force does not vanish and the
+cg line search stalls ("linesearch alpha is zero"). It is ``converged`` when the last stage
+stopped on its energy or force tolerance; the criteria of all stages are recorded. Any other
+stop (``linesearch alpha is zero``, ``quadratic factors are zero``, ``max iterations``, ``max
+force evaluations``) is recorded with its criterion and flagged ``converged = False``; E_coh has
+kinks where the closest segment switches, so line searches can stall in the last digits: the
+record keeps fnorm and fmax for the caller to judge.
 """
 
 from __future__ import annotations
 
 import ctypes
 import os
-import re
 import signal
 import subprocess
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
 from .bundle import Bundle
-from .decks import LAMMPS_MIN_STYLES, Minimizer, communication_cutoff, render_deck
-from .errors import require
-from .lammps_io import read_data, write_bundle
+from .decks import communication_cutoff, render_deck
+from .errors import LammpsError, require
+from .lammps_io import write_bundle
 from .model import Model
 from .plugin import lammps_binary, lammps_environment, mpirun_binary
+from .record import parse_result
 from .resources import available_cores
-
-CONVERGED_CRITERIA = ("energy tolerance", "force tolerance")
-
-
-class LammpsError(RuntimeError):
-    """LAMMPS failed; the message quotes the end of its log."""
 
 
 class Stopped(Exception):
     """A child process was stopped on request (:func:`run_child`)."""
 
 
-@dataclass(frozen=True)
-class MinimizationRecord:
-    E_total: float
-    E_bend: float
-    E_coh: float
-    stop_criterion: str
-    converged: bool
-    fnorm: float
-    fmax: float
-    iterations: int
-    evaluations: int
-    E_initial: float
-    stage_criteria: str
-
-    def as_dict(self) -> dict:
-        return asdict(self)
-
-
 def lammps_command(np_ranks: int = 1) -> list[str]:
     """``lmp`` or ``mpirun -np K lmp``; K at most the cores available (as ``run`` requires)."""
     cores = available_cores()
-    require(int(np_ranks) == np_ranks and 1 <= np_ranks <= cores, "np", np_ranks,
-            f"an integer 1 <= np <= {cores} (cores available to this process)")
+    require(
+        int(np_ranks) == np_ranks and 1 <= np_ranks <= cores,
+        "np",
+        np_ranks,
+        f"an integer 1 <= np <= {cores} (cores available to this process)",
+    )
     lmp = str(lammps_binary())
     if np_ranks == 1:
         return [lmp]
@@ -95,14 +79,23 @@ def _end(proc: subprocess.Popen, grace_s: float = 3.0) -> None:
             continue
 
 
-def run_child(cmd: list[str], cwd: Path, stop: Callable[[], bool] | None = None,
-              poll_s: float = 0.5) -> subprocess.CompletedProcess:
+def run_child(
+    cmd: list[str], cwd: Path, stop: Callable[[], bool] | None = None, poll_s: float = 0.5
+) -> subprocess.CompletedProcess:
     """``subprocess.run(cmd, capture_output=True, text=True)`` in the LAMMPS environment. The
     child dies with the calling thread (:func:`die_with_parent`) and leads its own process group,
     so a Ctrl-C on the terminal reaches only the driver, which ends it: ``stop()`` is asked every
     ``poll_s`` and True ends the child and raises :class:`Stopped`; so does any exception here."""
-    with subprocess.Popen(cmd, cwd=cwd, env=lammps_environment(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                          text=True, preexec_fn=die_with_parent, start_new_session=True) as proc:
+    with subprocess.Popen(
+        cmd,
+        cwd=cwd,
+        env=lammps_environment(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=die_with_parent,
+        start_new_session=True,
+    ) as proc:
         try:
             while True:
                 try:
@@ -116,54 +109,38 @@ def run_child(cmd: list[str], cwd: Path, stop: Callable[[], bool] | None = None,
             raise
 
 
-def run_deck(deck_path: Path, workdir: Path, np_ranks: int = 1, log_name: str = "log.lammps",
-             stop: Callable[[], bool] | None = None) -> str:
+def run_deck(
+    deck_path: Path,
+    workdir: Path,
+    np_ranks: int = 1,
+    log_name: str = "log.lammps",
+    stop: Callable[[], bool] | None = None,
+) -> str:
     """Run one deck in ``workdir`` (:func:`run_child`, ``stop`` as there); return the log text,
     raise :class:`LammpsError` on failure."""
     workdir = Path(workdir)
     log = workdir / log_name
-    cmd = lammps_command(np_ranks) + ["-in", str(Path(deck_path).name), "-log", log_name, "-screen", "none", "-nocite"]
+    cmd = lammps_command(np_ranks) + [
+        "-in",
+        str(Path(deck_path).name),
+        "-log",
+        log_name,
+        "-screen",
+        "none",
+        "-nocite",
+    ]
     proc = run_child(cmd, workdir, stop)
     text = log.read_text() if log.exists() else ""
-    error_lines = [ln for ln in (text + "\n" + proc.stdout + "\n" + proc.stderr).splitlines() if "ERROR" in ln]
+    error_lines = [
+        ln for ln in (text + "\n" + proc.stdout + "\n" + proc.stderr).splitlines() if "ERROR" in ln
+    ]
     if proc.returncode != 0 or error_lines:
         tail = "\n".join((text or proc.stdout + proc.stderr).strip().splitlines()[-15:])
         head = error_lines[0].strip() if error_lines else f"exit code {proc.returncode}"
-        raise LammpsError(f"LAMMPS failed in {workdir}: {head}\n--- end of log ---\n{tail}\n{proc.stderr[-2000:]}")
+        raise LammpsError(
+            f"LAMMPS failed in {workdir}: {head}\n--- end of log ---\n{tail}\n{proc.stderr[-2000:]}"
+        )
     return text
-
-
-_FLOAT = r"([-+0-9.eEinfINFnaN]+)"
-
-
-def parse_result(log: str) -> dict:
-    """Energies printed by the deck's LMPBUNDLE_RESULT line (the last one)."""
-    found = re.findall(rf"^LMPBUNDLE_RESULT E_total={_FLOAT} E_bend={_FLOAT} E_coh={_FLOAT}", log, re.M)
-    if not found:
-        raise LammpsError("LAMMPS log has no LMPBUNDLE_RESULT line")
-    e_total, e_bend, e_coh = (float(v) for v in found[-1])
-    return {"E_total": e_total, "E_bend": e_bend, "E_coh": e_coh}
-
-
-def parse_minimization(log: str) -> dict:
-    """Stop criterion, force norms of the last ``Minimization stats`` block; initial energy of
-    the first; iterations and evaluations summed over all stages (main + polish)."""
-    blocks = log.split("Minimization stats:")[1:]
-    if not blocks:
-        raise LammpsError("LAMMPS log has no 'Minimization stats' block")
-    crits, iters, evals = [], 0, 0
-    for b in blocks:
-        crits.append(re.search(r"Stopping criterion = (.+)", b).group(1).strip())
-        it = re.search(r"Iterations, force evaluations = (\d+) (\d+)", b)
-        iters += int(it.group(1))
-        evals += int(it.group(2))
-    e = re.search(rf"Energy initial, next-to-last, final =\s*\n\s*{_FLOAT}\s+{_FLOAT}\s+{_FLOAT}", blocks[0])
-    fn = re.search(rf"Force two-norm initial, final = {_FLOAT} {_FLOAT}", blocks[-1])
-    fm = re.search(rf"Force max component initial, final = {_FLOAT} {_FLOAT}", blocks[-1])
-    return {"stop_criterion": crits[-1], "converged": crits[-1] in CONVERGED_CRITERIA,
-            "stage_criteria": "; ".join(crits),
-            "E_initial": float(e.group(1)), "fnorm": float(fn.group(2)), "fmax": float(fm.group(2)),
-            "iterations": iters, "evaluations": evals}
 
 
 def read_forces(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -174,7 +151,8 @@ def read_forces(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return arr[:, 0].astype(np.int64), arr[:, 4:7]
 
 
-def _prepare(bundle: Bundle, workdir: Path) -> tuple[Path, Path]:
+def prepare(bundle: Bundle, workdir: Path) -> tuple[Path, Path]:
+    """``workdir`` created and ``bundle`` written to it as ``input.data`` and its topology."""
     workdir.mkdir(parents=True, exist_ok=True)
     return write_bundle(bundle, workdir / "input.data")
 
@@ -182,49 +160,19 @@ def _prepare(bundle: Bundle, workdir: Path) -> tuple[Path, Path]:
 def lammps_energy(bundle: Bundle, model: Model, workdir: Path, np_ranks: int = 1) -> dict:
     """E_bend, E_coh, E_total and forces (N_f, N_v, 3) of ``bundle`` from LAMMPS (``run 0``)."""
     workdir = Path(workdir)
-    data, topo = _prepare(bundle, workdir)
-    deck = render_deck(data_file=data.name, topology_file=topo.name, model=model,
-                       comm_cutoff=communication_cutoff(bundle), mode="energy",
-                       forces_file="forces.dump", title="energy evaluation")
+    data, topo = prepare(bundle, workdir)
+    deck = render_deck(
+        data_file=data.name,
+        topology_file=topo.name,
+        model=model,
+        comm_cutoff=communication_cutoff(bundle),
+        mode="energy",
+        forces_file="forces.dump",
+        title="energy evaluation",
+    )
     (workdir / "energy.in").write_text(deck)
     log = run_deck(workdir / "energy.in", workdir, np_ranks)
     out = parse_result(log)
     ids, f = read_forces(workdir / "forces.dump")
     out["forces"] = f[np.argsort(ids)].reshape(bundle.n_filaments, bundle.n_layers, 3)
     return out
-
-
-def lammps_minimize(bundle: Bundle, model: Model, workdir: Path, minimizer: Minimizer | None = None,
-                    np_ranks: int = 1, output_data: str = "minimum.data",
-                    dump_file: str | None = None, title: str = "lmpbundle minimum") -> MinimizationRecord:
-    """Minimise ``bundle`` with LAMMPS; writes the minimum as ``output_data`` and its topology in
-    workdir (:func:`lmpbundle.lammps_io.write_bundle`: ``title``, the bundle's records, the box
-    margin).
-    Style ``lbfgs`` (the default): lmpbundle's L-BFGS on an in-process LAMMPS, one rank
-    (``minimize.in``/``minimize.log`` are then the session's deck and the minimisation's log);
-    any other: a deck with ``minimize`` run by ``lmp``, whose ``dump_file`` holds every iteration."""
-    workdir = Path(workdir)
-    minimizer = minimizer or Minimizer()
-    data, topo = _prepare(bundle, workdir)
-    if minimizer.in_process:
-        require(np_ranks == 1, "np", np_ranks, "1 with min style lbfgs (LAMMPS in this process)")
-        require(dump_file is None, "dump_file", dump_file, "none with min style lbfgs (a LAMMPS min-style feature)")
-        from .precondition import BundlePreconditioner
-        from .session import LammpsSession, minimize_step
-
-        with LammpsSession(bundle, model, workdir, name="minimize", data_file=data, topology_file=topo) as s:
-            rec, xy = minimize_step(s, bundle.xy, minimizer, BundlePreconditioner.for_bundle(bundle, model),
-                                    workdir / "minimize.log")
-    else:
-        require(dump_file is None or minimizer.style in LAMMPS_MIN_STYLES, "dump_file", dump_file,
-                f"none with min style {minimizer.style} (a LAMMPS min-style feature)")
-        deck = render_deck(data_file=data.name, topology_file=topo.name, model=model,
-                           comm_cutoff=communication_cutoff(bundle), mode="minimize",
-                           minimizer=minimizer, output_data=output_data, dump_file=dump_file,
-                           title="minimisation")
-        (workdir / "minimize.in").write_text(deck)
-        log = run_deck(workdir / "minimize.in", workdir, np_ranks)
-        rec = {**parse_result(log), **parse_minimization(log)}
-        xy = read_data(workdir / output_data).positions[:, :2]      # write_data: 17 digits
-    write_bundle(bundle.with_xy(xy), workdir / output_data, title=title)
-    return MinimizationRecord(**rec)

@@ -23,7 +23,7 @@ from scipy.spatial import cKDTree
 from .analysis import angle_deficit_curvature, contact_lengths
 from .crosssection import boundary_mask
 
-CONTACT_MAX = 1.45   # Delta0: relaxed neighbours touch at ~1, next-nearest filaments sit at ~sqrt(3)
+CONTACT_MAX = 1.45  # Delta0: relaxed neighbours touch at ~1, next-nearest filaments sit at ~sqrt(3)
 
 
 @dataclass(frozen=True)
@@ -53,8 +53,9 @@ def closed_triangles(edges: np.ndarray, n: int) -> np.ndarray:
     return np.array(faces, int).reshape(-1, 3)
 
 
-def contact_mesh(points: np.ndarray, tangents3d: np.ndarray,
-                 pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def contact_mesh(
+    points: np.ndarray, tangents3d: np.ndarray, pairs: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The contact mesh of a layer (``points`` (N, 2), unit ``tangents3d`` (N, 3)): the triangles
     (F, 3) the neighbour ``pairs`` (P, 2) close, the pairs as ``edges`` (P, 2) with their
     closest-contact lengths (Delta0) and the ``boundary`` mask (sites on an edge of fewer than two
@@ -93,6 +94,7 @@ def _stretch_jacobian(x: np.ndarray, edges: np.ndarray, d: np.ndarray) -> csr_ma
 def mesh_curvature(vertices: np.ndarray, faces: np.ndarray, boundary: np.ndarray) -> np.ndarray:
     """Angle-deficit Gaussian curvature K = 3 (2 pi - sum psi) / A of a 3D triangle mesh."""
     i, j, k = faces.T
+
     def side(p, q):
         return np.linalg.norm(vertices[p] - vertices[q], axis=1)
 
@@ -100,8 +102,14 @@ def mesh_curvature(vertices: np.ndarray, faces: np.ndarray, boundary: np.ndarray
     return K
 
 
-def equivalent_surface(points: np.ndarray, tangents3d: np.ndarray, pairs: np.ndarray, cone_height: float = 0.25,
-                       xtol: float = 1e-12, max_nfev: int = 500) -> Surface:
+def equivalent_surface(
+    points: np.ndarray,
+    tangents3d: np.ndarray,
+    pairs: np.ndarray,
+    cone_height: float = 0.25,
+    xtol: float = 1e-12,
+    max_nfev: int = 500,
+) -> Surface:
     """Relax the layer's contact mesh (``points`` (N, 2), unit ``tangents3d`` (N, 3), neighbour
     ``pairs`` (P, 2), 0-based) from a cone of height ``cone_height`` times the layer's radius."""
     faces, edges, d, boundary = contact_mesh(points, tangents3d, pairs)
@@ -109,8 +117,18 @@ def equivalent_surface(points: np.ndarray, tangents3d: np.ndarray, pairs: np.nda
     r = np.linalg.norm(rel, axis=1)
     x0 = np.column_stack([rel, cone_height * (r.max() - r)])
     n = len(points)
-    res = least_squares(_stretch, x0.ravel(), jac=_stretch_jacobian, args=(edges, d), method="trf",
-                        tr_solver="lsmr", xtol=xtol, ftol=xtol, gtol=xtol, max_nfev=max_nfev)
+    res = least_squares(
+        _stretch,
+        x0.ravel(),
+        jac=_stretch_jacobian,
+        args=(edges, d),
+        method="trf",
+        tr_solver="lsmr",
+        xtol=xtol,
+        ftol=xtol,
+        gtol=xtol,
+        max_nfev=max_nfev,
+    )
     X = res.x.reshape(n, 3)
     X -= X.mean(axis=0)
     length = np.linalg.norm(X[edges[:, 1]] - X[edges[:, 0]], axis=1)
@@ -125,5 +143,8 @@ def write_mesh(surface: Surface, path: str | Path) -> Path:
 
     path = Path(path)
     point_data = {"K_eff": np.nan_to_num(surface.K, nan=0.0)} if path.suffix == ".ply" else {}
-    meshio.write(path, meshio.Mesh(surface.vertices, [("triangle", surface.faces.astype(np.int32))], point_data=point_data))
+    meshio.write(
+        path,
+        meshio.Mesh(surface.vertices, [("triangle", surface.faces.astype(np.int32))], point_data=point_data),
+    )
     return path

@@ -20,13 +20,14 @@ Run directory ``<dir>/``::
                             step_KKKK.{log,dump,data,topology,done}   one per minimum
                             step_KKKK.json           its record (lbfgs and rigid)
 
-A step is complete when its ``.done`` marker exists; LAMMPS (or the session) writes the marker
-after the step's log is closed and its dump, data file (and record) are written
-(``templates/sweep.in.j2``, :func:`lmpbundle.session.run_sweep_job`).
+A step is complete when its ``.done`` marker exists; the back-end writes the marker after the
+step's log is closed and its dump, data file and record are written (the step contract of
+:class:`lmpbundle.backends.Backend`; the files and the record: :mod:`lmpbundle.record`).
 
 The driver (the Dask client) submits every unfinished task to the cluster of ``[cluster]``
 (:mod:`lmpbundle.cluster`); a worker runs it (:func:`run_task`) from the last complete step it
-finds on disk, with the task's child process in the task directory. Only the driver writes
+finds on disk, with the task's back-end (:func:`lmpbundle.backends.backend_for`: which one, the
+driver does not know) and its child process in the task directory. Only the driver writes
 ``results.h5``: it appends complete steps as they appear. A worker lost mid-task costs the
 step in progress: Dask runs the task again and it resumes after the last complete step.
 SIGINT or SIGTERM to the driver cancels the queued tasks and ends the running ones' child
@@ -43,7 +44,6 @@ import fcntl
 import json
 import logging
 import os
-import re
 import shutil
 import signal
 import socket
@@ -52,7 +52,7 @@ import threading
 import time
 import uuid
 from contextlib import ExitStack, contextmanager
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from datetime import datetime
 from importlib import metadata
 from pathlib import Path
@@ -73,17 +73,17 @@ from rich.table import Table
 
 from . import __version__, cluster, storage
 from .analysis import mean_tilt
+from .backends import backend_for
 from .config import RunConfig, Task
-from .decks import SweepStep, communication_cutoff, render_sweep_deck
 from .errors import InputError, require
-from .lammps_io import format_dump_frame, read_dump_positions, write_bundle
-from .model import Model
-from .protocols import bending_values, initial_bundle, minimize_rigid_checked
+from .lammps_io import read_dump_positions, write_bundle
+from .protocols import initial_bundle
+from .record import StepFiles, StepRecord, complete_steps
 from .resources import available_cores
-from .runner import LammpsError, Stopped, parse_minimization, parse_result, run_child, run_deck
+from .runner import Stopped
 
-POLL_S = 0.25          # the driver looks for new steps and finished tasks this often
-WIDE = 200             # console columns when stderr is not a terminal (no table cut at 80)
+POLL_S = 0.25  # the driver looks for new steps and finished tasks this often
+WIDE = 200  # console columns when stderr is not a terminal (no table cut at 80)
 
 
 def versions() -> dict:
@@ -111,23 +111,11 @@ class TaskState:
     directory: Path
     n_total: int
     n_stored: int = 0
-    status: str = "pending"          # pending, queued, running, done, failed, stopped
+    status: str = "pending"  # pending, queued, running, done, failed, stopped
     error: str = ""
-    attempt: dict = field(default_factory=dict)     # worker.json of the running attempt
+    attempt: dict = field(default_factory=dict)  # worker.json of the running attempt
     last: dict = field(default_factory=dict)
     non_converged: list = field(default_factory=list)
-
-
-def _step_name(k: int) -> str:
-    return f"step_{k:04d}"
-
-
-def complete_steps(d: Path, n_total: int) -> int:
-    """How many steps of the task directory ``d`` are complete in a row from step 0."""
-    k = 0
-    while k < n_total and (d / f"{_step_name(k)}.done").exists():
-        k += 1
-    return k
 
 
 def _write_json(path: Path, obj: dict) -> None:
@@ -147,7 +135,7 @@ class RunDirectory:
     """The files of one run; holds an exclusive lock on ``.lock`` while open (``config`` None: a
     reader, such as the analysis of a finished run, that only needs the lock)."""
 
-    LOCK_WAIT_S = 1.0       # a status probe holds the lock for a moment (:func:`in_use`)
+    LOCK_WAIT_S = 1.0  # a status probe holds the lock for a moment (:func:`in_use`)
 
     def __init__(self, root: Path, config: RunConfig | None):
         self.root = Path(root)
@@ -169,9 +157,11 @@ class RunDirectory:
             except BlockingIOError:
                 if time.monotonic() > deadline:
                     self._lock.close()
-                    raise InputError(f"run directory {self.root} is in use by another lmpbundle process "
-                                     f"(see lmpbundle status {self.root}); allowed: a directory no other "
-                                     "lmpbundle process uses") from None
+                    raise InputError(
+                        f"run directory {self.root} is in use by another lmpbundle process "
+                        f"(see lmpbundle status {self.root}); allowed: a directory no other "
+                        "lmpbundle process uses"
+                    ) from None
                 time.sleep(0.05)
 
     def __exit__(self, *exc):
@@ -205,7 +195,7 @@ def _comparable(resolved: dict) -> dict:
     d["resources"].pop("parallel_runs", None)
     d.pop("cluster", None)
     for key, default in (("pattern", "twist"), ("counter_amplitude", 0.0), ("restarts", 0)):
-        d["protocol"].setdefault(key, default)        # runs made before these keys existed
+        d["protocol"].setdefault(key, default)  # runs made before these keys existed
     return d
 
 
@@ -213,11 +203,18 @@ def _refuse_foreign(root: Path) -> None:
     """InputError unless ``root`` is absent, empty or an lmpbundle run directory (nothing is
     ever written into or deleted from another directory)."""
     if root.exists() and not root.is_dir():
-        raise InputError(f"output directory {root} is a file; allowed: a new directory or an lmpbundle run directory")
-    if root.exists() and not (root / "config.resolved.json").exists() and any(
-            p.name != ".lock" for p in root.iterdir()):
-        raise InputError(f"output directory {root} exists and is not an lmpbundle run directory; "
-                         "allowed: a new directory or a run of the same configuration")
+        raise InputError(
+            f"output directory {root} is a file; allowed: a new directory or an lmpbundle run directory"
+        )
+    if (
+        root.exists()
+        and not (root / "config.resolved.json").exists()
+        and any(p.name != ".lock" for p in root.iterdir())
+    ):
+        raise InputError(
+            f"output directory {root} exists and is not an lmpbundle run directory; "
+            "allowed: a new directory or a run of the same configuration"
+        )
 
 
 def check_existing(root: Path, config: RunConfig) -> bool:
@@ -228,17 +225,29 @@ def check_existing(root: Path, config: RunConfig) -> bool:
         return False
     old = json.loads(resolved.read_text())
     if _comparable(old) != _comparable(config.resolved()):
-        raise InputError(f"run directory {root} holds a run of a different configuration; "
-                         "allowed: the same configuration (to resume), --force to start over, or another name")
+        raise InputError(
+            f"run directory {root} holds a run of a different configuration; "
+            "allowed: the same configuration (to resume), --force to start over, or another name"
+        )
     return True
 
 
 def _task_attrs(config: RunConfig, task: Task, bundle) -> dict:
-    return {"R": task.R, "length_ratio": task.length_ratio, "l0": task.l0, "r_d": task.r_d,
-            "seed": task.seed, "amplitude": config.protocol.amplitude, "eps": config.model.eps,
-            "bending": config.model.bending, "protocol": config.protocol.kind,
-            "defects": json.dumps(config.bundle.defects), "n_filaments": bundle.n_filaments,
-            "n_layers": bundle.n_layers, "n_steps_planned": len(config.protocol.gamma.values)}
+    return {
+        "R": task.R,
+        "length_ratio": task.length_ratio,
+        "l0": task.l0,
+        "r_d": task.r_d,
+        "seed": task.seed,
+        "amplitude": config.protocol.amplitude,
+        "eps": config.model.eps,
+        "bending": config.model.bending,
+        "protocol": config.protocol.kind,
+        "defects": json.dumps(config.bundle.defects),
+        "n_filaments": bundle.n_filaments,
+        "n_layers": bundle.n_layers,
+        "n_steps_planned": len(config.protocol.gamma.values),
+    }
 
 
 def _initialise(run: RunDirectory) -> list[TaskState]:
@@ -251,8 +260,16 @@ def _initialise(run: RunDirectory) -> list[TaskState]:
     rebuild = not storage.is_readable(run.results)
     if rebuild:
         tmp = run.results.with_suffix(".h5.tmp")
-        storage.create(tmp, {"run_name": cfg.name, "protocol": cfg.protocol.kind, "config_toml": cfg.source_text,
-                             "config_resolved": json.dumps(cfg.resolved()), "versions": json.dumps(versions())})
+        storage.create(
+            tmp,
+            {
+                "run_name": cfg.name,
+                "protocol": cfg.protocol.kind,
+                "config_toml": cfg.source_text,
+                "config_resolved": json.dumps(cfg.resolved()),
+                "versions": json.dumps(versions()),
+            },
+        )
         storage.install(tmp, run.results)
     states = []
     for task in cfg.tasks():
@@ -272,39 +289,32 @@ def _initialise(run: RunDirectory) -> list[TaskState]:
 
 # ---- reading one complete step ---------------------------------------------------------------
 
-def _read_step(state: TaskState, k: int, eps: float) -> tuple[dict, np.ndarray] | None:
+
+def _read_step(state: TaskState, k: int) -> tuple[StepRecord, np.ndarray] | None:
     """The record and positions (N, 3) of step k if its done marker exists, else None."""
-    d = state.directory
-    name = _step_name(k)
-    if not (d / f"{name}.done").exists():
+    files = StepFiles(state.directory, k)
+    if not files.complete():
         return None
-    _, pos = read_dump_positions(d / f"{name}.dump")
-    rec_json = d / f"{name}.json"
-    if rec_json.exists():                                  # rigid protocol (scipy), lmpbundle L-BFGS
-        rec = json.loads(rec_json.read_text())
-    else:                                                  # LAMMPS step log
-        log = (d / f"{name}.log").read_text()
-        rec = {**parse_result(log), **parse_minimization(log)}
-        head = re.search(r"^LMPBUNDLE_STEP index=(\d+) gamma=(\S+) B=(\S+)$", log, re.M)
-        if head is None or int(head.group(1)) != k:
-            raise LammpsError(f"{d / name}.log does not record step {k}")
-        rec["gamma"], rec["B"] = float(head.group(2)), float(head.group(3))
-    rec["eps"] = eps
-    return rec, pos
+    _, pos = read_dump_positions(files.dump)
+    return StepRecord.read(files), pos
 
 
 def _wall_time(d: Path, k: int) -> float | None:
     """Seconds step k took: from the previous step's marker or the attempt's start
     (``worker.json``), whichever is later but not after step k's marker."""
+
     def mtime(p: Path):
         try:
             return p.stat().st_mtime
         except FileNotFoundError:
             return None
 
-    end = mtime(d / f"{_step_name(k)}.done")
-    starts = [t for t in (mtime(d / f"{_step_name(k - 1)}.done") if k else None, mtime(d / "worker.json"))
-              if t is not None and end is not None and t <= end]
+    end = mtime(StepFiles(d, k).done)
+    starts = [
+        t
+        for t in (mtime(StepFiles(d, k - 1).done) if k else None, mtime(d / "worker.json"))
+        if t is not None and end is not None and t <= end
+    ]
     return end - max(starts) if starts else None
 
 
@@ -324,7 +334,7 @@ def _ingest(run: RunDirectory, state: TaskState, log: logging.Logger) -> int:
     added = 0
     while state.n_stored < state.n_total:
         k = state.n_stored
-        got = _read_step(state, k, cfg.model.eps)
+        got = _read_step(state, k)
         if got is None:
             break
         rec, pos = got
@@ -332,26 +342,43 @@ def _ingest(run: RunDirectory, state: TaskState, log: logging.Logger) -> int:
             with open(state.directory / "initial.topology") as fh:
                 shape = tuple(int(v) for v in next(ln for ln in fh if not ln.startswith("#")).split())
         xy = pos[:, :2].reshape(shape[0], shape[1], 2)
-        rec["mean_tilt"] = mean_tilt(xy, state.task.l0)
+        rec = rec.with_(eps=cfg.model.eps, mean_tilt=mean_tilt(xy, state.task.l0))
         storage.append_step(run.results, state.task.name, k, rec, xy)
-        topo = state.directory / f"{_step_name(k)}.topology"
+        topo = StepFiles(state.directory, k).topology
         if not topo.exists():
             shutil.copyfile(state.directory / "initial.topology", topo)
         state.n_stored += 1
-        state.last = rec
+        state.last = rec.stored()
         wall = _wall_time(state.directory, k)
-        log.info("task %s step %d (%d/%d): gamma=%.6g E_total=%.10g E_coh=%.10g evaluations=%d stop=%r wall=%s",
-                 state.task.name, k, k + 1, state.n_total, rec["gamma"], rec["E_total"], rec["E_coh"],
-                 rec["evaluations"], rec["stop_criterion"], "-" if wall is None else f"{wall:.1f}s")
-        if not rec["converged"]:
+        log.info(
+            "task %s step %d (%d/%d): gamma=%.6g E_total=%.10g E_coh=%.10g evaluations=%d stop=%r wall=%s",
+            state.task.name,
+            k,
+            k + 1,
+            state.n_total,
+            rec.gamma,
+            rec.E_total,
+            rec.E_coh,
+            rec.evaluations,
+            rec.stop_criterion,
+            "-" if wall is None else f"{wall:.1f}s",
+        )
+        if not rec.converged:
             state.non_converged.append(k)
-            log.warning("task %s step %d (gamma=%.6g) not converged: %s (fnorm=%.3g)", state.task.name, k,
-                        rec["gamma"], rec["stop_criterion"], rec["fnorm"])
+            log.warning(
+                "task %s step %d (gamma=%.6g) not converged: %s (fnorm=%.3g)",
+                state.task.name,
+                k,
+                rec.gamma,
+                rec.stop_criterion,
+                rec.fnorm,
+            )
         added += 1
     return added
 
 
 # ---- on a worker ----------------------------------------------------------------------------
+
 
 def _stop_name(run_id: str) -> str:
     return f"lmpbundle-stop-{run_id}"
@@ -360,114 +387,37 @@ def _stop_name(run_id: str) -> str:
 def run_task(root: str, config: RunConfig, task: Task, run_id: str) -> None:
     """On a Dask worker: the remaining steps of one task, from the last complete step in its
     directory, so a task run again after its worker died goes on where it stopped (the step in
-    progress is computed again, nothing before it). Records the worker in ``worker.json``.
-    Does nothing once the run's stop event is set; ends its child process when it is set."""
+    progress is computed again, nothing before it: its files are deleted first). Records the
+    worker in ``worker.json``. Does nothing once the run's stop event is set; ends its child
+    process when it is set. The task's back-end (:func:`lmpbundle.backends.backend_for`)
+    computes the steps."""
     stop = Event(_stop_name(run_id))
     if stop.is_set():
         return
     d = Path(root) / "tasks" / task.name
     if not (d / "initial.data").exists():
-        raise InputError(f"task directory {d} is not visible on worker host {socket.gethostname()}; allowed: a "
-                         "run directory on a filesystem every worker sees")
+        raise InputError(
+            f"task directory {d} is not visible on worker host {socket.gethostname()}; allowed: a "
+            "run directory on a filesystem every worker sees"
+        )
     n_total = len(config.protocol.gamma.values)
     start = complete_steps(d, n_total)
     if start == n_total:
         return
-    _write_json(d / "worker.json", {"run": run_id, "host": socket.gethostname(), "pid": os.getpid(),
-                                    "start_step": start})
+    _write_json(
+        d / "worker.json",
+        {"run": run_id, "host": socket.gethostname(), "pid": os.getpid(), "start_step": start},
+    )
+    for k in range(start, n_total):  # stale files of an interrupted step
+        StepFiles(d, k).remove()
     try:
-        if config.protocol.kind == "rigid":
-            _run_rigid(config, task, d)
-        else:
-            _run_sweep(config, task, d, start, stop.is_set)
+        backend_for(config).run_task(task, d, start, stop.is_set)
     except Stopped:
         return
 
 
-def _run_sweep(cfg: RunConfig, task: Task, d: Path, start: int, stop) -> None:
-    """Steps ``start`` .. of one continuation path in one child process (LAMMPS, or the
-    lmpbundle L-BFGS session); ``stop()`` True ends it (:func:`lmpbundle.runner.run_child`)."""
-    gammas = cfg.protocol.gamma.values
-    Bs = bending_values(cfg, task)
-    seed = initial_bundle(cfg, task)
-    if start == 0:
-        data = "initial.data"
-    else:                                       # resume from the stored minimum, all digits
-        _, pos = read_dump_positions(d / f"{_step_name(start - 1)}.dump")
-        data = f"restart_{start:04d}.data"
-        write_bundle(seed.with_xy(pos[:, :2]), d / data, title=f"lmpbundle {cfg.name} {task.name} restart")
-    for k in range(start, len(gammas)):        # stale files of an interrupted step
-        for suffix in (".log", ".dump", ".data", ".json", ".done"):
-            (d / f"{_step_name(k)}{suffix}").unlink(missing_ok=True)
-    steps = [SweepStep(k, gammas[k], float(Bs[k]), f"{_step_name(k)}.log", f"{_step_name(k)}.dump",
-                       f"{_step_name(k)}.data", f"{_step_name(k)}.done") for k in range(start, len(gammas))]
-    if cfg.minimizer.in_process:
-        _run_session_job(cfg, task, d, start, data, steps, stop)
-        return
-    model = Model(B=float(Bs[start]), eps=cfg.model.eps, l0=task.l0, bending=cfg.model.bending)
-    main_log = f"log_{start:04d}.lammps"
-    deck = render_sweep_deck(data_file=data, topology_file="initial.topology", model=model,
-                             comm_cutoff=communication_cutoff(seed), steps=steps, minimizer=cfg.minimizer,
-                             main_log=main_log, title=f"{cfg.name} {task.name} from step {start}")
-    deck_path = d / f"deck_{start:04d}.in"
-    deck_path.write_text(deck)
-    try:
-        run_deck(deck_path, d, cfg.resources.ranks_per_run, log_name=main_log, stop=stop)
-    except LammpsError as exc:
-        logs = sorted(d.glob("step_*.log"))
-        tail = "\n".join(logs[-1].read_text().strip().splitlines()[-15:]) if logs else ""
-        raise LammpsError(f"{exc}\n--- end of {logs[-1].name if logs else 'step log'} ---\n{tail}") from None
-
-
-def _run_session_job(cfg: RunConfig, task: Task, d: Path, start: int, data: str, steps: list[SweepStep],
-                     stop) -> None:
-    """The steps of a task with lmpbundle's L-BFGS: ``job_KKKK.json`` (the inputs) run by a child
-    Python process (:func:`lmpbundle.session.run_sweep_job`), which writes ``session_KKKK.in``
-    (its LAMMPS deck), ``session_KKKK.log`` and per step the files of the module docstring plus
-    ``step_KKKK.json`` (the minimiser's record)."""
-    job = {"name": f"session_{start:04d}", "data_file": data, "topology_file": "initial.topology",
-           "eps": cfg.model.eps, "l0": task.l0, "bending": cfg.model.bending, "minimizer": asdict(cfg.minimizer),
-           "steps": [{**asdict(s), "record": f"{_step_name(s.index)}.json"} for s in steps]}
-    job_path = d / f"job_{start:04d}.json"
-    job_path.write_text(json.dumps(job, indent=1) + "\n")
-    proc = run_child([sys.executable, "-m", "lmpbundle.session", job_path.name], d, stop)
-    if proc.returncode != 0:
-        log = d / f"{job['name']}.log"
-        tail = "\n".join(log.read_text().strip().splitlines()[-15:]) if log.exists() else ""
-        raise LammpsError(f"lmpbundle L-BFGS in {d} failed (exit code {proc.returncode}):\n"
-                          f"{proc.stderr.strip()[-3000:]}\n--- end of {log.name} ---\n{tail}")
-
-
-def _run_rigid(cfg: RunConfig, task: Task, d: Path) -> None:
-    """One rigid-filament minimisation (scipy over straight lines on the plugin's cohesion, an
-    in-process LAMMPS with B = 0: ``rigid.{in,log}``); writes the step files."""
-    from .session import LammpsSession
-
-    seed, p = initial_bundle(cfg, task), cfg.protocol
-    model = Model(B=0.0, eps=cfg.model.eps, l0=task.l0, bending=cfg.model.bending)
-    with LammpsSession(seed, model, d, name="rigid", data_file=d / "initial.data",
-                       topology_file=d / "initial.topology") as session:
-        session.reset()
-
-        def cohesion(xy):
-            e, g = session.energy_gradient(np.ascontiguousarray(xy).ravel())
-            return e, g.reshape(xy.shape)
-
-        res, checks = minimize_rigid_checked(seed, task.R, cohesion, cfg.minimizer, p.restarts,
-                                             p.amplitude, p.counter_amplitude, seed=task.seed)
-    name = _step_name(0)
-    out = seed.with_xy(res.xy)
-    write_bundle(out, d / f"{name}.data", title=f"lmpbundle {cfg.name} {task.name} rigid minimum")
-    (d / f"{name}.dump").write_text(format_dump_frame(out))
-    rec = {"gamma": 0.0, "B": float("inf"), "E_bend": 0.0, "E_coh": res.E_coh, "E_total": res.E_coh,
-           "E_initial": res.E_initial, "stop_criterion": res.stop_criterion, "stage_criteria": res.stop_criterion,
-           "converged": res.converged, "fnorm": res.fnorm, "fmax": res.fmax, "iterations": res.iterations,
-           "evaluations": res.evaluations, "checks": checks}
-    (d / f"{name}.json").write_text(json.dumps(rec, indent=1) + "\n")
-    (d / f"{name}.done").write_text("0\n")
-
-
 # ---- driver ------------------------------------------------------------------------------
+
 
 class _Display:
     """On stderr: rich progress bars (overall and per running task) on a terminal, plain log
@@ -475,18 +425,30 @@ class _Display:
 
     def __init__(self, console: Console, states: list[TaskState]):
         self.console = console
-        self.progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                                 TextColumn("{task.fields[status]}"), TimeElapsedColumn(),
-                                 TextColumn("left"), TimeRemainingColumn(), console=console,
-                                 disable=not console.is_terminal)
+        self.progress = Progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("{task.fields[status]}"),
+            TimeElapsedColumn(),
+            TextColumn("left"),
+            TimeRemainingColumn(),
+            console=console,
+            disable=not console.is_terminal,
+        )
         total = sum(s.n_total for s in states)
-        self.overall = self.progress.add_task("all steps", total=total, completed=sum(s.n_stored for s in states),
-                                              status="")
+        self.overall = self.progress.add_task(
+            "all steps", total=total, completed=sum(s.n_stored for s in states), status=""
+        )
         self.rows = {}
         for s in states:
-            self.rows[s.task.name] = self.progress.add_task(f"  {s.task.name}", total=s.n_total,
-                                                            completed=s.n_stored, status=self._status(s),
-                                                            visible=False)
+            self.rows[s.task.name] = self.progress.add_task(
+                f"  {s.task.name}",
+                total=s.n_total,
+                completed=s.n_stored,
+                status=self._status(s),
+                visible=False,
+            )
 
     @staticmethod
     def _status(s: TaskState) -> str:
@@ -500,23 +462,40 @@ class _Display:
 
     def update(self, states: list[TaskState]) -> None:
         for s in states:
-            self.progress.update(self.rows[s.task.name], completed=s.n_stored, status=self._status(s),
-                                 visible=s.status == "running")
+            self.progress.update(
+                self.rows[s.task.name],
+                completed=s.n_stored,
+                status=self._status(s),
+                visible=s.status == "running",
+            )
         self.progress.update(self.overall, completed=sum(s.n_stored for s in states))
 
     def table(self, states: list[TaskState]) -> Table:
         t = Table(title="lmpbundle run summary")
-        for col in ("task", "steps", "last gamma", "E_total", "E_coh", "<theta> (deg)", "not converged", "status"):
+        for col in (
+            "task",
+            "steps",
+            "last gamma",
+            "E_total",
+            "E_coh",
+            "<theta> (deg)",
+            "not converged",
+            "status",
+        ):
             t.add_column(col)
         for s in states:
             L = s.last
             nc = _steps_text(s.non_converged)
-            t.add_row(s.task.name, f"{s.n_stored}/{s.n_total}",
-                      f"{L['gamma']:.4g}" if L else "-", f"{L['E_total']:.8g}" if L else "-",
-                      f"{L['E_coh']:.8g}" if L else "-",
-                      f"{np.degrees(L['mean_tilt']):.3f}" if L else "-",
-                      f"[yellow]{nc}" if s.non_converged else nc,
-                      "[red]failed" if s.status == "failed" else s.status)
+            t.add_row(
+                s.task.name,
+                f"{s.n_stored}/{s.n_total}",
+                f"{L['gamma']:.4g}" if L else "-",
+                f"{L['E_total']:.8g}" if L else "-",
+                f"{L['E_coh']:.8g}" if L else "-",
+                f"{np.degrees(L['mean_tilt']):.3f}" if L else "-",
+                f"[yellow]{nc}" if s.non_converged else nc,
+                "[red]failed" if s.status == "failed" else s.status,
+            )
         return t
 
 
@@ -585,21 +564,38 @@ class _Status:
 
     def __init__(self, path: Path, run_id: str, where: str, dashboard: str | None):
         self.path = path
-        self.head = {"run_id": run_id, "pid": os.getpid(), "host": socket.gethostname(),
-                     "started": datetime.now().isoformat(timespec="seconds"), "cluster": where,
-                     "dashboard": dashboard}
+        self.head = {
+            "run_id": run_id,
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+            "started": datetime.now().isoformat(timespec="seconds"),
+            "cluster": where,
+            "dashboard": dashboard,
+        }
         self._last = None
 
     def write(self, states: list[TaskState], state: str) -> None:
-        body = {**self.head, "state": state,
-                "tasks": {s.task.name: {"state": s.status, "error": s.error} for s in states}}
+        body = {
+            **self.head,
+            "state": state,
+            "tasks": {s.task.name: {"state": s.status, "error": s.error} for s in states},
+        }
         if body != self._last:
             _write_json(self.path, body)
             self._last = body
 
 
-def _follow(run: RunDirectory, pending: list[TaskState], futures: dict, run_id: str, display: _Display,
-            states: list[TaskState], status: _Status, stop: _StopSignals, log: logging.Logger) -> None:
+def _follow(
+    run: RunDirectory,
+    pending: list[TaskState],
+    futures: dict,
+    run_id: str,
+    display: _Display,
+    states: list[TaskState],
+    status: _Status,
+    stop: _StopSignals,
+    log: logging.Logger,
+) -> None:
     """Ingest steps and note started and finished tasks until all are finished or a stop signal."""
     while not stop.stopped():
         for s in pending:
@@ -607,11 +603,20 @@ def _follow(run: RunDirectory, pending: list[TaskState], futures: dict, run_id: 
                 w = _read_json(s.directory / "worker.json")
                 if w.get("run") == run_id and w != s.attempt:
                     if s.attempt:
-                        log.warning("task %s: worker %s pid %s was lost; Dask runs the task again", s.task.name,
-                                    s.attempt["host"], s.attempt["pid"])
+                        log.warning(
+                            "task %s: worker %s pid %s was lost; Dask runs the task again",
+                            s.task.name,
+                            s.attempt["host"],
+                            s.attempt["pid"],
+                        )
                     s.status, s.attempt = "running", w
-                    log.info("task %s running on %s (pid %s) from step %d", s.task.name, w["host"], w["pid"],
-                             w["start_step"])
+                    log.info(
+                        "task %s running on %s (pid %s) from step %d",
+                        s.task.name,
+                        w["host"],
+                        w["pid"],
+                        w["start_step"],
+                    )
             _ingest(run, s, log)
             f = futures[s.task.name]
             if f.done() and s.status in ("queued", "running"):
@@ -624,7 +629,9 @@ def _follow(run: RunDirectory, pending: list[TaskState], futures: dict, run_id: 
                 else:
                     s.status = "done"
                 if s.status == "failed":
-                    log.error("task %s failed after %d of %d steps: %s", s.task.name, s.n_stored, s.n_total, s.error)
+                    log.error(
+                        "task %s failed after %d of %d steps: %s", s.task.name, s.n_stored, s.n_total, s.error
+                    )
                 else:
                     log.info("task %s done: %d steps", s.task.name, s.n_total)
         display.update(states)
@@ -652,8 +659,12 @@ def execute(config: RunConfig, root: str | Path, force: bool = False, quiet: boo
     res, spec = config.resources, config.cluster
     if spec.kind == "local":
         cores = available_cores()
-        require(res.ranks_per_run * res.parallel_runs <= cores, "resources.ranks_per_run * resources.parallel_runs",
-                res.ranks_per_run * res.parallel_runs, f"<= {cores} (cores available to this process)")
+        require(
+            res.ranks_per_run * res.parallel_runs <= cores,
+            "resources.ranks_per_run * resources.parallel_runs",
+            res.ranks_per_run * res.parallel_runs,
+            f"<= {cores} (cores available to this process)",
+        )
     _refuse_foreign(root)
     t0 = time.monotonic()
     tasks = config.tasks()
@@ -671,8 +682,15 @@ def execute(config: RunConfig, root: str | Path, force: bool = False, quiet: boo
             check_existing(root, config)
         console = _console(quiet)
         log = stack.enter_context(_run_log(root / "run.log", console, quiet))
-        log.info("start: run %s, lmpbundle %s, %d tasks of %d steps, driver pid %d on %s",
-                 config.name, __version__, len(tasks), n_total, os.getpid(), socket.gethostname())
+        log.info(
+            "start: run %s, lmpbundle %s, %d tasks of %d steps, driver pid %d on %s",
+            config.name,
+            __version__,
+            len(tasks),
+            n_total,
+            os.getpid(),
+            socket.gethostname(),
+        )
         link = None
         try:
             if force or any(complete_steps(run.task_dir(t), n_total) < n_total for t in tasks):
@@ -705,10 +723,19 @@ def execute(config: RunConfig, root: str | Path, force: bool = False, quiet: boo
         status.write(states, "running")
         futures = {}
         if pending and not stop.stopped():
-            futures = {s.task.name: client.submit(run_task, str(root.resolve()), config, s.task, run_id,
-                                                  key=f"{cluster.TASK_PREFIX}-{s.task.name}-{run_id}",
-                                                  resources={cluster.RESOURCE: res.ranks_per_run}, pure=False)
-                       for s in pending}
+            futures = {
+                s.task.name: client.submit(
+                    run_task,
+                    str(root.resolve()),
+                    config,
+                    s.task,
+                    run_id,
+                    key=f"{cluster.TASK_PREFIX}-{s.task.name}-{run_id}",
+                    resources={cluster.RESOURCE: res.ranks_per_run},
+                    pure=False,
+                )
+                for s in pending
+            }
             for s in pending:
                 s.status = "queued"
             with display.progress:
@@ -730,25 +757,45 @@ def execute(config: RunConfig, root: str | Path, force: bool = False, quiet: boo
                 display.console.print(f"[red]task {s.task.name} failed:[/red] {s.error}")
         computed = sum(s.n_stored for s in states) - before
         if stop.stopped():
-            log.warning("stopped by %s after %.1f s, %d steps computed; the same command resumes",
-                        signal.Signals(stop.signum).name, time.monotonic() - t0, computed)
+            log.warning(
+                "stopped by %s after %.1f s, %d steps computed; the same command resumes",
+                signal.Signals(stop.signum).name,
+                time.monotonic() - t0,
+                computed,
+            )
             raise Interrupted(stop.signum)
         failed = [s.task.name for s in states if s.status == "failed"]
-        log.info("end: %d steps computed in %.1f s, %d of %d tasks done%s", computed, time.monotonic() - t0,
-                 sum(s.status == "done" for s in states), len(states),
-                 f", failed: {', '.join(failed)}" if failed else "")
+        log.info(
+            "end: %d steps computed in %.1f s, %d of %d tasks done%s",
+            computed,
+            time.monotonic() - t0,
+            sum(s.status == "done" for s in states),
+            len(states),
+            f", failed: {', '.join(failed)}" if failed else "",
+        )
         metastable = storage.metastable_by_task(run.results)
         for name, steps in metastable.items():
-            log.warning("task %s: metastable minima at steps %s (the next step's configuration is lower at "
-                        "their B: E_total must not fall as B grows along a branch of minima)", name,
-                        ", ".join(map(str, steps)))
-        return RunSummary(root, [{"task": s.task.name, "steps": s.n_stored, "planned": s.n_total, "status": s.status}
-                                 for s in states],
-                          failed, {s.task.name: s.non_converged for s in states if s.non_converged}, computed,
-                          metastable)
+            log.warning(
+                "task %s: metastable minima at steps %s (the next step's configuration is lower at "
+                "their B: E_total must not fall as B grows along a branch of minima)",
+                name,
+                ", ".join(map(str, steps)),
+            )
+        return RunSummary(
+            root,
+            [
+                {"task": s.task.name, "steps": s.n_stored, "planned": s.n_total, "status": s.status}
+                for s in states
+            ],
+            failed,
+            {s.task.name: s.non_converged for s in states if s.non_converged},
+            computed,
+            metastable,
+        )
 
 
 # ---- status of a run directory ------------------------------------------------------------
+
 
 def run_status(root: str | Path) -> dict:
     """Each task's state (done, running, queued, failed, stopped) and steps done / planned,
@@ -757,8 +804,10 @@ def run_status(root: str | Path) -> dict:
     root = Path(root)
     resolved = _read_json(root / "config.resolved.json")
     if not resolved:
-        raise InputError(f"{root} is not an lmpbundle run directory (no config.resolved.json); allowed: a "
-                         "directory written by lmpbundle run")
+        raise InputError(
+            f"{root} is not an lmpbundle run directory (no config.resolved.json); allowed: a "
+            "directory written by lmpbundle run"
+        )
     recorded = _read_json(root / "status.json")
     live = recorded.get("state") == "running" and in_use(root)
     n_total = len(resolved["protocol"]["gamma"])
@@ -773,7 +822,15 @@ def run_status(root: str | Path) -> dict:
         elif state in ("pending", "queued", "running") and not live:
             state = "stopped"
         w = _read_json(d / "worker.json") if state == "running" else {}
-        rows.append({"task": t["name"], "state": state, "steps": steps, "planned": n_total,
-                     "worker": f"{w['host']} pid {w['pid']}" if w else "", "error": rec.get("error", "")})
+        rows.append(
+            {
+                "task": t["name"],
+                "state": state,
+                "steps": steps,
+                "planned": n_total,
+                "worker": f"{w['host']} pid {w['pid']}" if w else "",
+                "error": rec.get("error", ""),
+            }
+        )
     run = {k: recorded.get(k) for k in ("pid", "host", "started", "cluster", "dashboard", "state")}
     return {"name": resolved["name"], "directory": str(root), "live": live, "run": run, "tasks": rows}

@@ -26,9 +26,10 @@ from MDAnalysis.analysis.base import AnalysisBase
 from . import analysis as an
 from .errors import InputError
 from .lammps_io import read_bundle
+from .record import StepFiles
 from .storage import read_results
 
-ATOM_STYLE = "id resid type x y z"          # LAMMPS atom_style molecular
+ATOM_STYLE = "id resid type x y z"  # LAMMPS atom_style molecular
 FRAME_FIELDS = ("task", "step", "seed", "gamma", "B", "E_total", "converged")
 
 
@@ -79,8 +80,14 @@ def load(path: str | Path, task: str | None = None):
     if path.is_file():
         b = read_bundle(path)
         u = mda.Universe(str(path), topology_format="DATA", atom_style=ATOM_STYLE, dt=1.0)
-        u.lmpbundle = RunInfo(b.n_filaments, b.n_layers, b.l0, b.pairs, *(np.array([v]) for v in
-                              (path.stem, 0, -1, np.nan, np.nan, np.nan, True)), {})
+        u.lmpbundle = RunInfo(
+            b.n_filaments,
+            b.n_layers,
+            b.l0,
+            b.pairs,
+            *(np.array([v]) for v in (path.stem, 0, -1, np.nan, np.nan, np.nan, True)),
+            {},
+        )
         return u
     if not (path / "results.h5").exists():
         raise InputError(f"{path}: not a data file or a run directory (no results.h5)")
@@ -88,32 +95,60 @@ def load(path: str | Path, task: str | None = None):
     names = list(res["tasks"]) if task is None else [task]
     if task is not None and task not in res["tasks"]:
         raise InputError(f"task {task!r} not in {path}; allowed: {', '.join(res['tasks'])}")
-    shapes = {(res["tasks"][n]["attrs"]["n_filaments"], res["tasks"][n]["attrs"]["n_layers"],
-               res["tasks"][n]["attrs"]["l0"], res["tasks"][n]["attrs"]["defects"],
-               res["tasks"][n]["attrs"]["R"], res["tasks"][n]["attrs"]["r_d"]) for n in names}
+    shapes = {
+        (
+            res["tasks"][n]["attrs"]["n_filaments"],
+            res["tasks"][n]["attrs"]["n_layers"],
+            res["tasks"][n]["attrs"]["l0"],
+            res["tasks"][n]["attrs"]["defects"],
+            res["tasks"][n]["attrs"]["R"],
+            res["tasks"][n]["attrs"]["r_d"],
+        )
+        for n in names
+    }
     if len(shapes) > 1:
-        raise InputError(f"the tasks of {path} have different bundles; load one with task=, allowed: "
-                         + ", ".join(res["tasks"]))
+        raise InputError(
+            f"the tasks of {path} have different bundles; load one with task=, allowed: "
+            + ", ".join(res["tasks"])
+        )
     frames, meta = [], {k: [] for k in FRAME_FIELDS}
     for n in names:
         t = res["tasks"][n]
         for k in range(len(t["gamma"])):
-            frames.append(path / "tasks" / n / f"step_{k:04d}.dump")
-            for key, v in (("task", n), ("step", k), ("seed", t["attrs"]["seed"]), ("gamma", t["gamma"][k]),
-                           ("B", t["B"][k]), ("E_total", t["E_total"][k]), ("converged", t["converged"][k])):
+            frames.append(StepFiles(path / "tasks" / n, k).dump)
+            for key, v in (
+                ("task", n),
+                ("step", k),
+                ("seed", t["attrs"]["seed"]),
+                ("gamma", t["gamma"][k]),
+                ("B", t["B"][k]),
+                ("E_total", t["E_total"][k]),
+                ("converged", t["converged"][k]),
+            ):
                 meta[key].append(v)
     if not frames:
         raise InputError(f"{path} has no stored minimum yet")
     first = path / "tasks" / names[0]
-    start = read_bundle(first / "initial.data")       # with its topology, checked to belong together
+    start = read_bundle(first / "initial.data")  # with its topology, checked to belong together
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Reader has no dt information")
-        u = mda.Universe(str(first / "initial.data"), [str(f) for f in frames], topology_format="DATA",
-                         atom_style=ATOM_STYLE, format="LAMMPSDUMP", lammps_coordinate_convention="unscaled",
-                         dt=1.0)
-    info = RunInfo(start.n_filaments, start.n_layers, float(res["tasks"][names[0]]["attrs"]["l0"]), start.pairs,
-                   *(np.array(meta[k]) for k in FRAME_FIELDS),
-                   res["attrs"])
+        u = mda.Universe(
+            str(first / "initial.data"),
+            [str(f) for f in frames],
+            topology_format="DATA",
+            atom_style=ATOM_STYLE,
+            format="LAMMPSDUMP",
+            lammps_coordinate_convention="unscaled",
+            dt=1.0,
+        )
+    info = RunInfo(
+        start.n_filaments,
+        start.n_layers,
+        float(res["tasks"][names[0]]["attrs"]["l0"]),
+        start.pairs,
+        *(np.array(meta[k]) for k in FRAME_FIELDS),
+        res["attrs"],
+    )
     u.lmpbundle = info
     u.trajectory.add_transformations(_FrameMetadata(info, np.array([_box_origin(f) for f in frames])))
     return u
@@ -162,9 +197,14 @@ class Tilt(_BundleAnalysis):
     def _single_frame(self):
         xy = self._xy()
         r, th = an.tilt_profile(xy, self.l0)
-        self._store(mean_tilt=an.mean_tilt(xy, self.l0), mean_dtheta=an.mean_dtheta(xy, self.l0),
-                    reversals=an.twist_reversals(xy, self.l0), twist_rate=an.twist_rate(xy, self.l0),
-                    radius=r, theta_r=th)
+        self._store(
+            mean_tilt=an.mean_tilt(xy, self.l0),
+            mean_dtheta=an.mean_dtheta(xy, self.l0),
+            reversals=an.twist_reversals(xy, self.l0),
+            twist_rate=an.twist_rate(xy, self.l0),
+            radius=r,
+            theta_r=th,
+        )
 
 
 class EffectiveCurvature(_BundleAnalysis):

@@ -30,9 +30,11 @@ from .lammps_io import read_bundle
 
 MAX_FRAMES = 30
 MAX_VERTICES = 150_000
-TRIMS = (0.0, 0.1, 0.2, 0.3)   # fractions of L hidden at each end, one button each
-COLOURS = {"tilt": ("local tilt θ (degrees)", "Viridis"),      # colour bar title, colour scale
-           "keff": ("K<sub>eff</sub> (Δ<sub>0</sub><sup>-2</sup>; grey: undefined, on the hull)", "RdBu_r")}
+TRIMS = (0.0, 0.1, 0.2, 0.3)  # fractions of L hidden at each end, one button each
+COLOURS = {
+    "tilt": ("local tilt θ (degrees)", "Viridis"),  # colour bar title, colour scale
+    "keff": ("K<sub>eff</sub> (Δ<sub>0</sub><sup>-2</sup>; grey: undefined, on the hull)", "RdBu_r"),
+}
 
 
 def subsample(n: int, cap: int) -> np.ndarray:
@@ -65,8 +67,15 @@ def _z_view(trim: float, length: float, l0: float, extent: np.ndarray) -> dict:
     return {"scene.zaxis.range": [lo, hi], "scene.aspectratio": dict(zip("xyz", ratio.tolist()))}
 
 
-def build_figure(xy: np.ndarray, l0: float, labels: list[str], title: str, colour: str = "tilt",
-                 trim: float = 0.0, max_vertices: int = MAX_VERTICES) -> go.Figure:
+def build_figure(
+    xy: np.ndarray,
+    l0: float,
+    labels: list[str],
+    title: str,
+    colour: str = "tilt",
+    trim: float = 0.0,
+    max_vertices: int = MAX_VERTICES,
+) -> go.Figure:
     """The page's figure from the frames ``xy`` (F, N_f, N_v, 2) on layers z_n = n l0
     (Delta0), one ``labels`` entry per frame; ``trim``: fraction of L hidden at each end at
     first (one of the buttons)."""
@@ -95,42 +104,111 @@ def build_figure(xy: np.ndarray, l0: float, labels: list[str], title: str, colou
         data=traces(0), frames=[go.Frame(name=str(k), data=traces(k), traces=[0, 1]) for k in range(F)]
     )
     fig.update_traces(mode="lines")
-    fig.update_traces(selector=0, z=_lines(xy[0][:, layers], z)[2], name="filaments",
-                      line=dict(colorscale=scale, cmin=cmin, cmax=cmax, width=4,
-                                colorbar=dict(title=dict(text=label, side="right"))))
-    fig.update_traces(selector=1, z=_lines(xy[0][outer][:, layers], z)[2], name="boundary filaments",
-                      visible=False, hoverinfo="skip", line=dict(color="black", width=9))
+    fig.update_traces(
+        selector=0,
+        z=_lines(xy[0][:, layers], z)[2],
+        name="filaments",
+        line=dict(
+            colorscale=scale,
+            cmin=cmin,
+            cmax=cmax,
+            width=4,
+            colorbar=dict(title=dict(text=label, side="right")),
+        ),
+    )
+    fig.update_traces(
+        selector=1,
+        z=_lines(xy[0][outer][:, layers], z)[2],
+        name="boundary filaments",
+        visible=False,
+        hoverinfo="skip",
+        line=dict(color="black", width=9),
+    )
     lo, hi = xy.min(axis=(0, 1, 2)), xy.max(axis=(0, 1, 2))
-    pad = 0.05 * (hi - lo).max() + 0.5              # room around the bundle in x and y (Delta0)
+    pad = 0.05 * (hi - lo).max() + 0.5  # room around the bundle in x and y (Delta0)
     length = (nv - 1) * l0
     extent = hi - lo + 2 * pad
     trims = sorted(set(TRIMS) | {trim})
     fig.update_layout(
         title=dict(text=title, x=0.5, font=dict(size=15)),
-        showlegend=False, margin=dict(l=0, r=0, t=60, b=70),
-        scene=dict(xaxis=dict(title="x (Δ<sub>0</sub>)", range=[lo[0] - pad, hi[0] + pad]),
-                   yaxis=dict(title="y (Δ<sub>0</sub>)", range=[lo[1] - pad, hi[1] + pad]),
-                   zaxis=dict(title="z (Δ<sub>0</sub>)"), aspectmode="manual"),
+        showlegend=False,
+        margin=dict(l=0, r=0, t=60, b=70),
+        scene=dict(
+            xaxis=dict(title="x (Δ<sub>0</sub>)", range=[lo[0] - pad, hi[0] + pad]),
+            yaxis=dict(title="y (Δ<sub>0</sub>)", range=[lo[1] - pad, hi[1] + pad]),
+            zaxis=dict(title="z (Δ<sub>0</sub>)"),
+            aspectmode="manual",
+        ),
         updatemenus=[
-            dict(type="buttons", direction="right", x=0.0, y=1.0, xanchor="left", yanchor="top",
-                 active=trims.index(trim),
-                 buttons=[dict(label="ends: all" if f == 0 else f"trim {f:.0%}", method="relayout",
-                               args=[_z_view(f, length, l0, extent)]) for f in trims]),
-            dict(type="buttons", x=0.0, y=0.92, xanchor="left", yanchor="top", active=-1,
-                 buttons=[dict(label="outer filaments", method="restyle", args=[{"visible": True}, [1]],
-                               args2=[{"visible": False}, [1]])]),
-        ])
+            dict(
+                type="buttons",
+                direction="right",
+                x=0.0,
+                y=1.0,
+                xanchor="left",
+                yanchor="top",
+                active=trims.index(trim),
+                buttons=[
+                    dict(
+                        label="ends: all" if f == 0 else f"trim {f:.0%}",
+                        method="relayout",
+                        args=[_z_view(f, length, l0, extent)],
+                    )
+                    for f in trims
+                ],
+            ),
+            dict(
+                type="buttons",
+                x=0.0,
+                y=0.92,
+                xanchor="left",
+                yanchor="top",
+                active=-1,
+                buttons=[
+                    dict(
+                        label="outer filaments",
+                        method="restyle",
+                        args=[{"visible": True}, [1]],
+                        args2=[{"visible": False}, [1]],
+                    )
+                ],
+            ),
+        ],
+    )
     view = _z_view(trim, length, l0, extent)
     ratio = view["scene.aspectratio"]
-    elevation = min(1.0, max(ratio["x"], ratio["y"]) / ratio["z"])    # tall bundles: seen more from the side
+    elevation = min(1.0, max(ratio["x"], ratio["y"]) / ratio["z"])  # tall bundles: seen more from the side
     fig.update_layout(view, scene_camera_eye=dict(x=1.25, y=1.25, z=1.25 * elevation))
     if F > 1:
-        fig.update_layout(sliders=[dict(
-            active=0, x=0.05, len=0.8, y=0, yanchor="top", pad=dict(t=0, b=10),
-            currentvalue=dict(font=dict(size=13, color="#2a3f5f")), font=dict(color="rgba(0,0,0,0)"),
-            steps=[dict(label=labels[k], method="animate",
-                        args=[[str(k)], dict(mode="immediate", frame=dict(duration=0, redraw=True),
-                                             transition=dict(duration=0))]) for k in range(F)])])
+        fig.update_layout(
+            sliders=[
+                dict(
+                    active=0,
+                    x=0.05,
+                    len=0.8,
+                    y=0,
+                    yanchor="top",
+                    pad=dict(t=0, b=10),
+                    currentvalue=dict(font=dict(size=13, color="#2a3f5f")),
+                    font=dict(color="rgba(0,0,0,0)"),
+                    steps=[
+                        dict(
+                            label=labels[k],
+                            method="animate",
+                            args=[
+                                [str(k)],
+                                dict(
+                                    mode="immediate",
+                                    frame=dict(duration=0, redraw=True),
+                                    transition=dict(duration=0),
+                                ),
+                            ],
+                        )
+                        for k in range(F)
+                    ],
+                )
+            ]
+        )
     return fig
 
 
@@ -141,8 +219,13 @@ def _defect_text(defects: str) -> str:
     return f"{len(d)} disclinations"
 
 
-def run_figure(run_dir: str | Path, task: str | None = None, step: int | None = None, colour: str = "tilt",
-               trim: float = 0.0) -> go.Figure:
+def run_figure(
+    run_dir: str | Path,
+    task: str | None = None,
+    step: int | None = None,
+    colour: str = "tilt",
+    trim: float = 0.0,
+) -> go.Figure:
     """The figure of one task of a run directory: its stored steps (at most ``MAX_FRAMES``), or
     stored step ``step`` only (negative: from the end). ``task``: default the first task."""
     run_dir = Path(run_dir)
@@ -167,11 +250,16 @@ def run_figure(run_dir: str | Path, task: str | None = None, step: int | None = 
     with h5py.File(path, "r") as f:
         xy = f["tasks"][task]["positions"][steps.tolist()]
     a = t["attrs"]
-    labels = [f"step {k}: γ = {t['gamma'][k]:.5g}, E_total = {t['E_total'][k]:.8g}"
-              + ("" if t["converged"][k] else " (not converged)") for k in steps]
-    title = (f"{res['attrs'].get('run_name', run_dir.name)}, task {task} (seed n = {a['seed']}): "
-             f"{_defect_text(a['defects'])}, R = {a['R']:g}, L/R = {a['length_ratio']:g}, l0 = {a['l0']:g}"
-             + (f", r_d = {a['r_d']:g}" if a["r_d"] else ""))
+    labels = [
+        f"step {k}: γ = {t['gamma'][k]:.5g}, E_total = {t['E_total'][k]:.8g}"
+        + ("" if t["converged"][k] else " (not converged)")
+        for k in steps
+    ]
+    title = (
+        f"{res['attrs'].get('run_name', run_dir.name)}, task {task} (seed n = {a['seed']}): "
+        f"{_defect_text(a['defects'])}, R = {a['R']:g}, L/R = {a['length_ratio']:g}, l0 = {a['l0']:g}"
+        + (f", r_d = {a['r_d']:g}" if a["r_d"] else "")
+    )
     return build_figure(xy, float(a["l0"]), labels, title, colour, trim)
 
 

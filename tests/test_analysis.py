@@ -6,13 +6,12 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import wrinkled_bundle
 
 from lmpbundle import analysis as an
 from lmpbundle.bundle import apply_seed, extrude
 from lmpbundle.crosssection import disclination, hexagonal_disk
 from lmpbundle.lammps_io import write_bundle
-
-from conftest import wrinkled_bundle
 
 
 def _rotated(cs, R, omega, length_ratio=1.0, l0=0.2):
@@ -59,7 +58,7 @@ def test_uniform_double_twist_keff_approaches_three_omega_squared():
         inner = K[r < R / 2, b.n_layers // 2]
         errors.append(np.max(np.abs(inner / (3 * omega**2) - 1)))
     assert errors[-1] < 3e-3
-    assert errors[0] > errors[1] > errors[2]          # converges as Omega R -> 0
+    assert errors[0] > errors[1] > errors[2]  # converges as Omega R -> 0
 
 
 @pytest.mark.fast
@@ -97,7 +96,7 @@ def test_centreline_curvature_of_a_bent_bundle():
     b = extrude(cs, 3, 4.0, 0.1)
     kappa = 0.02
     z = b.z - b.length / 2
-    bend = np.sqrt(1 / kappa**2 - z**2) - 1 / kappa          # an arc of radius 1/kappa in x-z
+    bend = np.sqrt(1 / kappa**2 - z**2) - 1 / kappa  # an arc of radius 1/kappa in x-z
     xy = b.xy + np.stack([bend, 0 * bend], axis=-1)[None]
     k = an.centreline_curvature(xy, b.l0)
     np.testing.assert_allclose(k[2:-2], kappa, rtol=1e-4)
@@ -106,8 +105,19 @@ def test_centreline_curvature_of_a_bent_bundle():
 def test_analyze_cli_json(tmp_path):
     b = apply_seed(extrude(disclination(3, "5"), 3, 2.0, 0.2), 3, 1, 0.2)
     write_bundle(b, tmp_path / "b.data")
-    proc = subprocess.run([sys.executable, "-c", "from lmpbundle.cli import main; main()", "analyze",
-                           str(tmp_path / "b.data"), "--json"], capture_output=True, text=True, check=True)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "from lmpbundle.cli import main; main()",
+            "analyze",
+            str(tmp_path / "b.data"),
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     out = json.loads(proc.stdout)
     assert out["reversals"] == 1
     assert out["mean_tilt_deg"] == pytest.approx(np.degrees(an.mean_tilt(b.xy, 0.2)), rel=1e-12)
@@ -158,12 +168,12 @@ def test_equivalent_surface_of_double_twist_is_a_dome_with_the_layer_keff(tmp_pa
     np.testing.assert_array_equal(np.isfinite(s.K), inner)
     # angles from the 3D mesh equal the angles from the rest lengths
     np.testing.assert_allclose(s.K[inner], K[inner], rtol=1e-6, atol=1e-9)
-    X = s.vertices                                           # least-squares sphere through the mesh
+    X = s.vertices  # least-squares sphere through the mesh
     A = np.column_stack([2 * X, np.ones(len(X))])
     c = np.linalg.lstsq(A, (X**2).sum(axis=1), rcond=None)[0]
     curvature = 1 / (c[3] + c[:3] @ c[:3])
     assert curvature == pytest.approx(np.nanmedian(K), rel=0.1)
-    assert np.ptp(X[:, 2]) > 0.2 * R                         # it domes rather than staying flat
+    assert np.ptp(X[:, 2]) > 0.2 * R  # it domes rather than staying flat
     mesh = meshio.read(write_mesh(s, tmp_path / "surface.ply"))
     np.testing.assert_allclose(mesh.points, X, atol=1e-12)
     assert mesh.cells_dict["triangle"].shape == s.faces.shape
@@ -182,10 +192,10 @@ def test_equivalent_surface_of_a_twisted_sevenfold_layer_relaxes():
     T = an.vertex_tangents(b.xy, b.l0)[:, mid]
     tri, _ = an.layer_triangulation(b.xy[:, mid])
     e = np.concatenate([tri.simplices[:, [0, 1]], tri.simplices[:, [1, 2]]])
-    assert an.contact_lengths(b.xy[:, mid], T, e[:, 0], e[:, 1]).max() > 1.7      # Delaunay: non-contacts
+    assert an.contact_lengths(b.xy[:, mid], T, e[:, 0], e[:, 1]).max() > 1.7  # Delaunay: non-contacts
     s = equivalent_surface(b.xy[:, mid], T, b.pairs)
     assert s.converged and s.strain < 1e-9
-    assert len(s.faces) == len(b.pairs) - b.n_filaments + 1                        # a disk: Euler
+    assert len(s.faces) == len(b.pairs) - b.n_filaments + 1  # a disk: Euler
     np.testing.assert_array_equal(np.isnan(s.K), boundary_mask(b.pairs, b.n_filaments))
 
 
@@ -205,8 +215,8 @@ def test_tilt_fit_recovers_known_parameters_with_honest_errors():
         assert np.all(np.abs(est - true) < 5 * err)
         pulls.append((est - true) / err)
     pulls = np.array(pulls)
-    assert np.all(np.abs(pulls.mean(axis=0)) < 0.6)          # unbiased
-    assert np.all((pulls.std(axis=0) > 0.6) & (pulls.std(axis=0) < 1.5))   # errors are 1-sigma
+    assert np.all(np.abs(pulls.mean(axis=0)) < 0.6)  # unbiased
+    assert np.all((pulls.std(axis=0) > 0.6) & (pulls.std(axis=0) < 1.5))  # errors are 1-sigma
 
 
 @pytest.mark.fast

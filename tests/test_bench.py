@@ -26,7 +26,7 @@ def test_fix_external_path_gives_the_reference_energy_and_forces(tmp_path, monke
     f = f[np.argsort(ids)].copy()
     lmp.close()
     e = reference.energy(b.xy, b.pairs, m)
-    assert pe == pytest.approx(e.E_total, rel=1e-12)          # thermo_modify norm no
+    assert pe == pytest.approx(e.E_total, rel=1e-12)  # thermo_modify norm no
     np.testing.assert_allclose(f[:, :2], -e.gradient.reshape(-1, 2), atol=1e-12 * np.abs(e.gradient).max())
     np.testing.assert_array_equal(f[:, 2], 0.0)
 
@@ -90,10 +90,11 @@ def test_bench_cli_json_has_every_engine(tmp_path):
     for engine in ("lammps", "external", "reference"):
         assert out["engines"][engine]["ms_per_eval"] > 0
         assert out["engines"][engine]["ns_per_contact"] == pytest.approx(
-            1e6 * out["engines"][engine]["ms_per_eval"] / out["contacts"])
+            1e6 * out["engines"][engine]["ms_per_eval"] / out["contacts"]
+        )
         assert out["engines"][engine]["peak_memory_MB"] > 10
     assert set(out["mpi"]) == {"1", "2"} and out["mpi"]["2"] > 0
-    runs = out["engines"]["lammps"]["ms_per_eval_runs"]    # the plugin row is the best of its runs
+    runs = out["engines"]["lammps"]["ms_per_eval_runs"]  # the plugin row is the best of its runs
     assert len(runs) == out["repeats"] >= 3 and out["engines"]["lammps"]["ms_per_eval"] == min(runs)
     assert out["vertices"] == out["N_f"] * out["N_v"] == 76 * 201
     assert "| numpy reference alone |" in (tmp_path / "t.md").read_text()
@@ -134,7 +135,7 @@ def test_session_energy_gradient_is_the_reference(tmp_path):
             ref = reference.energy(xy, b.pairs, m)
             assert e == pytest.approx(ref.E_total, rel=1e-10)
             assert np.abs(g - ref.gradient.ravel()).max() < 1e-8 * np.abs(ref.gradient).max()
-        session.set_model(Model(B=2 * m.B, eps=m.eps, l0=m.l0))       # a sweep's next step
+        session.set_model(Model(B=2 * m.B, eps=m.eps, l0=m.l0))  # a sweep's next step
         e, _ = session.energy_gradient(b.xy.ravel())
         ref = reference.energy(b.xy, b.pairs, m)
         assert e == pytest.approx(ref.E_coh + 2 * ref.E_bend, rel=1e-10)

@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 
 from lmpbundle import reference
+from lmpbundle.backends import minimize as lammps_minimize
 from lmpbundle.bundle import apply_seed, extrude
 from lmpbundle.config import load_config
 from lmpbundle.crosssection import disclination
-from lmpbundle.decks import Minimizer
 from lmpbundle.lammps_io import read_bundle
+from lmpbundle.minimizer import Minimizer
 from lmpbundle.model import Model, bending_from_gamma
-from lmpbundle.runner import lammps_minimize
 from lmpbundle.session import LammpsSession
 from lmpbundle.storage import read_results
 from lmpbundle.sweep import execute

@@ -15,6 +15,7 @@ from lmpbundle.materials import filvk
 
 def _bessel_root(nu):
     """Smallest q > 0 with q J1'(q) + nu J1(q) = 0."""
+
     def f(q):
         return q * special.jvp(1, q) + nu * special.jv(1, q)
 
@@ -40,7 +41,7 @@ def test_free_splay_ground_state_is_the_bessel_eigenvalue(nu):
 def test_free_torsion_ground_state_is_the_rigid_rotation():
     gs = cn.ground_state(0.0, 0.0, cn.boundary_beta("torsion", 0.3))
     assert abs(gs.E) < 1e-10
-    np.testing.assert_allclose(gs.u, np.exp(gs.t), atol=1e-9)      # u = r
+    np.testing.assert_allclose(gs.u, np.exp(gs.t), atol=1e-9)  # u = r
 
 
 @pytest.mark.fast
@@ -54,7 +55,7 @@ def test_resolution_convergence_of_ground_state_and_minimum():
     p, q = cn.potential_coefficients("splay", -np.pi / 3, 20.0, 1 / 3)
     E = [cn.ground_state(p, q, 1 / 3, cn.Grid(n)).E for n in (16, 32, 48, 64, 80, 200)]
     err = np.abs(np.array(E[:-1]) - E[-1])
-    assert np.all(np.diff(err) < 0) and err[-1] < 1e-9 * abs(E[-1])       # spectral convergence
+    assert np.all(np.diff(err) < 0) and err[-1] < 1e-9 * abs(E[-1])  # spectral convergence
     mins = [cn.stability_curve("splay", "7", 10, 40, 12, grid=cn.Grid(n)).minimum for n in (64, 128)]
     assert mins[0][1] == pytest.approx(mins[1][1], rel=1e-8)
     assert mins[0][0] == pytest.approx(mins[1][0], rel=1e-5)
@@ -65,10 +66,10 @@ def test_resolution_convergence_of_ground_state_and_minimum():
 def test_small_kR_torsion_matches_first_order_perturbation_theory(kR):
     s = np.pi / 3
     exact = cn.gamma_c("torsion", "5", kR)
-    approx = cn.small_kR_torsion_gamma_c(kR, s)            # = 16 (kR)^2 for s = pi/3
+    approx = cn.small_kR_torsion_gamma_c(kR, s)  # = 16 (kR)^2 for s = pi/3
     assert approx == pytest.approx(16 * kR**2, rel=1e-12)
-    assert exact == pytest.approx(approx, rel=2 * kR**2 + 1e-9)          # second order is O((kR)^2)
-    for nu in (-0.3, 0.6):                                  # independent of nu at first order
+    assert exact == pytest.approx(approx, rel=2 * kR**2 + 1e-9)  # second order is O((kR)^2)
+    for nu in (-0.3, 0.6):  # independent of nu at first order
         assert cn.gamma_c("torsion", "5", kR, nu=nu) == pytest.approx(approx, rel=2 * kR**2 + 1e-9)
 
 
@@ -110,10 +111,30 @@ def test_invalid_arguments_give_clear_errors():
 
 
 def test_stability_cli_json_and_plot(tmp_path):
-    proc = subprocess.run([sys.executable, "-c", "from lmpbundle.cli import main; main()", "stability",
-                           "--defect", "7", "--mode", "splay", "--kR-min", "5", "--kR-max", "50",
-                           "--points", "15", "--json", "--plot", str(tmp_path / "map.png")],
-                          capture_output=True, text=True, check=True)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "from lmpbundle.cli import main; main()",
+            "stability",
+            "--defect",
+            "7",
+            "--mode",
+            "splay",
+            "--kR-min",
+            "5",
+            "--kR-max",
+            "50",
+            "--points",
+            "15",
+            "--json",
+            "--plot",
+            str(tmp_path / "map.png"),
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     out = json.loads(proc.stdout)
     assert len(out["curve"]) == 15 and out["curve"][0][1] is None
     direct = cn.stability_curve("splay", "7", 5, 50, 15).minimum

@@ -73,9 +73,15 @@ def test_from_points_reads_defect_content():
     assert set(map(tuple, cs.pairs)) == set(map(tuple, cs5.pairs))
 
 
-@pytest.mark.parametrize("kwargs,field", [
-    (dict(R=0.5, defect="5"), "R"), (dict(R=5, defect="6"), "defect"),
-    (dict(R=5, defect="5", rd=5), "r_d"), (dict(R=5, defect="5", rd=-1), "r_d")])
+@pytest.mark.parametrize(
+    "kwargs,field",
+    [
+        (dict(R=0.5, defect="5"), "R"),
+        (dict(R=5, defect="6"), "defect"),
+        (dict(R=5, defect="5", rd=5), "r_d"),
+        (dict(R=5, defect="5", rd=-1), "r_d"),
+    ],
+)
 @pytest.mark.fast
 def test_bad_geometry(kwargs, field):
     with pytest.raises(InputError, match=field):

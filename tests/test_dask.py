@@ -147,8 +147,10 @@ def test_two_local_workers_give_the_numbers_of_one(tmp_path):
         assert execute(cfg, runs[n], quiet=True).computed_steps == 6
     _assert_same_results(runs[1], runs[2])
     # the tasks ran in Dask worker processes (worker.json), two of them with two workers
-    pids = {n: {json.loads((runs[n] / "tasks" / t / "worker.json").read_text())["pid"] for t in ("n0", "n1")}
-            for n in (1, 2)}
+    pids = {
+        n: {json.loads((runs[n] / "tasks" / t / "worker.json").read_text())["pid"] for t in ("n0", "n1")}
+        for n in (1, 2)
+    }
     assert len(pids[1]) == 1 and len(pids[2]) == 2 and os.getpid() not in pids[1] | pids[2]
     assert "LocalCluster of 2 worker processes" in (runs[2] / "run.log").read_text()
 
@@ -164,12 +166,12 @@ def test_a_killed_worker_costs_only_the_step_in_progress(tmp_path):
     worker = int(Path(f"/proc/{session}/stat").read_text().rsplit(")", 1)[1].split()[1])
     os.kill(worker, signal.SIGKILL)
     t0 = time.time()
-    while _alive(session):                      # the child dies with its worker
+    while _alive(session):  # the child dies with its worker
         assert time.time() - t0 < 5
         time.sleep(0.01)
     done = {p.name: p.stat().st_mtime_ns for p in d.glob("*.done")}
     assert 3 <= len(done) < 6, sorted(done)
-    assert proc.wait(timeout=300) == 0          # Dask ran the task again: the campaign completes
+    assert proc.wait(timeout=300) == 0  # Dask ran the task again: the campaign completes
     _assert_same_results(ref, cut)
     # nothing complete was computed again: the markers are the ones of before the kill, the second
     # attempt started after them, and run.log records every step once
@@ -198,8 +200,9 @@ def two_tasks_reference(tmp_path_factory):
     return out
 
 
-@pytest.mark.parametrize("target, sig", [("driver", signal.SIGINT), ("group", signal.SIGINT),
-                                         ("driver", signal.SIGTERM)])
+@pytest.mark.parametrize(
+    "target, sig", [("driver", signal.SIGINT), ("group", signal.SIGINT), ("driver", signal.SIGTERM)]
+)
 def test_a_signal_stops_the_run_within_seconds_and_it_resumes(tmp_path, two_tasks_reference, target, sig):
     # one worker, two tasks: the second is queued while the first runs
     cfg_path = _write(tmp_path, TWO_TASKS)
@@ -228,8 +231,8 @@ def test_a_signal_stops_the_run_within_seconds_and_it_resumes(tmp_path, two_task
     assert proc.returncode == 128 + sig and "resumes with the same command" in err
     assert "Traceback" not in err and not _alive(session)
     n0 = {p.name: p.stat().st_mtime_ns for p in (out / "tasks" / "n0").iterdir()}
-    assert "step_0008.done" not in n0          # n0 did not run to its end
-    time.sleep(1.0)                             # nothing goes on after the driver is gone
+    assert "step_0008.done" not in n0  # n0 did not run to its end
+    time.sleep(1.0)  # nothing goes on after the driver is gone
     assert {p.name: p.stat().st_mtime_ns for p in (out / "tasks" / "n0").iterdir()} == n0
     assert sorted(p.name for p in (out / "tasks" / "n1").iterdir()) == ["initial.data", "initial.topology"]
     st = {t["task"]: t for t in run_status(out)["tasks"]}
@@ -276,20 +279,28 @@ def test_a_scheduler_that_does_not_answer_is_refused_before_anything_is_written(
     cfg_path = _write(tmp_path, TINY)
     out = tmp_path / "run"
     t0 = time.time()
-    proc = subprocess.run(_lmpbundle("run", str(cfg_path), "--out", str(out), "--scheduler", "tcp://127.0.0.1:1"),
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        _lmpbundle("run", str(cfg_path), "--out", str(out), "--scheduler", "tcp://127.0.0.1:1"),
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 2 and time.time() - t0 < 60
     assert "no Dask scheduler answered" in proc.stderr and "tcp://127.0.0.1:1" in proc.stderr
     assert "Traceback" not in proc.stderr and not out.exists()
-    proc = subprocess.run(_lmpbundle("run", str(cfg_path), "--out", str(out), "--scheduler", "nowhere"),
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        _lmpbundle("run", str(cfg_path), "--out", str(out), "--scheduler", "nowhere"),
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 2 and "--scheduler = 'nowhere' is invalid: allowed" in proc.stderr
     assert not out.exists()
 
 
 def _unshare_works():
-    return shutil.which("unshare") is not None and subprocess.run(
-        ["unshare", "-m", "true"], capture_output=True).returncode == 0
+    return (
+        shutil.which("unshare") is not None
+        and subprocess.run(["unshare", "-m", "true"], capture_output=True).returncode == 0
+    )
 
 
 @pytest.mark.skipif(not _unshare_works(), reason="needs unshare -m (a private mount namespace)")
@@ -334,8 +345,11 @@ def test_external_scheduler_runs_the_sweep_and_a_worker_that_cannot_see_the_dire
         run = hidden / "run"
         script = f"mount -t tmpfs tmpfs {hidden} && mkdir {run} && exec " + " ".join(worker)
         procs.append(subprocess.Popen(["unshare", "-m", "sh", "-c", script], stderr=subprocess.DEVNULL))
-        proc = subprocess.run(_lmpbundle("run", str(cfg_path), "--out", str(run), "--scheduler", address),
-                              capture_output=True, text=True)
+        proc = subprocess.run(
+            _lmpbundle("run", str(cfg_path), "--out", str(run), "--scheduler", address),
+            capture_output=True,
+            text=True,
+        )
         assert proc.returncode == 2, proc.stderr
         assert "is not on a filesystem the Dask workers see" in proc.stderr and "Traceback" not in proc.stderr
         assert not run.exists()
@@ -359,7 +373,9 @@ def test_external_scheduler_runs_the_sweep_and_a_worker_that_cannot_see_the_dire
             p.wait()
 
 
-SLURM = TINY + """
+SLURM = (
+    TINY
+    + """
 [cluster]
 kind = "slurm"
 cores = 8
@@ -370,6 +386,7 @@ account = "bundles"
 job_extra = ["--exclusive"]
 adapt_max = 3
 """
+)
 
 
 def test_slurm_job_script_and_cluster_validation(tmp_path):
@@ -393,8 +410,11 @@ def test_slurm_job_script_and_cluster_validation(tmp_path):
     assert command.startswith(sys.executable) and "distributed.cli.dask_worker" in command
     assert "--nthreads 8" in command and "--resources cores=8" in command
     # no sbatch here: a clear error, nothing written
-    proc = subprocess.run(_lmpbundle("run", str(tmp_path / "cfg.toml"), "--out", str(tmp_path / "run")),
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        _lmpbundle("run", str(tmp_path / "cfg.toml"), "--out", str(tmp_path / "run")),
+        capture_output=True,
+        text=True,
+    )
     assert (
         proc.returncode == 2 and "'sbatch' is not on PATH" in proc.stderr and not (tmp_path / "run").exists()
     )
@@ -451,17 +471,22 @@ def test_cluster_values_are_checked(cluster, field, allowed):
 def test_run_log_and_plain_progress_lines(tmp_path):
     # stderr is a pipe, not a terminal: one plain line per step, warnings, the whole summary table
     text = TINY.replace("seeds = [0, 1]", "seeds = [1]").replace(
-        "etol = 1e-10", "etol = 0.0\nftol = 0.0\nmaxeval = 5")
+        "etol = 1e-10", "etol = 0.0\nftol = 0.0\nmaxeval = 5"
+    )
     out = tmp_path / "run"
     proc = subprocess.run(
         _lmpbundle("run", str(_write(tmp_path, text)), "--out", str(out)), capture_output=True, text=True
     )
     assert proc.returncode == 0, proc.stderr
     err = proc.stderr
-    assert "all steps" not in err and "\x1b[" not in err        # no progress bar, no colour codes
+    assert "all steps" not in err and "\x1b[" not in err  # no progress bar, no colour codes
     for k, gamma in ((1, "1000"), (2, "316.228"), (3, "100")):
-        assert re.search(rf"^\d\d:\d\d:\d\d INFO task n1 step {k - 1} \({k}/3\): gamma={gamma} E_total=\S+ "
-                         r"E_coh=\S+ evaluations=\d+ stop='max [a-z ]+' wall=[\d.]+s$", err, re.M), err
+        assert re.search(
+            rf"^\d\d:\d\d:\d\d INFO task n1 step {k - 1} \({k}/3\): gamma={gamma} E_total=\S+ "
+            r"E_coh=\S+ evaluations=\d+ stop='max [a-z ]+' wall=[\d.]+s$",
+            err,
+            re.M,
+        ), err
     assert re.search(
         r"WARNING task n1 step 2 \(gamma=100\) not converged: max (force evaluations|iterations)", err
     )
@@ -470,12 +495,14 @@ def test_run_log_and_plain_progress_lines(tmp_path):
     assert f"{E:.8g}" in row and "steps 0, 1, 2" in row and "…" not in err
     assert "not converged" in next(ln for ln in err.splitlines() if ln.startswith("┃ task"))
     log = (out / "run.log").read_text()
-    for pattern in (r"INFO start: run tiny, lmpbundle \S+, 1 tasks of 3 steps, driver pid \d+",
-                    r"INFO cluster: LocalCluster of 2 worker processes",
-                    r"INFO task n1 running on \S+ \(pid \d+\) from step 0",
-                    r"INFO task n1 step 2 \(3/3\): gamma=100 E_total=\S+ E_coh=\S+ evaluations=\d+ "
-                    r"stop='max [a-z ]+' wall=[\d.]+s",
-                    r"WARNING task n1 step 0 \(gamma=1000\) not converged",
-                    r"INFO task n1 done: 3 steps",
-                    r"INFO end: 3 steps computed in [\d.]+ s, 1 of 1 tasks done"):
+    for pattern in (
+        r"INFO start: run tiny, lmpbundle \S+, 1 tasks of 3 steps, driver pid \d+",
+        r"INFO cluster: LocalCluster of 2 worker processes",
+        r"INFO task n1 running on \S+ \(pid \d+\) from step 0",
+        r"INFO task n1 step 2 \(3/3\): gamma=100 E_total=\S+ E_coh=\S+ evaluations=\d+ "
+        r"stop='max [a-z ]+' wall=[\d.]+s",
+        r"WARNING task n1 step 0 \(gamma=1000\) not converged",
+        r"INFO task n1 done: 3 steps",
+        r"INFO end: 3 steps computed in [\d.]+ s, 1 of 1 tasks done",
+    ):
         assert re.search(r"^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3} " + pattern, log, re.M), pattern

@@ -29,8 +29,9 @@ from lmpbundle.sweep import execute
 
 
 def _cli(*args, cwd):
-    return subprocess.run([sys.executable, "-m", "lmpbundle", *map(str, args)], cwd=cwd, capture_output=True,
-                          text=True)
+    return subprocess.run(
+        [sys.executable, "-m", "lmpbundle", *map(str, args)], cwd=cwd, capture_output=True, text=True
+    )
 
 
 def _listing(root: Path) -> list[str]:
@@ -48,8 +49,20 @@ def _refused(proc, *words):
 @pytest.fixture
 def built(tmp_path):
     """A tiny seeded 5-fold bundle b.data/b.topology (R = 3) in tmp_path."""
-    proc = _cli("build", "--defect", "5", "--R", "3", "--length-ratio", "2", "--seed-n", "1", "-o", "b.data",
-                cwd=tmp_path)
+    proc = _cli(
+        "build",
+        "--defect",
+        "5",
+        "--R",
+        "3",
+        "--length-ratio",
+        "2",
+        "--seed-n",
+        "1",
+        "-o",
+        "b.data",
+        cwd=tmp_path,
+    )
     assert proc.returncode == 0, proc.stderr
     return tmp_path
 
@@ -60,6 +73,7 @@ def _strip_records(src: Path, dst: Path) -> None:
 
 
 # ---- the bundle's own R -----------------------------------------------------------------
+
 
 def test_energy_and_minimize_take_R_from_the_data_file_and_refuse_another(built):
     own = json.loads(_cli("energy", "b.data", "--gamma", "100", "--json", cwd=built).stdout)
@@ -82,8 +96,19 @@ def test_a_lammps_written_minimum_knows_its_bundle_from_its_topology(tmp_path):
     # the sweep's step_KKKK.data come from LAMMPS write_data (no records); their topology has them
     proc = _cli("build", "--R", "2", "--length-ratio", "2", "-o", "b.data", cwd=tmp_path)
     assert proc.returncode == 0
-    r = _cli("minimize", "b.data", "--gamma", "300", "--min-style", "cg", "--maxiter", "20", "-o", "m.data",
-             cwd=tmp_path)
+    r = _cli(
+        "minimize",
+        "b.data",
+        "--gamma",
+        "300",
+        "--min-style",
+        "cg",
+        "--maxiter",
+        "20",
+        "-o",
+        "m.data",
+        cwd=tmp_path,
+    )
     assert r.returncode == 0, r.stderr
     _strip_records(tmp_path / "m.data", tmp_path / "step.data")
     (tmp_path / "step.topology").write_text((tmp_path / "m.topology").read_text())
@@ -94,20 +119,21 @@ def test_a_lammps_written_minimum_knows_its_bundle_from_its_topology(tmp_path):
 
 # ---- topologies of other bundles --------------------------------------------------------
 
+
 @pytest.mark.parametrize("case", ["fingerprint", "records", "distances", "random pairs", "edited"])
 def test_topology_of_another_bundle_is_refused_everywhere(tmp_path, case):
     for rd in ("1", "0.5"):
         assert _cli("build", "--R", "3", "--rd", rd, "-o", f"rd{rd}.data", cwd=tmp_path).returncode == 0
     data, topo = tmp_path / "rd1.data", tmp_path / "other.topology"
     words = ["other.topology", "does not belong", "rd1.data"]
-    if case == "fingerprint":                      # same N_f and N_v, r_d = 0.5 instead of 1
+    if case == "fingerprint":  # same N_f and N_v, r_d = 0.5 instead of 1
         topo.write_text((tmp_path / "rd0.5.topology").read_text())
         words.append("fingerprint")
-    elif case == "records":                        # the data file's fingerprint line removed
+    elif case == "records":  # the data file's fingerprint line removed
         topo.write_text((tmp_path / "rd0.5.topology").read_text())
         data.write_text("".join(ln for ln in data.read_text().splitlines(True) if "fingerprint" not in ln))
         words.append("r_d")
-    elif case == "distances":                      # neither file records anything
+    elif case == "distances":  # neither file records anything
         _strip_records(tmp_path / "rd0.5.topology", topo)
         _strip_records(tmp_path / "rd1.data", data)
         words.append("2 Delta0")
@@ -117,7 +143,7 @@ def test_topology_of_another_bundle_is_refused_everywhere(tmp_path, case):
         p = np.unique(np.sort(rng.choice(b.n_filaments, (len(b.pairs), 2)), axis=1), axis=0)
         p = p[p[:, 0] < p[:, 1]] + 1
         topo.write_text(f"{b.n_filaments} {b.n_layers}\n" + "".join(f"{i} {j}\n" for i, j in p))
-    else:                                          # the data file's own topology with one pair changed
+    else:  # the data file's own topology with one pair changed
         text = (tmp_path / "rd1.topology").read_text().splitlines(True)
         last = text[-1].split()
         text[-1] = f"{last[0]} {int(last[1]) - 1}\n" if int(last[1]) - 1 > int(last[0]) else "1 27\n"
@@ -136,10 +162,11 @@ def test_topology_of_another_bundle_is_refused_everywhere(tmp_path, case):
 
 # ---- broken data files ------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("engine", ["reference", "lammps"])
 def test_nan_coordinate_is_refused(built, engine):
     lines = (built / "b.data").read_text().splitlines(True)
-    k = next(i for i, ln in enumerate(lines) if ln.startswith("Atoms")) + 2 + 40     # atom 41
+    k = next(i for i, ln in enumerate(lines) if ln.startswith("Atoms")) + 2 + 40  # atom 41
     f = lines[k].split()
     lines[k] = " ".join(f[:3] + ["nan"] + f[4:]) + "\n"
     (built / "n.data").write_text("".join(lines))
@@ -174,6 +201,7 @@ def test_missing_data_file_is_named(built):
 
 # ---- output paths -----------------------------------------------------------------------
 
+
 @pytest.mark.parametrize(
     "output, words",
     [
@@ -187,11 +215,12 @@ def test_unwritable_outputs_are_refused_before_any_work(built, output, words):
     _refused(_cli("build", "--R", "3", "-o", output, cwd=built), *words)
     proc = _cli("minimize", "b.data", "--gamma", "100", "--json", "-o", output, cwd=built)
     _refused(proc, *words)
-    assert proc.stdout == ""                                  # refused before minimising
+    assert proc.stdout == ""  # refused before minimising
     assert _listing(built) == before
 
 
 # ---- sizes: estimated before building -----------------------------------------------------
+
 
 def test_footprint_estimate_counts_filaments_and_refuses_what_cannot_fit(tmp_path):
     for defect, R in (("5", 3), ("7", 4), ("none", 4), ("5", 10)):
@@ -207,12 +236,16 @@ def test_footprint_estimate_counts_filaments_and_refuses_what_cannot_fit(tmp_pat
 
 # ---- command-line ranges ------------------------------------------------------------------
 
-@pytest.mark.parametrize("args, words", [
-    (["--seed-n", "1", "--seed-A", "-5"], ["seed A = -5.0", "0 <= A <= 2"]),
-    (["--seed-n", "1", "--seed-A", "1e6"], ["seed A = 1000000.0", "0 <= A <= 2"]),
-    (["--seed-n", "-1"], ["seed n = -1", "0 <= n <= 100"]),
-    (["--seed-n", "101"], ["seed n = 101", "0 <= n <= 100"]),
-])
+
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["--seed-n", "1", "--seed-A", "-5"], ["seed A = -5.0", "0 <= A <= 2"]),
+        (["--seed-n", "1", "--seed-A", "1e6"], ["seed A = 1000000.0", "0 <= A <= 2"]),
+        (["--seed-n", "-1"], ["seed n = -1", "0 <= n <= 100"]),
+        (["--seed-n", "101"], ["seed n = 101", "0 <= n <= 100"]),
+    ],
+)
 def test_build_seed_ranges_are_the_configs(tmp_path, args, words):
     _refused(_cli("build", "--R", "3", *args, "-o", "s.data", cwd=tmp_path), *words)
     assert _listing(tmp_path) == []
@@ -227,8 +260,10 @@ def test_eps_is_named_not_the_derived_B(built):
 def test_more_ranks_than_cores_are_refused(built):
     n = available_cores() + 1
     before = _listing(built)
-    for args in (["minimize", "b.data", "--gamma", "100", "--min-style", "cg", "-o", "m.data"],
-                 ["energy", "b.data", "--gamma", "100", "--engine", "lammps"]):
+    for args in (
+        ["minimize", "b.data", "--gamma", "100", "--min-style", "cg", "-o", "m.data"],
+        ["energy", "b.data", "--gamma", "100", "--engine", "lammps"],
+    ):
         _refused(_cli(*args, "--np", n, cwd=built), f"np = {n}", f"1 <= np <= {n - 1}", "cores")
     assert _listing(built) == before
 
@@ -254,11 +289,17 @@ etol = 1e-10
 """
 
 
-@pytest.mark.parametrize("edit, words", [
-    (("R = 2.0", "R = [3.0, 3.0]"), ["bundle.R", "distinct"]),
-    (("l0 = 0.25", "l0 = [0.25, 0.2, 0.25]"), ["bundle.l0", "distinct"]),
-    (('defects = "5"', "defects = [[0.0, 0.0, 1], [0.0, 0.0, 1]]"), ["bundle.defects", "R = 2", "allowed"]),
-])
+@pytest.mark.parametrize(
+    "edit, words",
+    [
+        (("R = 2.0", "R = [3.0, 3.0]"), ["bundle.R", "distinct"]),
+        (("l0 = 0.25", "l0 = [0.25, 0.2, 0.25]"), ["bundle.l0", "distinct"]),
+        (
+            ('defects = "5"', "defects = [[0.0, 0.0, 1], [0.0, 0.0, 1]]"),
+            ["bundle.defects", "R = 2", "allowed"],
+        ),
+    ],
+)
 def test_bad_scans_and_defects_leave_nothing(tmp_path, edit, words):
     cfg = tmp_path / "bad.toml"
     cfg.write_text(TINY.replace(*edit))
@@ -267,6 +308,7 @@ def test_bad_scans_and_defects_leave_nothing(tmp_path, edit, words):
 
 
 # ---- a tiny real run: analysis, figures, files ----------------------------------------------
+
 
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
@@ -337,6 +379,7 @@ def test_an_unreliable_tilt_fit_is_not_ok_and_the_figure_says_so(tiny_run):
 
 # ---- round-off is not twist ------------------------------------------------------------------
 
+
 def test_round_off_tilt_counts_no_reversals(tmp_path, rng):
     b = extrude(hexagonal_disk(4), 4, 2.0, 0.2)
     assert an.twist_reversals(b.xy, b.l0) == 0
@@ -351,6 +394,7 @@ def test_round_off_tilt_counts_no_reversals(tmp_path, rng):
 
 
 # ---- messages and files ------------------------------------------------------------------------
+
 
 def test_python_dash_m_lmpbundle_and_the_demo_help(tmp_path):
     proc = _cli("--help", cwd=tmp_path)

@@ -11,10 +11,13 @@ from conftest import wrinkled_bundle
 from scipy.optimize import minimize
 
 from lmpbundle import reference
-from lmpbundle.decks import Minimizer, communication_cutoff, render_deck
+from lmpbundle.backends import minimize as lammps_minimize
+from lmpbundle.decks import communication_cutoff, render_deck
 from lmpbundle.lammps_io import read_bundle, write_bundle
+from lmpbundle.minimizer import Minimizer
 from lmpbundle.model import Model
-from lmpbundle.runner import LammpsError, lammps_energy, lammps_minimize, parse_result, read_forces, run_deck
+from lmpbundle.record import parse_result
+from lmpbundle.runner import LammpsError, lammps_energy, read_forces, run_deck
 
 
 @pytest.mark.parametrize("defect", ["5", "7"])
@@ -61,7 +64,7 @@ def test_adapted_windows_stay_exact(tmp_path, A, wrinkle, most_searched):
         forces_file="forces.dump",
         title="adapted windows",
     )
-    deck = deck.replace("run             0\n", "run             70\n", 1)    # results after the 71st
+    deck = deck.replace("run             0\n", "run             70\n", 1)  # results after the 71st
     deck += 'print "WINDOWS $(f_coh[1]:%.6f) $(f_coh[3]:%.6f)"\n'
     (tmp_path / "energy.in").write_text(deck)
     log = run_deck(tmp_path / "energy.in", tmp_path)
@@ -71,8 +74,8 @@ def test_adapted_windows_stay_exact(tmp_path, A, wrinkle, most_searched):
     assert parse_result(log)["E_coh"] == pytest.approx(ref.E_coh, rel=1e-10)
     assert np.abs(f[..., :2] + ref.gradient).max() < 1e-8 * np.abs(ref.gradient).max()
     print("segments tested per contact", tested, "fraction left to the general search", searched)
-    assert tested > 2.5                 # wider windows were used
-    assert searched < most_searched     # at moderate tilt most contacts stay in the stream
+    assert tested > 2.5  # wider windows were used
+    assert searched < most_searched  # at moderate tilt most contacts stay in the stream
 
 
 def test_one_and_two_ranks_agree(tmp_path):
@@ -93,8 +96,14 @@ def test_missing_ghost_vertex_is_a_clear_error(tmp_path):
     b = wrinkled_bundle("5", R=3, length_ratio=10, seed_n=1, A=1.0, wrinkle=0.1)
     m = Model.from_gamma(100, 3, l0=b.l0)
     data, topo = write_bundle(b, tmp_path / "bundle.data")
-    deck = render_deck(data_file=data.name, topology_file=topo.name, model=m, comm_cutoff=1.5 * b.l0,
-                       mode="energy", title="too small a ghost cutoff")
+    deck = render_deck(
+        data_file=data.name,
+        topology_file=topo.name,
+        model=m,
+        comm_cutoff=1.5 * b.l0,
+        mode="energy",
+        title="too small a ghost cutoff",
+    )
     (tmp_path / "energy.in").write_text(deck)
     with pytest.raises(LammpsError, match=r"is not on rank \d; increase comm_modify cutoff"):
         run_deck(tmp_path / "energy.in", tmp_path, 2)
@@ -106,7 +115,7 @@ def _dump_frames(path):
     for block in path.read_text().split("ITEM: TIMESTEP\n")[1:]:
         rows = block.splitlines()
         n = int(rows[2])
-        arr = np.array([r.split() for r in rows[8:8 + n]], float)
+        arr = np.array([r.split() for r in rows[8 : 8 + n]], float)
         yield int(rows[0]), arr[:, 1:3], arr[:, 4:6]
 
 
@@ -131,8 +140,11 @@ def test_two_rank_minimisation_through_reneighbouring(tmp_path):
         title="2 ranks",
     )
     deck = re.sub(r"^thermo\s+\d+$", "thermo          5", deck, flags=re.M).replace(
-        "min_style", "dump d all custom 5 traj.dump id x y z fx fy fz\n"
-        "dump_modify d sort id format float %.17g\nmin_style", 1)
+        "min_style",
+        "dump d all custom 5 traj.dump id x y z fx fy fz\n"
+        "dump_modify d sort id format float %.17g\nmin_style",
+        1,
+    )
     (tmp_path / "minimize.in").write_text(deck)
     log = run_deck(tmp_path / "minimize.in", tmp_path, 2)
     assert "1 by 1 by 2 MPI processor grid" in log
@@ -188,11 +200,11 @@ def test_angle_virial_and_per_atom_energies(tmp_path, np_ranks):
     e = np.concatenate([np.diff(b.xy, axis=1), np.full((b.n_filaments, b.n_layers - 1, 1), b.l0)], axis=-1)
     length = np.linalg.norm(e, axis=-1)
     T = e / length[..., None]
-    angle = m.B * (1 - np.sum(T[:, :-1] * T[:, 1:], axis=-1)) / length[:, :-1]    # at vertices 1 .. N_v - 2
+    angle = m.B * (1 - np.sum(T[:, :-1] * T[:, 1:], axis=-1)) / length[:, :-1]  # at vertices 1 .. N_v - 2
     expected = np.zeros_like(per_atom)
     for shift in (0, 1, 2):
-        expected[:, shift:shift + b.n_layers - 2] += angle / 3
-    assert np.abs(per_atom - expected).max() < 1e-10 * np.abs(expected).max()    # (1 - cos) cancels digits
+        expected[:, shift : shift + b.n_layers - 2] += angle / 3
+    assert np.abs(per_atom - expected).max() < 1e-10 * np.abs(expected).max()  # (1 - cos) cancels digits
 
 
 @pytest.mark.parametrize("np_ranks", [1, 2])
@@ -222,7 +234,7 @@ def test_contact_virial_is_the_strain_derivative_of_the_cohesion(tmp_path, np_ra
     )
     (tmp_path / "virial.in").write_text(deck)
     log = run_deck(tmp_path / "virial.in", tmp_path, np_ranks)
-    W = np.array(re.search(r"^VIRIAL (.+)$", log, re.M).group(1).split(), float)   # xx yy zz xy xz yz
+    W = np.array(re.search(r"^VIRIAL (.+)$", log, re.M).group(1).split(), float)  # xx yy zz xy xz yz
     off = np.array(re.search(r"^VIRIAL_OFF (.+)$", log, re.M).group(1).split(), float)
 
     def e_coh(xy):
@@ -235,7 +247,7 @@ def test_contact_virial_is_the_strain_derivative_of_the_cohesion(tmp_path, np_ra
 
     h = 1e-6
     expected = {}
-    for a, c, k in ((0, 0, 0), (1, 1, 1), (0, 1, 3)):    # xx, yy and xy (= yx: the forces are central)
+    for a, c, k in ((0, 0, 0), (1, 1, 1), (0, 1, 3)):  # xx, yy and xy (= yx: the forces are central)
         expected[k] = -(e_coh(strained(a, c, h)) - e_coh(strained(a, c, -h))) / (2 * h)
     scale = np.abs(W).max()
     assert scale > 1.0
@@ -257,8 +269,13 @@ def test_minimum_matches_scipy_lbfgs_on_reference(tmp_path, style):
         e = reference.energy(flat.reshape(shape), b.pairs, m)
         return e.E_total, e.gradient.ravel()
 
-    res = minimize(fun, b.xy.ravel(), jac=True, method="L-BFGS-B",
-                   options={"maxiter": 50000, "maxcor": 30, "ftol": 1e-16, "gtol": 1e-10})
+    res = minimize(
+        fun,
+        b.xy.ravel(),
+        jac=True,
+        method="L-BFGS-B",
+        options={"maxiter": 50000, "maxcor": 30, "ftol": 1e-16, "gtol": 1e-10},
+    )
     assert rec.E_total == pytest.approx(res.fun, rel=1e-6)
     # the written minimum scores the same energy in the reference
     back = read_bundle(tmp_path / "minimum.data")
@@ -270,8 +287,12 @@ def test_minimum_matches_scipy_lbfgs_on_reference(tmp_path, style):
 @pytest.mark.parametrize("style", ["cg", "lbfgs"])
 def test_non_converged_minimisation_is_flagged(tmp_path, style):
     b = wrinkled_bundle("5", R=2, length_ratio=2, seed_n=1, A=0.3)
-    rec = lammps_minimize(b, Model.from_gamma(300, 2, l0=b.l0), tmp_path,
-                          Minimizer(style, etol=0.0, ftol=0.0, maxiter=5, maxeval=50))
+    rec = lammps_minimize(
+        b,
+        Model.from_gamma(300, 2, l0=b.l0),
+        tmp_path,
+        Minimizer(style, etol=0.0, ftol=0.0, maxiter=5, maxeval=50),
+    )
     assert not rec.converged
     assert rec.stop_criterion in ("max iterations", "max force evaluations")
     assert "max" in rec.stage_criteria.split(";")[0]
@@ -283,18 +304,22 @@ def _deck_with_topology(tmp_path, topo_text):
     (tmp_path / "t.topology").write_text(topo_text)
     from lmpbundle.decks import render_deck
 
-    deck = render_deck(data_file="in.data", topology_file="t.topology", model=Model(B=1.0),
-                       comm_cutoff=2.0, mode="energy")
+    deck = render_deck(
+        data_file="in.data", topology_file="t.topology", model=Model(B=1.0), comm_cutoff=2.0, mode="energy"
+    )
     (tmp_path / "e.in").write_text(deck)
     return b
 
 
-@pytest.mark.parametrize("text,message", [
-    (None, "cannot open topology file"),
-    ("this is not\na topology\n", "garbled"),
-    ("5 11\n1 2\n", "the system has"),
-    ("{nf} {nv}\n1 999\n", "invalid"),
-])
+@pytest.mark.parametrize(
+    "text,message",
+    [
+        (None, "cannot open topology file"),
+        ("this is not\na topology\n", "garbled"),
+        ("5 11\n1 2\n", "the system has"),
+        ("{nf} {nv}\n1 999\n", "invalid"),
+    ],
+)
 def test_bad_topology_gives_clear_lammps_error(tmp_path, text, message):
     b = wrinkled_bundle("5", R=2)
     if text is not None:
@@ -313,11 +338,40 @@ def _cli(*args, cwd):
 
 
 def test_cli_lammps_energy_and_minimize(tmp_path):
-    assert _cli("build", "--defect", "7", "--R", "2", "--length-ratio", "2", "--seed-n", "1",
-                "-o", "b.data", cwd=tmp_path).returncode == 0
+    assert (
+        _cli(
+            "build",
+            "--defect",
+            "7",
+            "--R",
+            "2",
+            "--length-ratio",
+            "2",
+            "--seed-n",
+            "1",
+            "-o",
+            "b.data",
+            cwd=tmp_path,
+        ).returncode
+        == 0
+    )
     ref = json.loads(_cli("energy", "b.data", "--gamma", "80", "--R", "2", "--json", cwd=tmp_path).stdout)
-    lmp = json.loads(_cli("energy", "b.data", "--gamma", "80", "--R", "2", "--json", "--engine", "lammps",
-                          "--np", "2", cwd=tmp_path).stdout)
+    lmp = json.loads(
+        _cli(
+            "energy",
+            "b.data",
+            "--gamma",
+            "80",
+            "--R",
+            "2",
+            "--json",
+            "--engine",
+            "lammps",
+            "--np",
+            "2",
+            cwd=tmp_path,
+        ).stdout
+    )
     assert lmp["engine"] == "lammps"
     for k in ("E_bend", "E_coh", "E_total"):
         assert lmp[k] == pytest.approx(ref[k], rel=1e-10)
@@ -360,7 +414,20 @@ def test_cli_lammps_energy_and_minimize(tmp_path):
     )
     assert two["converged"] and two["E_total"] == pytest.approx(out["E_total"], rel=1e-9)
     # the Python lbfgs runs LAMMPS in process: one rank, said before anything is written
-    bad = _cli("minimize", "b.data", "--gamma", "80", "--R", "2", "--np", "2", "--min-style", "lbfgs",
-               "-o", "never/m.data", cwd=tmp_path)
+    bad = _cli(
+        "minimize",
+        "b.data",
+        "--gamma",
+        "80",
+        "--R",
+        "2",
+        "--np",
+        "2",
+        "--min-style",
+        "lbfgs",
+        "-o",
+        "never/m.data",
+        cwd=tmp_path,
+    )
     assert bad.returncode == 2 and "np" in bad.stderr and "1 with min style lbfgs" in bad.stderr
     assert not (tmp_path / "never").exists()

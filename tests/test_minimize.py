@@ -15,9 +15,9 @@ from lmpbundle.precondition import BundlePreconditioner, pair_laplacian, second_
 def assembled(b, m, shift):
     """P of lmpbundle.precondition as one sparse matrix on the flat (N_f, N_v, 2) layout."""
     D = second_difference(b.n_layers)
-    P = (m.B / m.l0**3) * sparse.kron(sparse.identity(b.n_filaments), D.T @ D) \
-        + 0.5 * m.eps * sparse.kron(sparse.csr_matrix(pair_laplacian(b.pairs, b.n_filaments)),
-                                    sparse.identity(b.n_layers))
+    P = (m.B / m.l0**3) * sparse.kron(sparse.identity(b.n_filaments), D.T @ D) + 0.5 * m.eps * sparse.kron(
+        sparse.csr_matrix(pair_laplacian(b.pairs, b.n_filaments)), sparse.identity(b.n_layers)
+    )
     return sparse.kron(P, sparse.identity(2)) + shift * sparse.identity(2 * b.n_filaments * b.n_layers)
 
 
@@ -27,11 +27,12 @@ def test_preconditioner_inverts_the_assembled_matrix():
     pre = BundlePreconditioner.for_bundle(b, m, shift=0.05)
     v = np.random.default_rng(1).standard_normal(b.xy.size)
     Pv = assembled(b, m, 0.05) @ v
-    np.testing.assert_allclose(pre.apply(Pv), v, atol=2e-4 * np.abs(v).max())     # float32 transforms
+    np.testing.assert_allclose(pre.apply(Pv), v, atol=2e-4 * np.abs(v).max())  # float32 transforms
     # a new B along a sweep: the same eigenvectors, the new stiffness
     m2 = Model(B=3 * m.B, eps=m.eps, l0=m.l0)
-    np.testing.assert_allclose(pre.for_model(m2, shift=0.05).apply(assembled(b, m2, 0.05) @ v), v,
-                               atol=2e-4 * np.abs(v).max())
+    np.testing.assert_allclose(
+        pre.for_model(m2, shift=0.05).apply(assembled(b, m2, 0.05) @ v), v, atol=2e-4 * np.abs(v).max()
+    )
 
 
 @pytest.mark.fast
@@ -64,8 +65,9 @@ def test_lbfgs_with_the_exact_preconditioner_solves_a_quadratic_in_one_step():
     def fun(x):
         return 0.5 * x @ A @ x - b @ x, A @ x - b
 
-    exact = lbfgs.minimize(fun, np.zeros(30), lambda g: np.linalg.solve(A, g), etol=0.0, ftol=1e-10,
-                           maxiter=50, maxeval=100)
+    exact = lbfgs.minimize(
+        fun, np.zeros(30), lambda g: np.linalg.solve(A, g), etol=0.0, ftol=1e-10, maxiter=50, maxeval=100
+    )
     assert exact.converged and exact.stop_criterion == "force tolerance" and exact.iterations == 1
     np.testing.assert_allclose(exact.x, x_star, rtol=1e-10)
     plain = lbfgs.minimize(fun, np.zeros(30), lambda g: g, etol=0.0, ftol=1e-10, maxiter=500, maxeval=1000)
@@ -99,7 +101,7 @@ def test_lbfgs_rosenbrock_and_its_caps():
 def test_session_lbfgs_minimum_is_a_minimum_of_the_reference(tmp_path):
     # on the plugin's forces: the record's energies and force norm are the numpy reference's at
     # the returned positions, and L-BFGS started again there finds nothing lower
-    from lmpbundle.decks import Minimizer
+    from lmpbundle.minimizer import Minimizer
     from lmpbundle.session import LammpsSession, minimize_lbfgs
 
     b, m = Case(R=2.0, length_ratio=2.0, gamma=300.0).build()

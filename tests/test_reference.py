@@ -94,8 +94,8 @@ def test_window_certificate_defeats_naive_window():
     nv = 21
     xy = np.zeros((2, nv, 2))
     xy[1, :, 0] = 1.0
-    xy[1, 10, 0] = 3.0           # j bulges away at layer 10
-    xy[1, 13, 0] = 0.35          # and comes very close at layer 13
+    xy[1, 10, 0] = 3.0  # j bulges away at layer 10
+    xy[1, 13, 0] = 0.35  # and comes very close at layer 13
     pairs = np.array([[0, 1]])
     naive = reference.closest_contacts(xy, pairs, l0, window=1, exhaustive=False)
     exact = reference.closest_contacts(xy, pairs, l0, exhaustive=True)

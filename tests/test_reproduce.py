@@ -37,17 +37,17 @@ def test_fivefold_branches_at_reduced_size(reduced):
     seeds = {t["attrs"]["seed"]: t for t in data["tasks"].values()}
     assert sorted(seeds) == [0, 1, 2]
     assert all(len(t["gamma"]) == 11 and t["converged"].all() for t in seeds.values())
-    np.testing.assert_array_equal(seeds[0]["reversals"], 0)                 # uniform twist at every gamma
-    assert all(int(t["reversals"][0]) == n for n, t in seeds.items())        # each seed starts on its branch
+    np.testing.assert_array_equal(seeds[0]["reversals"], 0)  # uniform twist at every gamma
+    assert all(int(t["reversals"][0]) == n for n, t in seeds.items())  # each seed starts on its branch
     a = fivefold_analysis(data)
-    assert a["n0_lowest"].all()                                              # n = 0 lowest at every gamma
+    assert a["n0_lowest"].all()  # n = 0 lowest at every gamma
     E0 = seeds[0]["E_total"]
-    assert np.all(np.diff(seeds[0]["B"]) > 0)                                # gamma falls, B grows
-    assert np.all(np.diff(E0) > 0) and seeds[0]["attrs"]["metastable_steps"] == []   # the ground state
+    assert np.all(np.diff(seeds[0]["B"]) > 0)  # gamma falls, B grows
+    assert np.all(np.diff(E0) > 0) and seeds[0]["attrs"]["metastable_steps"] == []  # the ground state
     for t in seeds.values():
         falls = np.flatnonzero(np.diff(t["E_total"]) < 0)  # only a metastable branch may fall,
-        assert set(falls) <= set(t["attrs"]["metastable_steps"])             # and each fall is flagged
-        for k in falls:                                                      # onto the n = 0 branch
+        assert set(falls) <= set(t["attrs"]["metastable_steps"])  # and each fall is flagged
+        for k in falls:  # onto the n = 0 branch
             assert t["E_total"][k + 1] == pytest.approx(E0[k + 1], rel=1e-7)
             assert int(t["reversals"][k + 1]) == 0
     assert np.degrees(seeds[0]["mean_tilt"][0]) > 15.0  # strongly twisted at gamma = 25,000
@@ -79,13 +79,28 @@ def test_report_rows_figures_and_regeneration_from_compact_data(reduced):
             assert (out / p).stat().st_size > 10_000
             assert f"]({p})" in (out / "reproduction.md").read_text()
     before = json.loads((out / "reproduction" / "comparison.json").read_text())
-    proc = subprocess.run([sys.executable, "-m", "lmpbundle", "reproduce", "fivefold", "sevenfold-rigid",
-                           "--from-results", "--out", str(out), "--runs", str(root / "nothing")],
-                          capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "lmpbundle",
+            "reproduce",
+            "fivefold",
+            "sevenfold-rigid",
+            "--from-results",
+            "--out",
+            str(out),
+            "--runs",
+            str(root / "nothing"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr
     after = json.loads((out / "reproduction" / "comparison.json").read_text())
     assert after["rows"] == before["rows"]
-    assert not (root / "nothing").exists()                                  # nothing ran
+    assert not (root / "nothing").exists()  # nothing ran
 
 
 def test_unknown_figure_is_refused_before_anything(tmp_path):

@@ -19,6 +19,7 @@ from lmpbundle.bundle import SEED_AMPLITUDE
 from lmpbundle.config import load_config, parse_config
 from lmpbundle.errors import InputError
 from lmpbundle.lammps_io import read_bundle
+from lmpbundle.minimizer import Minimizer
 from lmpbundle.model import Model, metastable_previous
 from lmpbundle.protocols import richardson
 from lmpbundle.run_analysis import analyze_run
@@ -62,7 +63,7 @@ INPUTS = {
 
 @pytest.mark.parametrize("style", ["lbfgs", "cg", "bundle/lbfgs"])
 def test_tiny_sweep_end_to_end(tmp_path, style):
-    cfg = _config(tmp_path, TINY.replace("[minimizer]", f"[minimizer]\nstyle = \"{style}\""))
+    cfg = _config(tmp_path, TINY.replace("[minimizer]", f'[minimizer]\nstyle = "{style}"'))
     out = tmp_path / "run"
     summary = execute(cfg, out, quiet=True)
     assert not summary.failed and summary.computed_steps == 6
@@ -86,7 +87,8 @@ def test_tiny_sweep_end_to_end(tmp_path, style):
             back = read_bundle(out / "tasks" / name / f"step_{k:04d}.data")
             np.testing.assert_allclose(back.xy, t["positions"][k], atol=1e-14)
     for f in ("config.toml", "config.resolved.json", "tasks/n0/step_0002.dump") + tuple(
-            f"tasks/n0/{name}" for name in INPUTS[style]):
+        f"tasks/n0/{name}" for name in INPUTS[style]
+    ):
         assert (out / f).exists(), f
     # re-running a finished run computes nothing
     again = execute(cfg, out, quiet=True)
@@ -118,17 +120,17 @@ def test_lbfgs_minima_are_at_or_below_the_decks_cg(tmp_path):
     runs = {}
     for style in ("lbfgs", "cg"):
         out = tmp_path / style
-        text = TINY.replace("etol = 1e-10", f"etol = 1e-12\nstyle = \"{style}\"")
+        text = TINY.replace("etol = 1e-10", f'etol = 1e-12\nstyle = "{style}"')
         execute(_config(tmp_path, text, f"{style}.toml"), out, quiet=True)
         runs[style] = read_results(out, positions=True)["tasks"]
     agree = 0
     for name in ("n0", "n1"):
         a, b = runs["lbfgs"][name], runs["cg"][name]
-        assert np.all(a["E_total"] <= b["E_total"] * (1 + 1e-7))      # 1e-7: the kinks of E_coh
+        assert np.all(a["E_total"] <= b["E_total"] * (1 + 1e-7))  # 1e-7: the kinks of E_coh
         same = np.abs(a["E_total"] - b["E_total"]) <= 1e-6 * b["E_total"]
         np.testing.assert_allclose(a["mean_tilt"][same], b["mean_tilt"][same], atol=1e-3)
         agree += same.sum()
-        assert np.all(a["evaluations"] * 5 < b["evaluations"])     # measured: 30-100x fewer
+        assert np.all(a["evaluations"] * 5 < b["evaluations"])  # measured: 30-100x fewer
     assert agree >= 3
 
 
@@ -177,7 +179,7 @@ def test_sigkill_then_resume_is_bitwise_identical(tmp_path, style, inputs):
     assert proc.poll() is None, "the sweep finished before it could be killed"
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
-    time.sleep(0.5)                             # LAMMPS dies with its parent (PDEATHSIG)
+    time.sleep(0.5)  # LAMMPS dies with its parent (PDEATHSIG)
     assert not (cut / "tasks" / "n1" / "step_0005.done").exists()
     done_before = sorted(p.name for p in (cut / "tasks" / "n1").glob("*.done"))
     assert 3 <= len(done_before) < 6
@@ -193,19 +195,25 @@ def test_sigkill_then_resume_is_bitwise_identical(tmp_path, style, inputs):
         assert np.array_equal(a[k], b[k]), k
 
 
-@pytest.mark.parametrize("edit, field", [
-    ("R = 2.0", "bundle.R", ),
-    ("defects = \"5\"", "bundle.defects"),
-    ("length_ratio = 2.0", "bundle.length_ratio"),
-    ("l0 = 0.2", "bundle.l0"),
-    ("seeds = [0, 1]", "protocol.seeds"),
-    ("amplitude = 0.2", "protocol.amplitude"),
-    ("start = 1000.0", "protocol.gamma.start"),
-    ("steps = 2", "protocol.gamma.steps"),
-    ("spacing = \"log\"", "protocol.gamma.spacing"),
-    ("etol = 1e-10", "minimizer.etol"),
-    ("parallel_runs = 2", "resources.parallel_runs"),
-])
+@pytest.mark.parametrize(
+    "edit, field",
+    [
+        (
+            "R = 2.0",
+            "bundle.R",
+        ),
+        ('defects = "5"', "bundle.defects"),
+        ("length_ratio = 2.0", "bundle.length_ratio"),
+        ("l0 = 0.2", "bundle.l0"),
+        ("seeds = [0, 1]", "protocol.seeds"),
+        ("amplitude = 0.2", "protocol.amplitude"),
+        ("start = 1000.0", "protocol.gamma.start"),
+        ("steps = 2", "protocol.gamma.steps"),
+        ('spacing = "log"', "protocol.gamma.spacing"),
+        ("etol = 1e-10", "minimizer.etol"),
+        ("parallel_runs = 2", "resources.parallel_runs"),
+    ],
+)
 def test_invalid_values_name_the_field_and_write_nothing(tmp_path, edit, field):
     bad = {
         "R = 2.0": "R = -1.0",
@@ -242,6 +250,27 @@ def test_lbfgs_runs_on_one_rank_without_polish():
     assert not default.minimizer.in_process and default.resources.ranks_per_run == 2
 
 
+@pytest.mark.parametrize(
+    "settings, field",
+    [
+        ({"etol": 2.0}, "minimizer.etol"),
+        ({"ftol": "small"}, "minimizer.ftol"),
+        ({"maxiter": 2.5}, "minimizer.maxiter"),
+        ({"style": "bfgs"}, "minimizer.style"),
+        ({"style": "cg", "polish": "cg2"}, "minimizer.polish"),
+    ],
+)
+def test_minimizer_settings_are_checked_once_under_one_name(settings, field):
+    # the same message from a configuration and from the settings type itself (lmpbundle minimize, benchmarks)
+    with pytest.raises(InputError) as from_config:
+        parse_config({"minimizer": settings})
+    with pytest.raises(InputError) as direct:
+        Minimizer(**settings)
+    assert str(from_config.value) == str(direct.value) and str(direct.value).startswith(f"{field} = ")
+    assert Minimizer("cg").polish == "hftn" and Minimizer("cg", polish="none").polish is None
+    assert Minimizer("fire", maxiter=7).maxiter == 7 and isinstance(Minimizer(etol=0).etol, float)
+
+
 def test_unknown_keys_and_core_budget(tmp_path):
     with pytest.raises(InputError, match="unknown key 'Radius'.*allowed"):
         parse_config({"bundle": {"Radius": 3}})
@@ -254,7 +283,7 @@ def test_unknown_keys_and_core_budget(tmp_path):
 
 
 def test_non_converged_step_is_flagged_and_the_sweep_goes_on(tmp_path):
-    text = TINY.replace("etol = 1e-10", "etol = 0.0\nftol = 0.0\nmaxeval = 5\npolish = \"none\"")
+    text = TINY.replace("etol = 1e-10", 'etol = 0.0\nftol = 0.0\nmaxeval = 5\npolish = "none"')
     text = text.replace("seeds = [0, 1]", "seeds = [1]")
     summary = execute(_config(tmp_path, text), tmp_path / "run", quiet=True)
     assert not summary.failed
@@ -285,7 +314,7 @@ ftol = 1e-9
     assert set(res["tasks"]) == {"l00.2-n0", "l00.1-n0"}
     for t in res["tasks"].values():
         xy = t["positions"][0]
-        np.testing.assert_allclose(np.diff(xy, 2, axis=1), 0.0, atol=1e-12)   # straight lines
+        np.testing.assert_allclose(np.diff(xy, 2, axis=1), 0.0, atol=1e-12)  # straight lines
         assert t["E_bend"][0] == 0.0 and t["converged"][0]
         l0 = t["attrs"]["l0"]
         e = reference.energy(xy, t["pairs"], Model(B=0.0, l0=l0))
@@ -332,8 +361,9 @@ etol = 1e-10
     assert not summary.failed
     t = read_results(tmp_path / "run", positions=True)["tasks"]["n0"]
     xy = t["positions"][0]
-    straight = reference.energy(np.broadcast_to(xy.mean(axis=1, keepdims=True), xy.shape).copy(), t["pairs"],
-                                Model(B=0.0, l0=0.2))
+    straight = reference.energy(
+        np.broadcast_to(xy.mean(axis=1, keepdims=True), xy.shape).copy(), t["pairs"], Model(B=0.0, l0=0.2)
+    )
     relaxed_straight = reference.energy(t["initial_xy"], t["pairs"], Model(B=0.0, l0=0.2))
     assert t["E_coh"][0] < 0.95 * min(straight.E_coh, relaxed_straight.E_coh)
     assert np.degrees(analysis.mean_tilt(xy, 0.2)) > 10.0

@@ -39,8 +39,10 @@ spacing = "log"
 etol = 1e-10
 """
 CHROMIUM = next(filter(None, map(shutil.which, ("chromium", "chromium-browser", "google-chrome"))), None)
-needs_chromium = pytest.mark.skipif(CHROMIUM is None, reason="no Chromium binary: apt-get install chromium "
-                                    "(.ci/run installs it where apt-get is available)")
+needs_chromium = pytest.mark.skipif(
+    CHROMIUM is None,
+    reason="no Chromium binary: apt-get install chromium (.ci/run installs it where apt-get is available)",
+)
 VIEWPORT = {"width": 1000, "height": 800}
 # the filaments moved along x by DX: out of the scene's fixed range (clipped), axes and colour bar stay
 SHIFT = "Plotly.restyle(gd, {{x: [Array.from(gd._fullData[0].x, v => v + {})]}}, [0])"
@@ -105,7 +107,7 @@ def test_trim_sets_the_z_range_and_the_active_button():
     trims = sorted(set(TRIMS) | {0.25})
     assert [b.label for b in buttons] == ["ends: all" if f == 0 else f"trim {f:.0%}" for f in trims]
     assert buttons[fig.layout.updatemenus[0].active].label == "trim 25%"
-    assert not fig.layout.sliders    # one frame: no slider
+    assert not fig.layout.sliders  # one frame: no slider
 
 
 def test_caps_subsample_frames_and_layers_keeping_the_ends():
@@ -144,9 +146,11 @@ def _view(*args):
 
 
 def test_view_refuses_a_missing_task_or_step_naming_the_allowed_values(sweep_run, tmp_path):
-    for args, words in ((["--task", "n7"], ["--task", "'n7'", "allowed n1"]),
-                        (["--step", "3"], ["--step", "-3 .. 2", "3 stored steps"]),
-                        (["--trim", "0.5"], ["--trim", "0 <= trim < 0.5"])):
+    for args, words in (
+        (["--task", "n7"], ["--task", "'n7'", "allowed n1"]),
+        (["--step", "3"], ["--step", "-3 .. 2", "3 stored steps"]),
+        (["--trim", "0.5"], ["--trim", "0 <= trim < 0.5"]),
+    ):
         result = _view(sweep_run, *args, "-o", tmp_path / "x.html")
         assert result.exit_code == 2 and all(w in result.output for w in words), result.output
     result = _view(sweep_run / "tasks" / "n1" / "step_0000.data", "--step", "0", "-o", tmp_path / "x.html")
@@ -176,7 +180,7 @@ class Page:
         self.context = browser.new_context(offline=True, viewport=VIEWPORT)
         self.context.route("**/*", self._route)
         self.page = self.context.new_page()
-        self.page.set_default_timeout(120_000)          # parsing plotly.js takes seconds on a busy machine
+        self.page.set_default_timeout(120_000)  # parsing plotly.js takes seconds on a busy machine
         self.page.on("console", lambda m: self.errors.append(m.text) if m.type == "error" else None)
         self.page.on("pageerror", lambda e: self.errors.append(str(e)))
         self.page.goto(url)
@@ -226,7 +230,7 @@ def test_page_renders_offline_with_buttons_and_slider(sweep_run, tmp_path, brows
     assert (white == 255).all()
     p = Page(browser, html.as_uri())
     shown = p.pixels()
-    assert _changed(shown, white, 10).sum() > 0.2 * shown[..., 0].size       # axes, grid, title, colour bar
+    assert _changed(shown, white, 10).sum() > 0.2 * shown[..., 0].size  # axes, grid, title, colour bar
     p.js(SHIFT.format(1e3))
     no_filaments = p.pixels()
     p.js(SHIFT.format(-1e3))
@@ -258,7 +262,7 @@ def test_page_renders_offline_with_buttons_and_slider(sweep_run, tmp_path, brows
     rail = p.page.locator(".slider-rail-rect").bounding_box()
     p.page.mouse.click(rail["x"] + rail["width"] - 2, rail["y"] + rail["height"] / 2)
     p.settle()
-    label = p.page.locator(".slider-group > text.slider-label").text_content()   # the current value
+    label = p.page.locator(".slider-group > text.slider-label").text_content()  # the current value
     assert label == f"step 2: γ = {t['gamma'][2]:.5g}, E_total = {t['E_total'][2]:.8g}", label
     x = np.array(p.js("Array.from(gd._fullData[0].x)"), float)
     np.testing.assert_allclose(x[~np.isnan(x)], t["positions"][2][..., 0].ravel(), atol=1e-5)
