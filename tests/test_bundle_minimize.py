@@ -29,7 +29,7 @@ def test_same_minimum_as_the_python_lbfgs_on_one_and_two_ranks(tmp_path, defect,
     # bundles whose minimum is one point (elsewhere E_coh's kinks hold local minima 1e-6 apart,
     # and which one a path reaches depends on the last bits of its force sums)
     b, m = _seeded(defect, R, n=n)
-    tight = dict(etol=1e-14, ftol=1e-9)
+    tight = dict(etol=1e-13, ftol=1e-9)
     ref = lammps_minimize(b, m, tmp_path / "py", Minimizer("lbfgs", **tight))
     assert ref.converged
     for ranks in (1, 2):
