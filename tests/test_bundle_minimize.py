@@ -143,5 +143,6 @@ def test_sweep_with_the_default_style_on_two_ranks(tmp_path):
     assert out[1]["converged"].all() and out[2]["converged"].all()
     # two ranks sum the forces in another order, so the paths part in the last bits; E_coh has
     # kinks (a contact switching segment) where these minima sit, and a stop on the energy
-    # tolerance fixes E to ~1e-8 there (a tighter ftol ends in "linesearch failed" on both)
-    np.testing.assert_allclose(out[2]["E_total"], out[1]["E_total"], rtol=1e-7)
+    # tolerance fixes E to ~1e-8 there, and neighbouring kink minima lie ~1e-7 apart (a tighter
+    # ftol ends in "linesearch failed" on both)
+    np.testing.assert_allclose(out[2]["E_total"], out[1]["E_total"], rtol=1e-6)

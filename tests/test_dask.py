@@ -35,6 +35,7 @@ start = 1000.0
 stop = 100.0
 steps = 2
 [minimizer]
+style = "lbfgs"   # the tests find the task's child process (python -m lmpbundle.session) by name
 etol = 1e-10
 [resources]
 parallel_runs = 2
@@ -54,6 +55,7 @@ start = 20000.0
 stop = 20.0
 steps = 5
 [minimizer]
+style = "lbfgs"   # the tests find the task's child process (python -m lmpbundle.session) by name
 etol = 1e-10
 [resources]
 parallel_runs = 2
