@@ -285,6 +285,7 @@ start = 1000.0
 stop = 100.0
 steps = 2
 [minimizer]
+style = "lbfgs"   # test_session_deck_says_python_drives_the_minimisation reads its session deck
 etol = 1e-10
 """
 
@@ -386,9 +387,11 @@ def test_round_off_tilt_counts_no_reversals(tmp_path, rng):
     noisy = b.xy + rng.normal(0, 1e-9, b.xy.shape)
     assert np.degrees(an.mean_tilt(noisy, b.l0)) < 1e-6
     assert an.twist_reversals(noisy, b.l0) == 0
-    # the real case: LAMMPS + L-BFGS minimum of the straight 5-fold bundle (tilt ~4e-6 degrees)
+    # the real case: LAMMPS + the Python L-BFGS minimum of the straight 5-fold bundle (tilt ~4e-6
+    # degrees of round-off)
     assert _cli("build", "--R", "3", "--length-ratio", "2", "-o", "s.data", cwd=tmp_path).returncode == 0
-    assert _cli("minimize", "s.data", "--gamma", "1000", "-o", "m.data", cwd=tmp_path).returncode == 0
+    minimum = _cli("minimize", "s.data", "--gamma", "1000", "--min-style", "lbfgs", "-o", "m.data", cwd=tmp_path)
+    assert minimum.returncode == 0
     out = json.loads(_cli("analyze", "m.data", "--json", cwd=tmp_path).stdout)
     assert 0 < out["mean_tilt_deg"] < 1e-4 and out["reversals"] == 0
 
