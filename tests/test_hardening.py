@@ -390,7 +390,9 @@ def test_round_off_tilt_counts_no_reversals(tmp_path, rng):
     # the real case: LAMMPS + the Python L-BFGS minimum of the straight 5-fold bundle (tilt ~4e-6
     # degrees of round-off)
     assert _cli("build", "--R", "3", "--length-ratio", "2", "-o", "s.data", cwd=tmp_path).returncode == 0
-    minimum = _cli("minimize", "s.data", "--gamma", "1000", "--min-style", "lbfgs", "-o", "m.data", cwd=tmp_path)
+    minimum = _cli(
+        "minimize", "s.data", "--gamma", "1000", "--min-style", "lbfgs", "-o", "m.data", cwd=tmp_path
+    )
     assert minimum.returncode == 0
     out = json.loads(_cli("analyze", "m.data", "--json", cwd=tmp_path).stdout)
     assert 0 < out["mean_tilt_deg"] < 1e-4 and out["reversals"] == 0
