@@ -264,9 +264,9 @@ def scaling(workdir: Path, radii=(3.0, 4.0, 5.0, 7.0, 10.0), steps: int = 100, r
 _THERMO = re.compile(r"^\s*(\d+)\s+([-+0-9.eE]+)\s+([-+0-9.eE]+)\s+([-+0-9.eE]+)\s*$")
 
 
-def _lammps_minimum(
-    b: Bundle, m: Model, style: str, workdir: Path, minimizer: Minimizer, timestep: float = 0.005
-) -> dict:
+def _write_minimum_deck(b: Bundle, m: Model, workdir: Path, title: str, minimisation: str) -> None:
+    """``workdir/min.in``: ``b`` from ``start.data``, the lines ``minimisation``, then the minimum
+    as ``minimum.dump`` (17 digits)."""
     workdir.mkdir(parents=True, exist_ok=True)
     data, topo = write_bundle(b, workdir / "start.data")
     deck = render_deck(
@@ -275,15 +275,27 @@ def _lammps_minimum(
         model=m,
         comm_cutoff=communication_cutoff(b),
         mode="energy",
-        title=f"benchmark: time to minimum, {style}",
+        title=title,
     )
     deck += (
-        "thermo_style custom step pe fnorm cpu\nthermo_modify norm no format float %.17g\nthermo 1\n"
-        f"reset_timestep 0\ntimestep {timestep!r}\nmin_style {style}\n"
-        f"minimize {minimizer.etol!r} {minimizer.ftol!r} {minimizer.maxiter} {minimizer.maxeval}\n"
-        "write_dump all custom minimum.dump id mol type x y z modify sort id format float %.17g\n"
+        minimisation
+        + "write_dump all custom minimum.dump id mol type x y z modify sort id format float %.17g\n"
     )
     (workdir / "min.in").write_text(deck)
+
+
+def _lammps_minimum(
+    b: Bundle, m: Model, style: str, workdir: Path, minimizer: Minimizer, timestep: float = 0.005
+) -> dict:
+    _write_minimum_deck(
+        b,
+        m,
+        workdir,
+        f"benchmark: time to minimum, {style}",
+        "thermo_style custom step pe fnorm cpu\nthermo_modify norm no format float %.17g\nthermo 1\n"
+        f"reset_timestep 0\ntimestep {timestep!r}\nmin_style {style}\n"
+        f"minimize {minimizer.etol!r} {minimizer.ftol!r} {minimizer.maxiter} {minimizer.maxeval}\n",
+    )
     cmd = lammps_command(1) + ["-in", "min.in", "-log", "min.log", "-screen", "none", "-nocite"]
     t = time.perf_counter()
     _run_measured(cmd, workdir, lammps_environment())
@@ -325,22 +337,14 @@ _BUNDLE_PROGRESS = re.compile(
 def _bundle_minimum(b: Bundle, m: Model, workdir: Path, minimizer: Minimizer, ranks: int = 1) -> dict:
     """The plugin's ``bundle/minimize`` (minimizer style ``bundle/lbfgs``) on ``ranks`` ranks, a
     progress line per iteration (``thermo 1``); ``loop_s`` is the command's own wall time."""
-    workdir.mkdir(parents=True, exist_ok=True)
-    data, topo = write_bundle(b, workdir / "start.data")
-    deck = render_deck(
-        data_file=data.name,
-        topology_file=topo.name,
-        model=m,
-        comm_cutoff=communication_cutoff(b),
-        mode="energy",
-        title=f"benchmark: time to minimum, bundle/lbfgs on {ranks} ranks",
-    )
-    deck += (
+    _write_minimum_deck(
+        b,
+        m,
+        workdir,
+        f"benchmark: time to minimum, bundle/lbfgs on {ranks} ranks",
         "thermo 1\nreset_timestep 0\n"
-        f"bundle/minimize {minimizer.etol!r} {minimizer.ftol!r} {minimizer.maxiter} {minimizer.maxeval}\n"
-        "write_dump all custom minimum.dump id mol type x y z modify sort id format float %.17g\n"
+        f"bundle/minimize {minimizer.etol!r} {minimizer.ftol!r} {minimizer.maxiter} {minimizer.maxeval}\n",
     )
-    (workdir / "min.in").write_text(deck)
     cmd = lammps_command(ranks) + ["-in", "min.in", "-log", "min.log", "-screen", "none", "-nocite"]
     t = time.perf_counter()
     _run_measured(cmd, workdir, lammps_environment())
