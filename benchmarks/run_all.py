@@ -19,7 +19,14 @@ import argparse
 import json
 from pathlib import Path
 
-from lmpbundle.bench import markdown, run, time_to_minimum, ttm_cases, ttm_markdown, ttm_minimizer
+from bench import (  # benchmarks/bench.py
+    markdown,
+    run,
+    time_to_minimum,
+    ttm_cases,
+    ttm_markdown,
+    ttm_minimizer,
+)
 
 
 def main() -> None:

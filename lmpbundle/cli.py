@@ -1,5 +1,5 @@
 """Command-line interface: ``lmpbundle build | energy | minimize | run | status | demo | analyze | plot |
-view | reproduce | bench | stability | filvk``."""
+view | reproduce | stability | filvk``."""
 
 from __future__ import annotations
 
@@ -13,19 +13,20 @@ import click
 import numpy as np
 
 from . import __version__
-from .bundle import (
+from .energy.model import BENDING_VARIANTS, Model
+from .errors import InputError, require
+from .geometry.bundle import (
     SEED_AMPLITUDE,
     SEED_AMPLITUDES,
     SEED_MODES,
     apply_seed,
     extrude,
+    validate_l0,
     validate_length_ratio,
     validate_seed,
 )
-from .crosssection import DEFECTS, disclination, validate_geometry
-from .errors import InputError, require
-from .lammps_io import read_bundle, require_writable, topology_path, write_bundle
-from .model import BENDING_VARIANTS, Model, validate_l0
+from .geometry.crosssection import DEFECTS, disclination, validate_geometry
+from .lammps.datafiles import read_bundle, require_writable, topology_path, write_bundle
 
 
 def _fail(exc: Exception):
@@ -130,8 +131,8 @@ def main():
 @click.option("-o", "output", type=click.Path(path_type=Path), required=True, help="PATH.data")
 def build(defect, R, length_ratio, l0, rd, seed_n, seed_A, output):
     """Write PATH.data and PATH.topology: the unrelaxed (Volterra-mapped) bundle. Refused before
-    anything is built when the estimated memory or disk (lmpbundle.resources) is not free."""
-    from .resources import footprint, require_build_fits
+    anything is built when the estimated memory or disk (lmpbundle.workflow.resources) is not free."""
+    from .workflow.resources import footprint, require_build_fits
 
     try:
         validate_geometry(R, rd)
@@ -167,12 +168,12 @@ def energy(data, topology, gamma, R, B, eps, bending, np_ranks, as_json, engine)
         bundle = read_bundle(data, topology)
         model, radius = _model(bundle, data, gamma, R, B, eps, bending)
         if engine == "reference":
-            from .reference import energy as reference_energy
+            from .energy.reference import energy as reference_energy
 
             e = reference_energy(bundle.xy, bundle.pairs, model)
             out = {"E_bend": e.E_bend, "E_coh": e.E_coh, "E_total": e.E_total}
         else:
-            from .runner import lammps_energy
+            from .lammps.processes import lammps_energy
 
             with tempfile.TemporaryDirectory(prefix="lmpbundle-energy-") as tmp:
                 res = lammps_energy(bundle, model, Path(tmp), np_ranks)
@@ -216,8 +217,8 @@ def minimize(
     output,
 ):
     """One minimisation on LAMMPS's forces; writes OUT.data and OUT.topology."""
-    from .backends import minimize as lammps_minimize
-    from .minimizer import Minimizer
+    from .minimize.settings import Minimizer
+    from .workflow.backends import minimize as lammps_minimize
 
     try:
         bundle = read_bundle(data, topology)
@@ -245,7 +246,7 @@ def minimize(
 
 
 def _execute(config, out, force, quiet):
-    from .sweep import Interrupted, execute
+    from .workflow.sweep import Interrupted, execute
 
     try:
         summary = execute(config, out, force=force, quiet=quiet)
@@ -279,7 +280,7 @@ def run(config, out, force, quiet, scheduler):
     Dask cluster: by default a local one of resources.parallel_runs worker processes."""
     from dataclasses import replace
 
-    from .config import ClusterSpec, load_config, scheduler_address
+    from .workflow.config import ClusterSpec, load_config, scheduler_address
 
     try:
         cfg = load_config(config)
@@ -304,7 +305,7 @@ def status(run_dir, as_json):
     from rich.console import Console
     from rich.table import Table
 
-    from .sweep import run_status
+    from .workflow.sweep import run_status
 
     try:
         st = run_status(run_dir)
@@ -351,9 +352,9 @@ def demo(out, quiet):
     import tomllib
     from importlib import resources
 
-    from .config import parse_config
+    from .analysis.run import analyze_run
     from .plots import plot_run
-    from .run_analysis import analyze_run
+    from .workflow.config import parse_config
 
     try:
         for name in DEMO_RUNS:
@@ -385,7 +386,7 @@ def analyze(path, topology, as_json, quiet):
     minimum of RUN_DIR into its results.h5 under /analysis (resumable)."""
     try:
         if path.is_dir():
-            from .run_analysis import analyze_run
+            from .analysis.run import analyze_run
 
             s = analyze_run(path, quiet=quiet)
             click.echo(f"{path}: analysed {s.analysed_steps} new minima into {path / 'results.h5'} /analysis")
@@ -402,7 +403,7 @@ def analyze(path, topology, as_json, quiet):
                         f"  {name}: no {'reliable ' if 'theta0' in fit else ''}tilt fit ({fit['reason']})"
                     )
             return
-        from .analysis import summary
+        from .analysis.observables import summary
 
         bundle = read_bundle(path, topology)
     except InputError as exc:
@@ -530,74 +531,6 @@ def view(path, task, step, colour, trim, output):
 
 @main.command()
 @click.option(
-    "--size",
-    type=click.Choice(["small", "medium", "paper"]),
-    default="small",
-    show_default=True,
-    help="5-fold bundle, L/R = 8, l0 = 0.2, R = 5 / 7 / 10.",
-)
-@click.option(
-    "--minimize",
-    "with_minimize",
-    is_flag=True,
-    help="Also time the default minimiser (bundle/lbfgs, 1 and 2 ranks) and the Python L-BFGS to a minimum "
-    "(5-fold gamma = 100, 7-fold gamma = 3000).",
-)
-@click.option(
-    "--all-methods",
-    is_flag=True,
-    help="With --minimize: also LAMMPS cg, fire, hftn, scipy L-BFGS-B and the numpy-reference arms "
-    "(hours at paper size).",
-)
-@click.option(
-    "--maxiter",
-    type=click.IntRange(min=1),
-    default=30000,
-    show_default=True,
-    help="With --minimize: iteration cap of every method.",
-)
-@click.option(
-    "--maxeval",
-    type=click.IntRange(min=1),
-    default=60000,
-    show_default=True,
-    help="With --minimize: force-evaluation cap of every method.",
-)
-@click.option(
-    "--scipy-wall",
-    type=click.FloatRange(min=0, min_open=True),
-    default=None,
-    help="With --minimize: wall-time cap of the scipy arm in seconds.",
-)
-@click.option("--scaling", is_flag=True, help="Also measure cost against vertex count (R = 3 ... 10).")
-@click.option(
-    "--workdir", type=click.Path(path_type=Path), default=None, help="Keep the benchmark's files here."
-)
-@click.option(
-    "--markdown", "md_path", type=click.Path(path_type=Path), default=None, help="Also write the table here."
-)
-@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
-def bench(size, with_minimize, all_methods, maxiter, maxeval, scipy_wall, scaling, workdir, md_path, as_json):
-    """Force evaluation (plugin, fix external + numpy, numpy reference), MPI 1 vs 2 ranks, peak
-    memory; optionally time to a minimum and scaling. All measured in this one call."""
-    from .bench import markdown, run, ttm_minimizer
-
-    result = run(
-        size,
-        workdir,
-        minimize=with_minimize,
-        scale=scaling,
-        minimizer=ttm_minimizer(maxiter, maxeval),
-        scipy_wall_s=scipy_wall,
-        all_methods=all_methods,
-    )
-    if md_path is not None:
-        md_path.write_text(markdown(result))
-    click.echo(json.dumps(result, indent=None if as_json else 2) if as_json else markdown(result))
-
-
-@main.command()
-@click.option(
     "--defect", type=click.Choice(["5", "7"]), required=True, help="Disclination: s = +pi/3 or -pi/3."
 )
 @click.option("--mode", type=str, required=True, help="splay (radial) or torsion (azimuthal).")
@@ -615,7 +548,7 @@ def bench(size, with_minimize, all_methods, maxiter, maxeval, scipy_wall, scalin
 )
 def stability(defect, mode, kR_min, kR_max, points, nu, resolution, as_json, plot):
     """Continuum linear stability: gamma_c(kR) of the splay or torsional mode."""
-    from .continuum import MODES, Grid, stability_curve, validate
+    from .theory.continuum import MODES, Grid, stability_curve, validate
 
     try:
         validate(mode, nu)
@@ -661,8 +594,8 @@ def filvk(diameter, radius, bending, cohesion, range_, as_json):
     from rich.console import Console
     from rich.table import Table
 
-    from .materials import MACROSCOPIC_NOTE, MATERIALS
-    from .materials import filvk as estimate
+    from .theory.materials import MACROSCOPIC_NOTE, MATERIALS
+    from .theory.materials import filvk as estimate
 
     given = [diameter, radius, bending, cohesion, range_]
     try:
@@ -739,7 +672,7 @@ def reproduce(figures, size, out, runs_dir, from_results, quiet):
     """Recompute the paper's FIGURES (fivefold, sevenfold-rigid, sevenfold, offcentre, continuum,
     materials, or all): run the protocols, reduce them to compact data, draw the panels and write
     OUT/reproduction.md with one row per claim of the paper."""
-    from .reproduce import reproduce as run_reproduction
+    from .reproduce.report import reproduce as run_reproduction
 
     try:
         report = run_reproduction(list(figures), size, out, runs_dir, from_results=from_results, quiet=quiet)

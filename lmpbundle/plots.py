@@ -22,9 +22,9 @@ from matplotlib.lines import Line2D
 from matplotlib.ticker import LogFormatter, MaxNLocator
 from matplotlib.tri import Triangulation
 
-from . import analysis as an
+from .analysis import observables as an
+from .analysis.fits import fit_power_law, tilt_fit_record, tilt_model
 from .errors import InputError, require
-from .fits import fit_power_law, tilt_fit_record, tilt_model
 
 FONT = 9  # pt: panel titles and axis labels
 LEGEND_FONT = 8  # pt: legends and notes in the panels (the smallest text of a figure)
@@ -225,7 +225,7 @@ def energy_tilt_figure(results: dict) -> Figure | None:
 
 
 def tilt_fits(results: dict) -> dict[str, dict]:
-    """The <theta>(gamma) fit record of each sweep task (:class:`lmpbundle.fits.TiltFit` as a dict,
+    """The <theta>(gamma) fit record of each sweep task (:class:`lmpbundle.analysis.fits.TiltFit` as a dict,
     or ``{"ok": False, "reason"}`` when there is no fit)."""
     return {name: tilt_fit_record(t["gamma"], t["mean_tilt"]) for name, t in _sweep_tasks(results).items()}
 
@@ -384,7 +384,7 @@ MAP_ROWS = (
 def maps_figure(results: dict, name: str, step: int, layers, maps: dict) -> Figure:
     """Cross-section maps of one minimum: K_eff, double twist and splay (rows; one colour scale
     per row, :func:`map_scale`) at ``layers`` (columns; the same axis limits everywhere).
-    ``maps``: :func:`lmpbundle.analysis.layer_maps` of that minimum."""
+    ``maps``: :func:`lmpbundle.analysis.observables.layer_maps` of that minimum."""
     t = results["tasks"][name]
     xy, l0 = t["positions"][step], float(t["attrs"]["l0"])
     title, labels = bundle_labels(results)
@@ -571,8 +571,9 @@ def offcentre_scan_figure(results: dict, last: dict) -> Figure | None:
 
 def _surface(t: dict, step: int, stored: dict | None) -> dict:
     """The middle layer's equivalent surface of step ``step``: the /analysis row if
-    ``lmpbundle analyze`` stored it, else relaxed here (:func:`lmpbundle.surface.equivalent_surface`)."""
-    from .surface import closed_triangles, equivalent_surface
+    ``lmpbundle analyze`` stored it, else relaxed here
+    (:func:`lmpbundle.analysis.surface.equivalent_surface`)."""
+    from .analysis.surface import closed_triangles, equivalent_surface
 
     xy, l0 = t["positions"][step], float(t["attrs"]["l0"])
     mid = xy.shape[1] // 2
@@ -664,14 +665,13 @@ def plot_run(
     the last); ``heights``: map heights z (Delta0) instead of the quarter, middle and three
     quarters; ``colour`` of the renderings: "tilt" or "keff"; ``surfaces``: also the equivalent
     surfaces (the /analysis rows of ``lmpbundle analyze`` where stored, else relaxed here)."""
-    from .run_analysis import results_file
-    from .storage import read_analysis, read_results
-    from .sweep import RunDirectory
+    from .analysis.run import results_file
+    from .workflow.storage import RunLock, read_analysis, read_results
 
     run_dir = Path(run_dir)
     out_dir = Path(out_dir) if out_dir is not None else run_dir / "figures"
     results_path = results_file(run_dir)
-    with RunDirectory(run_dir, None):
+    with RunLock(run_dir):
         results = read_results(results_path, positions=True)
         stored = read_analysis(results_path) if surfaces else {}
     for name, t in results["tasks"].items():
@@ -698,7 +698,7 @@ def plot_run(
 def stability_figure(curves: list) -> Figure:
     """gamma_c(kR) of both defects for each mode (same axes), the unstable region (gamma >
     gamma_c) shaded; a defect with no instability in a mode is named in the panel, not in its
-    legend. ``curves``: :class:`lmpbundle.continuum.StabilityCurve` objects."""
+    legend. ``curves``: :class:`lmpbundle.theory.continuum.StabilityCurve` objects."""
     modes = sorted({c.mode for c in curves}, key=["splay", "torsion"].index)
     fig = Figure(figsize=(5.2 * len(modes), 4.2), layout="constrained")
     axes = fig.subplots(1, len(modes), squeeze=False, sharex=True, sharey=True)[0]

@@ -23,10 +23,10 @@ import h5py
 import numpy as np
 import plotly.graph_objects as go
 
-from . import analysis as an
-from . import storage
+from .analysis import observables as an
 from .errors import InputError, require
-from .lammps_io import read_bundle
+from .lammps.datafiles import read_bundle
+from .workflow import storage
 
 MAX_FRAMES = 30
 MAX_VERTICES = 150_000

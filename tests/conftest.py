@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from lmpbundle.bundle import apply_seed, extrude
-from lmpbundle.crosssection import disclination
+from lmpbundle.geometry.bundle import apply_seed, extrude
+from lmpbundle.geometry.crosssection import disclination
 
 
 def wrinkled_bundle(defect="5", R=3.0, length_ratio=2.0, l0=0.2, seed_n=1, A=0.3, wrinkle=0.05, phase=0.0):

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from conftest import wrinkled_bundle
 
-from lmpbundle import analysis as an
-from lmpbundle.bundle import apply_seed, extrude
-from lmpbundle.crosssection import disclination, hexagonal_disk
-from lmpbundle.lammps_io import write_bundle
+from lmpbundle.analysis import observables as an
+from lmpbundle.geometry.bundle import apply_seed, extrude, mean_tilt
+from lmpbundle.geometry.crosssection import disclination, hexagonal_disk
+from lmpbundle.lammps.datafiles import write_bundle
 
 
 def _rotated(cs, R, omega, length_ratio=1.0, l0=0.2):
@@ -28,7 +28,7 @@ def test_rigid_uniform_tilt_gives_its_angle_and_zero_keff():
     b = extrude(cs, 4, 2.0, 0.2)
     slope = np.array([0.3, -0.1])
     xy = b.xy + b.z[None, :, None] * slope[None, None, :]
-    assert an.mean_tilt(xy, 0.2) == pytest.approx(np.arctan(np.hypot(*slope)), rel=1e-13)
+    assert mean_tilt(xy, 0.2) == pytest.approx(np.arctan(np.hypot(*slope)), rel=1e-13)
     assert an.mean_dtheta(xy, 0.2) == pytest.approx(0.0, abs=1e-7)
     K, totals = an.keff(xy, 0.2)
     # the projection along a common tangent is an affine map of the (flat) layer: K_eff = 0
@@ -120,7 +120,7 @@ def test_analyze_cli_json(tmp_path):
     )
     out = json.loads(proc.stdout)
     assert out["reversals"] == 1
-    assert out["mean_tilt_deg"] == pytest.approx(np.degrees(an.mean_tilt(b.xy, 0.2)), rel=1e-12)
+    assert out["mean_tilt_deg"] == pytest.approx(np.degrees(mean_tilt(b.xy, 0.2)), rel=1e-12)
     assert len(out["keff_layer_total"]) == b.n_layers and len(out["keff_mid"]) == b.n_filaments
     boundary = disclination(3, "5").boundary_mask()
     assert all(out["keff_mid"][i] is None for i in np.flatnonzero(boundary))
@@ -153,7 +153,7 @@ def test_double_twist_bundle_has_twist_density_two_omega_and_no_splay():
 def test_equivalent_surface_of_double_twist_is_a_dome_with_the_layer_keff(tmp_path):
     import meshio
 
-    from lmpbundle.surface import equivalent_surface, write_mesh
+    from lmpbundle.analysis.surface import equivalent_surface, write_mesh
 
     R, omega = 10, 0.04
     b = _rotated(hexagonal_disk(R), R, omega, length_ratio=0.2)
@@ -184,8 +184,8 @@ def test_equivalent_surface_of_double_twist_is_a_dome_with_the_layer_keff(tmp_pa
 def test_equivalent_surface_of_a_twisted_sevenfold_layer_relaxes():
     """The 7-fold cut edge has notches that the layer's Delaunay triangulation spans with pairs
     not in contact; on the contact mesh (the neighbour pairs' triangles) the lengths are met."""
-    from lmpbundle.crosssection import boundary_mask
-    from lmpbundle.surface import equivalent_surface
+    from lmpbundle.analysis.surface import equivalent_surface
+    from lmpbundle.geometry.crosssection import boundary_mask
 
     b = wrinkled_bundle(defect="7", R=3.0, seed_n=0, A=1.0, wrinkle=0.0)
     mid = b.n_layers // 2
@@ -200,7 +200,7 @@ def test_equivalent_surface_of_a_twisted_sevenfold_layer_relaxes():
 
 
 def test_tilt_fit_recovers_known_parameters_with_honest_errors():
-    from lmpbundle.fits import fit_tilt, tilt_model
+    from lmpbundle.analysis.fits import fit_tilt, tilt_model
 
     rng = np.random.default_rng(7)
     gamma = np.geomspace(50, 5e4, 30)
@@ -221,7 +221,7 @@ def test_tilt_fit_recovers_known_parameters_with_honest_errors():
 
 @pytest.mark.fast
 def test_power_law_fit_recovers_the_exponent():
-    from lmpbundle.fits import fit_power_law
+    from lmpbundle.analysis.fits import fit_power_law
 
     x = np.array([1.0, 2.0, 4.0, 8.0])
     law = fit_power_law(x, 3.0 * x**-1.5)

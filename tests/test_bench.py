@@ -1,25 +1,41 @@
-"""The benchmark machinery computes what it claims (no timing is asserted here)."""
+"""The benchmark machinery (benchmarks/bench.py) computes what it claims (no timing is asserted
+here)."""
 
+import importlib.util
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 from conftest import wrinkled_bundle
 
-from lmpbundle import reference
-from lmpbundle.bench import Case, external_lammps, time_to_minimum
-from lmpbundle.lammps_io import write_bundle
-from lmpbundle.model import Model
-from lmpbundle.session import LammpsSession
+from lmpbundle.energy import reference
+from lmpbundle.energy.model import Model
+from lmpbundle.lammps.datafiles import write_bundle
+from lmpbundle.lammps.session import LammpsSession
+
+BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench.py"
+
+
+def _load_bench():
+    """benchmarks/bench.py, a script beside the package, imported from its path."""
+    spec = importlib.util.spec_from_file_location("bench", BENCH)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["bench"] = module  # dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+bench = _load_bench()
 
 
 def test_fix_external_path_gives_the_reference_energy_and_forces(tmp_path, monkeypatch):
-    b, m = Case(R=3.0, length_ratio=2.0).build()
+    b, m = bench.Case(R=3.0, length_ratio=2.0).build()
     write_bundle(b, tmp_path / "b.data")
     monkeypatch.chdir(tmp_path)
-    lmp = external_lammps(b, m, "b.data")
+    lmp = bench.external_lammps(b, m, "b.data")
     pe = lmp.get_thermo("pe")
     ids = np.ctypeslib.as_array(lmp.extract_atom("id"), shape=(lmp.get_natoms(),))
     f = np.ctypeslib.as_array(lmp.extract_atom("f")[0], shape=(lmp.get_natoms() * 3,)).reshape(-1, 3)
@@ -32,7 +48,7 @@ def test_fix_external_path_gives_the_reference_energy_and_forces(tmp_path, monke
 
 
 def test_time_to_minimum_methods_agree_on_the_minimum(tmp_path):
-    r = time_to_minimum(Case(R=2.0, length_ratio=2.0), tmp_path, styles=("cg", "hftn"))
+    r = bench.time_to_minimum(bench.Case(R=2.0, length_ratio=2.0), tmp_path, styles=("cg", "hftn"))
     by = {x["method"]: x for x in r["runs"]}
     e_scipy = by["scipy L-BFGS-B (reference)"]["E"]
     # LAMMPS energies are the reference's (not normalised by atom count): hftn and L-BFGS find
@@ -69,13 +85,11 @@ def test_time_to_minimum_methods_agree_on_the_minimum(tmp_path):
         assert x["E_at_common_evals"] >= x["E"] * (1 - 1e-12)
 
 
-def test_bench_cli_json_has_every_engine(tmp_path):
+def test_bench_script_json_has_every_engine(tmp_path):
     proc = subprocess.run(
         [
             sys.executable,
-            "-c",
-            "from lmpbundle.cli import main; main()",
-            "bench",
+            str(BENCH),
             "--size",
             "small",
             "--json",
@@ -101,13 +115,11 @@ def test_bench_cli_json_has_every_engine(tmp_path):
 
 
 @pytest.mark.parametrize("option, value", [("--maxeval", "0"), ("--maxiter", "-3"), ("--scipy-wall", "0")])
-def test_bench_cli_rejects_bad_caps_before_running(tmp_path, option, value):
+def test_bench_script_rejects_bad_caps_before_running(tmp_path, option, value):
     proc = subprocess.run(
         [
             sys.executable,
-            "-c",
-            "from lmpbundle.cli import main; main()",
-            "bench",
+            str(BENCH),
             "--minimize",
             option,
             value,

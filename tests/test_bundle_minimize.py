@@ -6,17 +6,17 @@ import re
 import numpy as np
 import pytest
 
-from lmpbundle import reference
-from lmpbundle.backends import minimize as lammps_minimize
-from lmpbundle.bundle import apply_seed, extrude
-from lmpbundle.config import load_config
-from lmpbundle.crosssection import disclination
-from lmpbundle.lammps_io import read_bundle
-from lmpbundle.minimizer import Minimizer
-from lmpbundle.model import Model, bending_from_gamma
-from lmpbundle.session import LammpsSession
-from lmpbundle.storage import read_results
-from lmpbundle.sweep import execute
+from lmpbundle.energy import reference
+from lmpbundle.energy.model import Model, bending_from_gamma
+from lmpbundle.geometry.bundle import apply_seed, extrude
+from lmpbundle.geometry.crosssection import disclination
+from lmpbundle.lammps.datafiles import read_bundle
+from lmpbundle.lammps.session import LammpsSession
+from lmpbundle.minimize.settings import Minimizer
+from lmpbundle.workflow.backends import minimize as lammps_minimize
+from lmpbundle.workflow.config import load_config
+from lmpbundle.workflow.storage import read_results
+from lmpbundle.workflow.sweep import execute
 
 
 def _seeded(defect="5", R=3.0, length_ratio=4.0, n=1, gamma=300.0):

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from scipy import optimize, special
 
-from lmpbundle import continuum as cn
 from lmpbundle.errors import InputError
-from lmpbundle.materials import filvk
+from lmpbundle.theory import continuum as cn
+from lmpbundle.theory.materials import filvk
 
 
 def _bessel_root(nu):

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from lmpbundle.crosssection import disclination, from_points, hexagonal_disk, multi_disclination
 from lmpbundle.errors import InputError
+from lmpbundle.geometry.crosssection import disclination, from_points, hexagonal_disk, multi_disclination
 
 
 @pytest.mark.fast

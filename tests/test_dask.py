@@ -15,11 +15,11 @@ import h5py
 import numpy as np
 import pytest
 
-from lmpbundle.cluster import jobqueue_cluster
-from lmpbundle.config import load_config, parse_config
 from lmpbundle.errors import InputError
-from lmpbundle.storage import read_results
-from lmpbundle.sweep import check_existing, execute, run_status
+from lmpbundle.workflow.cluster import jobqueue_cluster
+from lmpbundle.workflow.config import load_config, parse_config
+from lmpbundle.workflow.storage import read_results
+from lmpbundle.workflow.sweep import check_existing, execute, run_status
 
 TINY = """
 name = "tiny"
@@ -35,7 +35,7 @@ start = 1000.0
 stop = 100.0
 steps = 2
 [minimizer]
-style = "lbfgs"   # the tests find the task's child process (python -m lmpbundle.session) by name
+style = "lbfgs"   # the tests find the task's child process (python -m lmpbundle.lammps.session) by name
 etol = 1e-10
 [resources]
 parallel_runs = 2
@@ -55,7 +55,7 @@ start = 20000.0
 stop = 20.0
 steps = 5
 [minimizer]
-style = "lbfgs"   # the tests find the task's child process (python -m lmpbundle.session) by name
+style = "lbfgs"   # the tests find the task's child process (python -m lmpbundle.lammps.session) by name
 etol = 1e-10
 [resources]
 parallel_runs = 2
@@ -164,7 +164,7 @@ def test_a_killed_worker_costs_only_the_step_in_progress(tmp_path):
     proc = subprocess.Popen(_lmpbundle("run", str(cfg_path), "--out", str(cut), "--quiet"))
     d = cut / "tasks" / "n1"
     _wait_for(lambda: (d / "step_0002.done").exists(), proc)
-    session = next(p for p in _descendants(proc.pid) if "lmpbundle.session" in _cmdline(p))
+    session = next(p for p in _descendants(proc.pid) if "lmpbundle.lammps.session" in _cmdline(p))
     worker = int(Path(f"/proc/{session}/stat").read_text().rsplit(")", 1)[1].split()[1])
     os.kill(worker, signal.SIGKILL)
     t0 = time.time()
@@ -218,7 +218,7 @@ def test_a_signal_stops_the_run_within_seconds_and_it_resumes(tmp_path, two_task
     _wait_for(lambda: (out / "tasks" / "n0" / "step_0001.done").exists(), proc)
     # the first task's session is paused in its third step while the status is read and the
     # signal is sent (its steps take a fraction of a second)
-    session = next(p for p in _descendants(proc.pid) if "lmpbundle.session" in _cmdline(p))
+    session = next(p for p in _descendants(proc.pid) if "lmpbundle.lammps.session" in _cmdline(p))
     os.kill(session, signal.SIGSTOP)
     try:
         st = _status(out)
@@ -250,7 +250,7 @@ def test_force_is_refused_while_another_run_uses_the_directory(tmp_path):
     first = subprocess.Popen(_lmpbundle("run", str(cfg_path), "--out", str(out), "--quiet"))
     _wait_for(lambda: (out / "tasks" / "n1" / "step_0000.done").exists(), first)
     # the first run's LAMMPS session is paused meanwhile, so that it is still going
-    session = next(p for p in _descendants(first.pid) if "lmpbundle.session" in _cmdline(p))
+    session = next(p for p in _descendants(first.pid) if "lmpbundle.lammps.session" in _cmdline(p))
     os.kill(session, signal.SIGSTOP)
     before = {
         p: p.stat().st_ino for p in out.rglob("*") if p.is_file() and p.name.startswith(("config", "initial"))

@@ -14,18 +14,19 @@ import h5py
 import numpy as np
 import pytest
 
-from lmpbundle import analysis as an
-from lmpbundle import storage
-from lmpbundle.bundle import extrude
-from lmpbundle.config import parse_config
-from lmpbundle.crosssection import disclination, hexagonal_disk
+from lmpbundle.analysis import observables as an
+from lmpbundle.analysis.fits import fit_tilt, tilt_fit_verdict, tilt_model
+from lmpbundle.analysis.run import analyze_run
 from lmpbundle.errors import InputError
-from lmpbundle.fits import fit_tilt, tilt_fit_verdict, tilt_model
-from lmpbundle.lammps_io import read_bundle
+from lmpbundle.geometry.bundle import extrude, mean_tilt
+from lmpbundle.geometry.crosssection import disclination, hexagonal_disk
+from lmpbundle.lammps.datafiles import read_bundle
+from lmpbundle.lammps.environment import available_cores
 from lmpbundle.plots import tilt_fit_notes
-from lmpbundle.resources import available_cores, footprint
-from lmpbundle.run_analysis import analyze_run
-from lmpbundle.sweep import execute
+from lmpbundle.workflow import storage
+from lmpbundle.workflow.config import parse_config
+from lmpbundle.workflow.resources import footprint
+from lmpbundle.workflow.sweep import execute
 
 
 def _cli(*args, cwd):
@@ -385,7 +386,7 @@ def test_round_off_tilt_counts_no_reversals(tmp_path, rng):
     b = extrude(hexagonal_disk(4), 4, 2.0, 0.2)
     assert an.twist_reversals(b.xy, b.l0) == 0
     noisy = b.xy + rng.normal(0, 1e-9, b.xy.shape)
-    assert np.degrees(an.mean_tilt(noisy, b.l0)) < 1e-6
+    assert np.degrees(mean_tilt(noisy, b.l0)) < 1e-6
     assert an.twist_reversals(noisy, b.l0) == 0
     # the real case: LAMMPS + the Python L-BFGS minimum of the straight 5-fold bundle (tilt ~4e-6
     # degrees of round-off)

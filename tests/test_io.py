@@ -8,7 +8,7 @@ import pytest
 from conftest import wrinkled_bundle
 
 from lmpbundle.errors import InputError
-from lmpbundle.lammps_io import read_bundle, read_topology, write_bundle
+from lmpbundle.lammps.datafiles import read_bundle, read_topology, write_bundle
 
 
 @pytest.mark.fast
@@ -88,8 +88,8 @@ def test_cli_build_and_reference_energy(tmp_path):
     r = _cli("energy", "b.data", "--gamma", "50", "--R", "3", "--json", cwd=tmp_path)
     out = json.loads(r.stdout)
     b = read_bundle(tmp_path / "b.data")
-    from lmpbundle.model import Model
-    from lmpbundle.reference import energy
+    from lmpbundle.energy.model import Model
+    from lmpbundle.energy.reference import energy
 
     e = energy(b.xy, b.pairs, Model.from_gamma(50, 3, l0=0.2))
     assert out["E_total"] == pytest.approx(e.E_total, rel=1e-14)
@@ -115,7 +115,7 @@ def test_cli_bad_input_writes_nothing(tmp_path, args, message):
     assert list(tmp_path.iterdir()) == []
 
 
-# ---- the step record and its files (lmpbundle.record) ---------------------------------------
+# ---- the step record and its files (lmpbundle.minimize.record) ---------------------------------------
 
 LBFGS_JSON = """{
  "E_total": 5.036468978991166,
@@ -170,7 +170,7 @@ LMPBUNDLE_RESULT E_total=1.7690886134805999 E_bend=0.43571274689554773 E_coh=1.3
 
 def test_step_records_of_every_back_end_read_back_and_lbfgs_json_round_trips(tmp_path):
     from lmpbundle.errors import LammpsError
-    from lmpbundle.record import StepFiles, StepRecord, complete_steps, result_print, step_header
+    from lmpbundle.minimize.record import StepFiles, StepRecord, complete_steps, result_print, step_header
 
     d = tmp_path / "task"
     d.mkdir()

@@ -10,14 +10,14 @@ import pytest
 from conftest import wrinkled_bundle
 from scipy.optimize import minimize
 
-from lmpbundle import reference
-from lmpbundle.backends import minimize as lammps_minimize
-from lmpbundle.decks import communication_cutoff, render_deck
-from lmpbundle.lammps_io import read_bundle, write_bundle
-from lmpbundle.minimizer import Minimizer
-from lmpbundle.model import Model
-from lmpbundle.record import parse_result
-from lmpbundle.runner import LammpsError, lammps_energy, read_forces, run_deck
+from lmpbundle.energy import reference
+from lmpbundle.energy.model import Model
+from lmpbundle.lammps.datafiles import read_bundle, write_bundle
+from lmpbundle.lammps.decks import communication_cutoff, render_deck
+from lmpbundle.lammps.processes import LammpsError, lammps_energy, read_forces, run_deck
+from lmpbundle.minimize.record import parse_result
+from lmpbundle.minimize.settings import Minimizer
+from lmpbundle.workflow.backends import minimize as lammps_minimize
 
 
 @pytest.mark.parametrize("defect", ["5", "7"])
@@ -302,7 +302,7 @@ def _deck_with_topology(tmp_path, topo_text):
     b = wrinkled_bundle("5", R=2)
     write_bundle(b, tmp_path / "in.data")
     (tmp_path / "t.topology").write_text(topo_text)
-    from lmpbundle.decks import render_deck
+    from lmpbundle.lammps.decks import render_deck
 
     deck = render_deck(
         data_file="in.data", topology_file="t.topology", model=Model(B=1.0), comm_cutoff=2.0, mode="energy"

@@ -4,16 +4,22 @@ import numpy as np
 import pytest
 from scipy import sparse
 
-from lmpbundle import lbfgs, reference
-from lmpbundle.bench import Case
-from lmpbundle.bundle import extrude
-from lmpbundle.crosssection import disclination
-from lmpbundle.model import Model
-from lmpbundle.precondition import BundlePreconditioner, pair_laplacian, second_difference
+from lmpbundle.energy import reference
+from lmpbundle.energy.model import Model
+from lmpbundle.geometry.bundle import apply_seed, extrude
+from lmpbundle.geometry.crosssection import disclination
+from lmpbundle.minimize import lbfgs
+from lmpbundle.minimize.precondition import BundlePreconditioner, pair_laplacian, second_difference
+
+
+def seeded(defect="5", R=3.0, length_ratio=2.0, gamma=300.0, l0=0.2):
+    """A bundle with the n = 1 twist seed of amplitude 0.2 and its model at ``gamma``."""
+    b = apply_seed(extrude(disclination(R, defect), R, length_ratio, l0), R, 1, 0.2)
+    return b, Model.from_gamma(gamma, R, l0=l0)
 
 
 def assembled(b, m, shift):
-    """P of lmpbundle.precondition as one sparse matrix on the flat (N_f, N_v, 2) layout."""
+    """P of lmpbundle.minimize.precondition as one sparse matrix on the flat (N_f, N_v, 2) layout."""
     D = second_difference(b.n_layers)
     P = (m.B / m.l0**3) * sparse.kron(sparse.identity(b.n_filaments), D.T @ D) + 0.5 * m.eps * sparse.kron(
         sparse.csr_matrix(pair_laplacian(b.pairs, b.n_filaments)), sparse.identity(b.n_layers)
@@ -23,7 +29,7 @@ def assembled(b, m, shift):
 
 @pytest.mark.fast
 def test_preconditioner_inverts_the_assembled_matrix():
-    b, m = Case(defect="7", R=3.0, length_ratio=2.0, gamma=300.0).build()
+    b, m = seeded(defect="7", R=3.0, length_ratio=2.0, gamma=300.0)
     pre = BundlePreconditioner.for_bundle(b, m, shift=0.05)
     v = np.random.default_rng(1).standard_normal(b.xy.size)
     Pv = assembled(b, m, 0.05) @ v
@@ -101,10 +107,10 @@ def test_lbfgs_rosenbrock_and_its_caps():
 def test_session_lbfgs_minimum_is_a_minimum_of_the_reference(tmp_path):
     # on the plugin's forces: the record's energies and force norm are the numpy reference's at
     # the returned positions, and L-BFGS started again there finds nothing lower
-    from lmpbundle.minimizer import Minimizer
-    from lmpbundle.session import LammpsSession, minimize_lbfgs
+    from lmpbundle.lammps.session import LammpsSession, minimize_lbfgs
+    from lmpbundle.minimize.settings import Minimizer
 
-    b, m = Case(R=2.0, length_ratio=2.0, gamma=300.0).build()
+    b, m = seeded(R=2.0, length_ratio=2.0, gamma=300.0)
     pre = BundlePreconditioner.for_bundle(b, m)
     with LammpsSession(b, m, tmp_path) as session:
         first = minimize_lbfgs(session, b.xy, Minimizer(etol=1e-12), pre)

@@ -2,10 +2,10 @@ import numpy as np
 import pytest
 from conftest import wrinkled_bundle
 
-from lmpbundle import reference
-from lmpbundle.bundle import extrude
-from lmpbundle.crosssection import hexagonal_disk
-from lmpbundle.model import Model
+from lmpbundle.energy import reference
+from lmpbundle.energy.model import Model
+from lmpbundle.geometry.bundle import extrude
+from lmpbundle.geometry.crosssection import hexagonal_disk
 
 
 @pytest.mark.fast

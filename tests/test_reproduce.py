@@ -14,7 +14,9 @@ import sys
 import numpy as np
 import pytest
 
-from lmpbundle.reproduce import fivefold_analysis, read_compact, reproduce
+from lmpbundle.reproduce.quantities import fivefold_analysis
+from lmpbundle.reproduce.report import reproduce
+from lmpbundle.reproduce.run import read_compact
 
 
 # the reduced campaign (real sweeps of 33 minima and a rigid scan) takes minutes: marked slow,

@@ -9,13 +9,14 @@ import h5py
 import numpy as np
 import pytest
 
-from lmpbundle import analysis as an
-from lmpbundle.config import parse_config
+from lmpbundle.analysis import observables as an
+from lmpbundle.analysis.run import analyze_run
+from lmpbundle.analysis.universe import CentrelineCurvature, EffectiveCurvature, Tilt, TwistSplay, load
 from lmpbundle.errors import InputError
-from lmpbundle.run_analysis import analyze_run
-from lmpbundle.storage import read_analysis, read_results
-from lmpbundle.sweep import execute
-from lmpbundle.universe import CentrelineCurvature, EffectiveCurvature, Tilt, TwistSplay, load
+from lmpbundle.geometry.bundle import mean_tilt
+from lmpbundle.workflow.config import parse_config
+from lmpbundle.workflow.storage import read_analysis, read_results
+from lmpbundle.workflow.sweep import execute
 
 SWEEP = """
 name = "tiny-sweep"
@@ -114,7 +115,7 @@ def test_load_a_data_file(sweep_run):
     u = load(path)
     assert u.lmpbundle.l0 == 0.25
     xy = read_results(sweep_run, positions=True)["tasks"]["n0"]["positions"][2]
-    assert Tilt(u).run().results.mean_tilt[0] == pytest.approx(an.mean_tilt(xy, 0.25), rel=1e-5)
+    assert Tilt(u).run().results.mean_tilt[0] == pytest.approx(mean_tilt(xy, 0.25), rel=1e-5)
 
 
 def test_load_refuses_tasks_with_different_bundles(rigid_run):
@@ -260,7 +261,7 @@ def test_plot_leaves_results_h5_alone_and_draws_surfaces_only_when_asked(sweep_r
 
 def test_importing_the_figure_modules_selects_no_backend():
     code = (
-        "import sys, matplotlib; matplotlib.use('svg'); import lmpbundle.plots, lmpbundle.paper_figures; "
+        "import sys, matplotlib; matplotlib.use('svg'); import lmpbundle.plots, lmpbundle.reproduce.figures; "
         "print(matplotlib.get_backend(), 'matplotlib.pyplot' in sys.modules)"
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
@@ -375,8 +376,8 @@ def test_surface_z_labels_clear_the_colour_bar(sweep_run):
 
 
 def test_stability_map_lists_only_curves_it_draws_on_shared_axes():
-    from lmpbundle.continuum import stability_curve
     from lmpbundle.plots import stability_figure
+    from lmpbundle.theory.continuum import stability_curve
 
     fig = stability_figure(
         [stability_curve(m, d, points=8) for m in ("splay", "torsion") for d in ("5", "7")]

@@ -14,17 +14,17 @@ import h5py
 import numpy as np
 import pytest
 
-from lmpbundle import analysis, reference
-from lmpbundle.bundle import SEED_AMPLITUDE
-from lmpbundle.config import load_config, parse_config
+from lmpbundle.analysis.run import analyze_run
+from lmpbundle.energy import reference
+from lmpbundle.energy.model import Model, metastable_previous
 from lmpbundle.errors import InputError
-from lmpbundle.lammps_io import read_bundle
-from lmpbundle.minimizer import Minimizer
-from lmpbundle.model import Model, metastable_previous
-from lmpbundle.protocols import richardson
-from lmpbundle.run_analysis import analyze_run
-from lmpbundle.storage import read_results
-from lmpbundle.sweep import execute
+from lmpbundle.geometry.bundle import SEED_AMPLITUDE, mean_tilt
+from lmpbundle.lammps.datafiles import read_bundle
+from lmpbundle.minimize.settings import Minimizer
+from lmpbundle.workflow.config import load_config, parse_config
+from lmpbundle.workflow.protocols import richardson
+from lmpbundle.workflow.storage import read_results
+from lmpbundle.workflow.sweep import execute
 
 TINY = """
 name = "tiny"
@@ -366,7 +366,7 @@ etol = 1e-10
     )
     relaxed_straight = reference.energy(t["initial_xy"], t["pairs"], Model(B=0.0, l0=0.2))
     assert t["E_coh"][0] < 0.95 * min(straight.E_coh, relaxed_straight.E_coh)
-    assert np.degrees(analysis.mean_tilt(xy, 0.2)) > 10.0
+    assert np.degrees(mean_tilt(xy, 0.2)) > 10.0
     rec = json.loads((tmp_path / "run" / "tasks" / "n0" / "step_0000.json").read_text())
     assert len(rec["checks"]["start_energies"]) == 2 and len(rec["checks"]["kicks"]) >= 2
     assert min(rec["checks"]["kicks"]) >= t["E_coh"][0] - 1e-6 * t["E_coh"][0]

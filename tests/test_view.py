@@ -12,12 +12,12 @@ from conftest import wrinkled_bundle
 from PIL import Image
 from scipy.spatial import ConvexHull
 
-from lmpbundle import analysis as an
+from lmpbundle.analysis import observables as an
 from lmpbundle.cli import main
-from lmpbundle.config import parse_config
-from lmpbundle.storage import read_results
-from lmpbundle.sweep import execute
 from lmpbundle.view import TRIMS, build_figure, subsample
+from lmpbundle.workflow.config import parse_config
+from lmpbundle.workflow.storage import read_results
+from lmpbundle.workflow.sweep import execute
 
 L0 = 0.2
 SWEEP = """

@@ -1,0 +1,187 @@
+"""LAMMPS input decks rendered from the Jinja2 templates in ``templates/``.
+
+The templates take what they print from Python, so that it has one definition: the angle
+coefficient (:func:`lmpbundle.energy.model.angle_coefficient`, a template function), the
+``LMPBUNDLE_RESULT`` and ``LMPBUNDLE_STEP`` lines (:func:`lmpbundle.minimize.record.result_print`,
+:func:`lmpbundle.minimize.record.step_header`) and the minimiser's settings (:class:`Minimizer`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import jinja2
+import numpy as np
+
+from .. import __version__
+from ..energy.model import Model, angle_coefficient
+from ..errors import require
+from ..geometry.bundle import Bundle
+from ..minimize.record import StepFiles, result_print, step_header
+from ..minimize.settings import Minimizer
+from .environment import templates_directory
+
+
+def angle_coeff_command(model: Model) -> str:
+    """The ``angle_coeff`` line of ``model``'s bending (the decks' ``_system.in.j2`` writes the same K)."""
+    return f"angle_coeff 1 {model.angle_coefficient!r}"
+
+
+def communication_cutoff(bundle: Bundle) -> float:
+    """Ghost cutoff that holds every segment a closest-contact search can reach.
+
+    The closest point of j to vertex (i, n) is no farther than x_{j,n} (distance rho), so it
+    lies within a height offset rho; its segment reaches one more layer. We allow neighbours
+    to separate by half again during the minimisation.
+    """
+    p = bundle.pairs
+    rho = np.linalg.norm(bundle.xy[p[:, 0]] - bundle.xy[p[:, 1]], axis=-1).max() if len(p) else 1.0
+    return float(max(2.0, 1.5 * rho + 2.0 * bundle.l0))
+
+
+def _environment() -> jinja2.Environment:
+    env = jinja2.Environment(
+        loader=jinja2.FileSystemLoader(str(templates_directory())),
+        undefined=jinja2.StrictUndefined,
+        keep_trailing_newline=True,
+    )
+    env.globals.update(
+        angle_coefficient=angle_coefficient, step_header=step_header, result_print=result_print()
+    )
+    return env
+
+
+def _minimizer_vars(minimizer: Minimizer) -> dict:
+    return dict(
+        min_style=minimizer.style,
+        etol=minimizer.etol,
+        ftol=minimizer.ftol,
+        polish=minimizer.polish,
+        maxiter=int(minimizer.maxiter),
+        maxeval=int(minimizer.maxeval),
+    )
+
+
+def _system_vars(data_file: str, topology_file: str, model: Model, comm_cutoff: float, title: str) -> dict:
+    return dict(
+        title=title,
+        version=__version__,
+        data_file=data_file,
+        topology_file=topology_file,
+        bending=model.bending,
+        B=model.B,
+        l0=model.l0,
+        eps=model.eps,
+        comm_cutoff=comm_cutoff,
+        skin=0.3,
+        thermo_every=100,
+    )
+
+
+def render_deck(
+    *,
+    data_file: str,
+    topology_file: str,
+    model: Model,
+    comm_cutoff: float,
+    mode: str = "minimize",
+    minimizer: Minimizer | None = None,
+    output_data: str | None = None,
+    dump_file: str | None = None,
+    forces_file: str | None = None,
+    title: str = "lmpbundle run",
+    comment: tuple[str, ...] = (),
+) -> str:
+    """Text of a deck that reads ``data_file``, applies the model and minimises (``mode =
+    "minimize"``) or just evaluates (``mode = "energy"``: ``run 0``); ``comment``: lines said
+    at the top, after the title."""
+    require(mode in ("minimize", "energy"), "mode", mode, "minimize or energy")
+    return (
+        _environment()
+        .get_template("minimize.in.j2")
+        .render(
+            **_system_vars(data_file, topology_file, model, comm_cutoff, title),
+            **_minimizer_vars(minimizer or Minimizer()),
+            mode=mode,
+            output_data=output_data,
+            dump_file=dump_file,
+            forces_file=forces_file,
+            comment=comment,
+        )
+    )
+
+
+@dataclass(frozen=True)
+class SweepStep:
+    """One step of a continuation deck; its files (:class:`lmpbundle.minimize.record.StepFiles`) by
+    name, relative to the task directory the deck runs in."""
+
+    index: int
+    gamma: float
+    B: float
+
+    @property
+    def files(self) -> StepFiles:
+        return StepFiles(Path(), self.index)
+
+    @property
+    def log(self) -> str:
+        return self.files.log.name
+
+    @property
+    def dump(self) -> str:
+        return self.files.dump.name
+
+    @property
+    def data(self) -> str:
+        return self.files.data.name
+
+    @property
+    def done(self) -> str:
+        return self.files.done.name
+
+
+def render_sweep_deck(
+    *,
+    data_file: str,
+    topology_file: str,
+    model: Model,
+    comm_cutoff: float,
+    steps: list[SweepStep],
+    minimizer: Minimizer | None = None,
+    main_log: str = "log.lammps",
+    title: str = "continuation sweep",
+) -> str:
+    """Text of a deck that minimises at each step's B in turn, in one LAMMPS process, starting
+    from ``data_file`` (``model.B`` is replaced by each step's B; eps, l0, bending are kept)."""
+    require(len(steps) >= 1, "steps", len(steps), ">= 1")
+    return (
+        _environment()
+        .get_template("sweep.in.j2")
+        .render(
+            **_system_vars(data_file, topology_file, model, comm_cutoff, title),
+            **_minimizer_vars(minimizer or Minimizer()),
+            steps=steps,
+            main_log=main_log,
+        )
+    )
+
+
+def render_external_deck(
+    *, data_file: str, comm_cutoff: float, thermo_every: int = 1000, title: str = "fix external"
+) -> str:
+    """Text of a deck whose only forces come from ``fix ext`` (``external pf/callback``): the
+    caller registers a Python callback (used by the benchmarks to run the numpy reference
+    inside LAMMPS)."""
+    return (
+        _environment()
+        .get_template("external.in.j2")
+        .render(
+            title=title,
+            version=__version__,
+            data_file=data_file,
+            comm_cutoff=comm_cutoff,
+            thermo_every=thermo_every,
+        )
+    )

@@ -1,0 +1,280 @@
+"""The record of one minimum (:class:`StepRecord`) and the files of one step (:class:`StepFiles`).
+
+This module is the only definition of what a step of a task records and where its files are.
+Every back-end (:mod:`lmpbundle.workflow.backends`) writes a :class:`StepRecord`; the driver
+(:mod:`lmpbundle.workflow.sweep`) reads it back, completes it (``eps``, ``mean_tilt``) and hands it to
+:mod:`lmpbundle.workflow.storage`, which makes one ``results.h5`` dataset of each stored field with the
+field's dtype and units from here; :mod:`lmpbundle.analysis.universe` finds the dumps through
+:class:`StepFiles`.
+
+To add a field to the record: add it to :class:`StepRecord` below with :func:`_field` (dtype,
+units, and which part of the pipeline fills it) and fill it in the back-end(s) that know it
+(:mod:`lmpbundle.workflow.backends`). A LAMMPS quantity printed at the end of every minimisation
+goes into :data:`RESULT_EXPRESSIONS` instead: the decks and the in-process session print
+:func:`result_print` and :func:`parse_result` reads it back. Run directories and
+``results.h5`` files written before the field existed do not hold it.
+
+On disk a record is one of two formats, both read by :meth:`StepRecord.read`:
+
+* ``step_KKKK.json`` (the in-process back-ends: lmpbundle's L-BFGS, the rigid protocol): the
+  record's fields that are set, plus back-end extras (the rigid protocol's ``checks``);
+* ``step_KKKK.log``, the step's LAMMPS log (the LAMMPS deck back-end, whose LAMMPS process
+  cannot write JSON): the ``LMPBUNDLE_STEP`` line (:func:`step_header`), LAMMPS's
+  ``Minimization stats`` blocks (:func:`parse_minimization`) and the ``LMPBUNDLE_RESULT``
+  line (:func:`result_print`).
+
+Stop criteria are LAMMPS's names; a minimisation is ``converged`` when it stopped on one of
+:data:`CONVERGED_CRITERIA`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ..errors import LammpsError
+
+CONVERGED_CRITERIA = ("energy tolerance", "force tolerance")
+
+# the parts of the pipeline that fill a field
+MINIMISER = "minimiser"  # the back-end's minimisation (or its log)
+STEP = "step"  # the back-end, from the task's path (gamma, B)
+DRIVER = "driver"  # the driver when it stores the step (not in step_KKKK.json)
+
+
+def _field(dtype: str, units: str, source: str = MINIMISER, **kw):
+    """A record field: ``dtype`` (float, int, bool or str: the results.h5 dataset), ``units``
+    (its ``units`` attribute, :data:`lmpbundle.workflow.storage.UNITS`) and who fills it."""
+    return field(metadata={"dtype": dtype, "units": units, "source": source}, **kw)
+
+
+_E = "energy"  # LAMMPS lj energy unit; lengths in Delta0 (see lmpbundle.workflow.storage)
+
+
+@dataclass(frozen=True)
+class StepRecord:
+    """The record of one minimum. Field order is the order of ``step_KKKK.json``."""
+
+    E_total: float = _field("float", _E)
+    E_bend: float = _field("float", _E)
+    E_coh: float = _field("float", _E)
+    stop_criterion: str = _field("str", "")
+    converged: bool = _field("bool", "1")
+    fnorm: float = _field("float", "energy / Delta0")
+    fmax: float = _field("float", "energy / Delta0")
+    iterations: int = _field("int", "1")
+    evaluations: int = _field("int", "1")
+    E_initial: float = _field("float", _E)
+    stage_criteria: str = _field("str", "")
+    gamma: float | None = _field("float", "1", STEP, default=None)
+    B: float | None = _field("float", "energy Delta0", STEP, default=None)
+    eps: float | None = _field("float", "energy / Delta0^2", DRIVER, default=None)
+    mean_tilt: float | None = _field("float", "rad", DRIVER, default=None)
+    extra: dict = field(default_factory=dict, compare=False)  # back-end extras, JSON only
+
+    # ---- construction -------------------------------------------------------------------
+
+    @classmethod
+    def from_dict(cls, d: dict) -> StepRecord:
+        """A record from a ``step_KKKK.json`` mapping: keys that are not fields go to ``extra``."""
+        known = {k: v for k, v in d.items() if k in FIELDS}
+        return cls(**known, extra={k: v for k, v in d.items() if k not in FIELDS})
+
+    @classmethod
+    def from_log(cls, log: str, index: int | None = None, where: str = "step log") -> StepRecord:
+        """A record from a LAMMPS log (a deck's step log, or any log of a ``minimize`` run):
+        the energies of its last ``LMPBUNDLE_RESULT`` line, the stop and counts of its
+        ``Minimization stats`` blocks and, if it has one, gamma and B of its ``LMPBUNDLE_STEP``
+        line; ``index`` given: that line must be there and name step ``index``."""
+        out = {**parse_result(log), **parse_minimization(log)}
+        head = parse_step_header(log)
+        if index is not None and (head is None or head[0] != index):
+            raise LammpsError(f"{where} does not record step {index}")
+        if head is not None:
+            out["gamma"], out["B"] = head[1], head[2]
+        return cls(**out)
+
+    @classmethod
+    def read(cls, files: StepFiles) -> StepRecord:
+        """The record of a complete step: its ``.json`` if there is one, else its LAMMPS log."""
+        if files.record.exists():
+            return cls.from_dict(json.loads(files.record.read_text()))
+        return cls.from_log(files.log.read_text(), files.index, where=str(files.log))
+
+    def with_(self, **changes) -> StepRecord:
+        return dataclasses.replace(self, **changes)
+
+    # ---- output ---------------------------------------------------------------------------
+
+    def as_dict(self) -> dict:
+        """The fields that are set (not None), in field order, then the extras."""
+        out = {k: getattr(self, k) for k in FIELDS if getattr(self, k) is not None}
+        return {**out, **self.extra}
+
+    def write(self, files: StepFiles) -> None:
+        """``step_KKKK.json``, atomically (written whole or not at all)."""
+        tmp = files.record.with_name(files.record.name + ".tmp")
+        tmp.write_text(json.dumps(self.as_dict(), indent=1) + "\n")
+        os.replace(tmp, files.record)
+
+    def stored(self) -> dict:
+        """The row of ``results.h5``: every field of :data:`STORED_FIELDS` (all must be set)."""
+        missing = [k for k in STORED_FIELDS if getattr(self, k) is None]
+        if missing:
+            raise ValueError(f"step record without {', '.join(missing)}: {self}")
+        return {k: getattr(self, k) for k in STORED_FIELDS}
+
+
+FIELDS = tuple(f.name for f in dataclasses.fields(StepRecord) if f.name != "extra")
+STORED_FIELDS = FIELDS  # every field is a results.h5 dataset
+DTYPES = {f.name: f.metadata["dtype"] for f in dataclasses.fields(StepRecord) if f.name in FIELDS}
+UNITS = {f.name: f.metadata["units"] for f in dataclasses.fields(StepRecord) if f.name in FIELDS}
+
+
+def fields_of(dtype: str) -> tuple[str, ...]:
+    """The stored fields of one dtype (float, int, bool, str), in field order."""
+    return tuple(k for k in STORED_FIELDS if DTYPES[k] == dtype)
+
+
+# ---- the LAMMPS log lines ---------------------------------------------------------------------
+
+STEP_TAG = "LMPBUNDLE_STEP"
+RESULT_TAG = "LMPBUNDLE_RESULT"
+# record field -> LAMMPS expression (the system of templates/_system.in.j2), printed after
+# every minimisation's final ``run 0``; the session reads the variables of the same names
+RESULT_EXPRESSIONS = (("E_total", "pe"), ("E_bend", "c_ebend"), ("E_coh", "f_coh"))
+_FLOAT = r"([-+0-9.eEinfINFnaN]+)"
+
+
+def step_header(index: int, gamma: float, B: float) -> str:
+    """The ``LMPBUNDLE_STEP`` line that opens a step's log (17 significant digits)."""
+    return f"{STEP_TAG} index={index} gamma={gamma:.17g} B={B:.17g}"
+
+
+def parse_step_header(log: str) -> tuple[int, float, float] | None:
+    """Index, gamma and B of a log's ``LMPBUNDLE_STEP`` line, or None."""
+    head = re.search(rf"^{STEP_TAG} index=(\d+) gamma=(\S+) B=(\S+)$", log, re.M)
+    return None if head is None else (int(head.group(1)), float(head.group(2)), float(head.group(3)))
+
+
+def result_print() -> str:
+    """The text of the LAMMPS ``print`` that follows every minimisation's ``run 0``."""
+    return RESULT_TAG + " " + " ".join(f"{k}=$({expr}:%.17g)" for k, expr in RESULT_EXPRESSIONS)
+
+
+def parse_result(log: str) -> dict:
+    """Energies printed by the deck's LMPBUNDLE_RESULT line (the last one)."""
+    pattern = "^" + RESULT_TAG + "".join(f" {k}={_FLOAT}" for k, _ in RESULT_EXPRESSIONS)
+    found = re.findall(pattern, log, re.M)
+    if not found:
+        raise LammpsError(f"LAMMPS log has no {RESULT_TAG} line")
+    values = found[-1] if isinstance(found[-1], tuple) else (found[-1],)
+    return {k: float(v) for (k, _), v in zip(RESULT_EXPRESSIONS, values)}
+
+
+def parse_minimization(log: str) -> dict:
+    """Stop criterion, force norms of the last ``Minimization stats`` block; initial energy of
+    the first; iterations and evaluations summed over all stages (main + polish)."""
+    blocks = log.split("Minimization stats:")[1:]
+    if not blocks:
+        raise LammpsError("LAMMPS log has no 'Minimization stats' block")
+    crits, iters, evals = [], 0, 0
+    for b in blocks:
+        crit = re.search(r"Stopping criterion = (.+)", b)
+        it = re.search(r"Iterations, force evaluations = (\d+) (\d+)", b)
+        if crit is None or it is None:
+            raise LammpsError("LAMMPS log's 'Minimization stats' block lacks the stop criterion or counts")
+        crits.append(crit.group(1).strip())
+        iters += int(it.group(1))
+        evals += int(it.group(2))
+    e = re.search(rf"Energy initial, next-to-last, final =\s*\n\s*{_FLOAT}\s+{_FLOAT}\s+{_FLOAT}", blocks[0])
+    fn = re.search(rf"Force two-norm initial, final = {_FLOAT} {_FLOAT}", blocks[-1])
+    fm = re.search(rf"Force max component initial, final = {_FLOAT} {_FLOAT}", blocks[-1])
+    if e is None or fn is None or fm is None:
+        raise LammpsError("LAMMPS log's 'Minimization stats' block lacks the energies or force norms")
+    return {
+        "stop_criterion": crits[-1],
+        "converged": crits[-1] in CONVERGED_CRITERIA,
+        "stage_criteria": "; ".join(crits),
+        "E_initial": float(e.group(1)),
+        "fnorm": float(fn.group(2)),
+        "fmax": float(fm.group(2)),
+        "iterations": iters,
+        "evaluations": evals,
+    }
+
+
+# ---- the files of a step ----------------------------------------------------------------------
+
+
+def step_name(k: int) -> str:
+    """``step_KKKK``: the stem of step k's files in its task directory."""
+    return f"step_{k:04d}"
+
+
+@dataclass(frozen=True)
+class StepFiles:
+    """The files of step ``index`` in a task directory (the step contract of
+    :class:`lmpbundle.workflow.backends.Backend` says who writes them, in which order)."""
+
+    directory: Path
+    index: int
+
+    # what a back-end writes for a step (``topology`` is the driver's copy of initial.topology)
+    WRITTEN = (".log", ".dump", ".data", ".json", ".done")
+
+    @property
+    def name(self) -> str:
+        return step_name(self.index)
+
+    def _path(self, suffix: str) -> Path:
+        return Path(self.directory) / f"{self.name}{suffix}"
+
+    @property
+    def log(self) -> Path:
+        return self._path(".log")
+
+    @property
+    def dump(self) -> Path:
+        return self._path(".dump")
+
+    @property
+    def data(self) -> Path:
+        return self._path(".data")
+
+    @property
+    def topology(self) -> Path:
+        return self._path(".topology")
+
+    @property
+    def record(self) -> Path:
+        return self._path(".json")
+
+    @property
+    def done(self) -> Path:
+        return self._path(".done")
+
+    def complete(self) -> bool:
+        """True once the ``.done`` marker exists: every other file of the step is written."""
+        return self.done.exists()
+
+    def mark_done(self) -> None:
+        """The marker, last of all (its text is the step index, as the decks write it)."""
+        self.done.write_text(f"{self.index}\n")
+
+    def remove(self) -> None:
+        """Delete what an interrupted attempt at this step left."""
+        for suffix in self.WRITTEN:
+            self._path(suffix).unlink(missing_ok=True)
+
+
+def complete_steps(directory: Path, n_total: int) -> int:
+    """How many steps of the task directory are complete in a row from step 0."""
+    k = 0
+    while k < n_total and StepFiles(directory, k).complete():
+        k += 1
+    return k

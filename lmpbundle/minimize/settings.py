@@ -1,0 +1,73 @@
+"""How each minimum is found: the ``[minimizer]`` settings (:class:`Minimizer`), validated here
+once, whoever builds them (a run configuration, ``lmpbundle minimize``, the benchmarks, a
+session job); every message names the field as ``minimizer.<key>``.
+
+Which back-end runs a style is :func:`lmpbundle.workflow.backends.backend_for`'s business.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from ..errors import integer, number, require
+
+LAMMPS_MIN_STYLES = ("cg", "sd", "fire", "hftn", "quickmin")
+PLUGIN_MIN_STYLE = "bundle/lbfgs"  # the plugin's bundle/minimize command in a deck
+DECK_STYLES = (PLUGIN_MIN_STYLE,) + LAMMPS_MIN_STYLES
+MIN_STYLES = DECK_STYLES + ("lbfgs",)
+DEFAULT_STYLE = PLUGIN_MIN_STYLE
+DEFAULT_POLISH = {"lbfgs": None, PLUGIN_MIN_STYLE: None, **{s: "hftn" for s in LAMMPS_MIN_STYLES}}
+
+
+@dataclass(frozen=True)
+class Minimizer:
+    """How each minimum is found. ``style``:
+
+    * ``bundle/lbfgs`` (the default): the plugin's ``bundle/minimize`` command in a deck, the
+      preconditioned L-BFGS inside LAMMPS, on any number of ranks (docs/bundle-minimize.md);
+    * ``lbfgs``: the same algorithm in Python (:mod:`lmpbundle.minimize.lbfgs`) on an in-process LAMMPS,
+      one rank: the reference that ``bundle/lbfgs`` is tested against;
+    * a LAMMPS ``min_style`` (cg, fire, hftn, ...): ``minimize etol ftol maxiter maxeval`` in a
+      deck.
+
+    ``polish``: an optional second stage (a LAMMPS style) after a deck style; ``"auto"``: hftn
+    after a LAMMPS style, none after the L-BFGS styles; ``"none"`` or None: no polish.
+
+    The values are checked (and numbers made float and int) on construction; the fields keep
+    the keys of ``[minimizer]``."""
+
+    style: str = DEFAULT_STYLE
+    etol: float = 1e-12
+    ftol: float = 1e-8
+    maxiter: int = 20000
+    maxeval: int = 200000
+    polish: str | None = "auto"
+
+    def __post_init__(self):
+        set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731
+        style = self.style
+        require(style in MIN_STYLES, "minimizer.style", style, ", ".join(MIN_STYLES))
+        given = self.polish
+        polish = DEFAULT_POLISH[style] if given == "auto" else (None if given == "none" else given)
+        require(
+            polish in (None,) + LAMMPS_MIN_STYLES,
+            "minimizer.polish",
+            given,
+            "none or " + ", ".join(LAMMPS_MIN_STYLES),
+        )
+        require(
+            style in DECK_STYLES or polish is None,
+            "minimizer.polish",
+            given,
+            f"none with minimizer.style = {style}",
+        )
+        set_("polish", polish)
+        set_("etol", number("minimizer.etol", self.etol, "0 <= etol < 1", lambda x: 0 <= x < 1))
+        set_("ftol", number("minimizer.ftol", self.ftol, "ftol >= 0", lambda x: x >= 0))
+        set_("maxiter", integer("minimizer.maxiter", self.maxiter, "integer >= 1", lambda x: x >= 1))
+        set_("maxeval", integer("minimizer.maxeval", self.maxeval, "integer >= 1", lambda x: x >= 1))
+
+    @property
+    def in_process(self) -> bool:
+        """True for ``lbfgs``: driven from Python, not by a command in a LAMMPS deck."""
+        return self.style not in DECK_STYLES

@@ -1,0 +1,366 @@
+"""The paper's panels, drawn from the compact data of :mod:`lmpbundle.reproduce.run` (PNG and PDF).
+
+Each panel function takes the compact data (:func:`lmpbundle.reproduce.run.read_compact`) and a
+directory and returns the files it wrote; the paper's own reference lines are drawn dashed in
+black. Figures, style and writer are those of :mod:`lmpbundle.plots` (matplotlib's object API; no
+global backend is set).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from matplotlib.figure import Figure
+from matplotlib.tri import Triangulation
+
+from ..analysis.fits import tilt_model
+from ..analysis.surface import relaxed_faces
+from ..plots import FONT as _FONT
+from ..plots import LEGEND_FONT, MARKERS, plain_log, save, ticks_at, tidy
+from .quantities import PAPER_N0_TILT, RIGID_EXPONENTS, RIGID_FIT_MIN_LR, fivefold_analysis, rigid_scan
+
+
+def _title(data: dict, what: str) -> str:
+    t = next(iter(data["tasks"].values()))["attrs"]
+    return (
+        f"{what}: 5-fold, R = {t['R']:g}, L/R = {t['length_ratio']:g}, $l_0$ = {t['l0']:g} "
+        f"({data['attrs']['size']} size), sweep $\\gamma$ down"
+    )
+
+
+def _seeds(data: dict) -> list[tuple[int, dict]]:
+    return sorted(((t["attrs"]["seed"], t) for t in data["tasks"].values()), key=lambda p: p[0])
+
+
+def fivefold_tilt(data: dict, out_dir: Path) -> list[Path]:
+    """<theta>(gamma) per seed n, the paper's n = 0 curve (eq. GammaEstFit) dashed."""
+    fits = fivefold_analysis(data)["fits"]
+    fig = Figure(figsize=(6.4, 4.4))
+    ax = fig.subplots()
+    gmin = min(t["gamma"].min() for _, t in _seeds(data))
+    gmax = max(t["gamma"].max() for _, t in _seeds(data))
+    gg = np.geomspace(gmin, gmax, 400)
+    for k, (n, t) in enumerate(_seeds(data)):
+        (line,) = ax.plot(
+            t["gamma"],
+            np.degrees(t["mean_tilt"]),
+            MARKERS[k % len(MARKERS)] + "-",
+            ms=3.5,
+            lw=0.8,
+            mfc="none" if k % 2 else None,
+            label=f"n = {n}",
+        )
+        bad = ~t["converged"].astype(bool)
+        if bad.any():
+            ax.plot(t["gamma"][bad], np.degrees(t["mean_tilt"][bad]), "x", color="red", ms=7)
+        if n == 0 and fits[0]["ok"]:
+            f = fits[0]
+            ax.plot(
+                gg,
+                np.degrees(tilt_model(gg, f["theta0"], f["zeta"], f["gamma_c"])),
+                "-",
+                color=line.get_color(),
+                lw=2,
+                alpha=0.35,
+                label=f"fit n = 0: $\\theta_0$ = {np.degrees(f['theta0']):.1f}$^\\circ$, "
+                f"$\\zeta$ = {tidy(f['zeta'])}",
+            )
+    p = PAPER_N0_TILT
+    ax.plot(
+        gg,
+        np.degrees(tilt_model(gg, np.radians(p["theta0_deg"]), p["zeta"], p["gamma_c"])),
+        "k--",
+        lw=1.2,
+        label=r"paper, n = 0: $\theta_0$ = 22.1$^\circ$, $\zeta$ = 32/3, $\gamma_c$ = 0",
+    )
+    ax.set_xscale("log")
+    plain_log(ax)
+    ax.set_xlabel(r"fil-vK number $\gamma$")
+    ax.set_ylabel(r"mean tilt $\langle\theta\rangle$ (degrees)")
+    ax.legend(fontsize=LEGEND_FONT, ncol=2, loc="upper left")
+    ax.set_title(_title(data, "mean tilt"), fontsize=_FONT)
+    return save(fig, out_dir, "tilt_vs_gamma")
+
+
+def fivefold_energy(data: dict, out_dir: Path) -> list[Path]:
+    """E_total(gamma) per n, and each branch's excess over the lowest branch."""
+    fig = Figure(figsize=(6.4, 6.0))
+    ax, ax_d = fig.subplots(2, 1, sharex=True, height_ratios=[2, 1.3])
+    seeds = _seeds(data)
+    steps = min(len(t["gamma"]) for _, t in seeds)
+    lowest = np.min([t["E_total"][:steps] for _, t in seeds], axis=0)
+    for k, (n, t) in enumerate(seeds):
+        m = MARKERS[k % len(MARKERS)]
+        (line,) = ax.plot(
+            t["gamma"], t["E_total"], m + "-", ms=3.5, lw=0.8, mfc="none" if k % 2 else None, label=f"n = {n}"
+        )
+        ax_d.plot(
+            t["gamma"][:steps],
+            (t["E_total"][:steps] - lowest) / lowest,
+            m + "-",
+            ms=3.5,
+            lw=0.8,
+            mfc="none" if k % 2 else None,
+            color=line.get_color(),
+        )
+        meta = t["attrs"]["metastable_steps"]
+        if meta:
+            ax.plot(t["gamma"][meta], t["E_total"][meta], "s", mfc="none", mec="red", ms=8)
+    ax.plot([], [], "s", mfc="none", mec="red", label="metastable step")
+    for a in (ax, ax_d):
+        a.set_xscale("log")
+    ax.set_yscale("log")
+    plain_log(ax)
+    ax_d.set_yscale("symlog", linthresh=1e-4)
+    ax_d.set_ylim(bottom=-1e-5)
+    ax.set_ylabel(r"$E_\mathrm{total}$ at the minimum ($\epsilon\,\Delta_0^2$)")
+    ax_d.set_ylabel(r"$(E_n - E_\mathrm{lowest}) / E_\mathrm{lowest}$")
+    ax_d.set_xlabel(r"fil-vK number $\gamma$")
+    ax.legend(fontsize=LEGEND_FONT, ncol=2)
+    ax.set_title(_title(data, "total energy"), fontsize=_FONT)
+    return save(fig, out_dir, "energy_vs_gamma")
+
+
+def fivefold_elastic(data: dict, out_dir: Path) -> list[Path]:
+    """The cohesive (elastic) energy E_coh against n at the three largest gamma, with E_bend."""
+    seeds = _seeds(data)
+    fig = Figure(figsize=(5.6, 4.0))
+    ax = fig.subplots()
+    ns = np.array([n for n, _ in seeds])
+    for k in range(min(3, min(len(t["gamma"]) for _, t in seeds))):
+        g = seeds[0][1]["gamma"][k]
+        ax.plot(
+            ns,
+            [t["E_coh"][k] for _, t in seeds],
+            MARKERS[k] + "-",
+            label=f"$E_\\mathrm{{coh}}$, $\\gamma$ = {tidy(g)}",
+        )
+        ax.plot(
+            ns,
+            [t["E_bend"][k] for _, t in seeds],
+            MARKERS[k] + ":",
+            mfc="none",
+            color=ax.lines[-1].get_color(),
+            label=f"$E_\\mathrm{{bend}}$, $\\gamma$ = {tidy(g)}",
+        )
+    ax.set_xlabel("seed mode n (twist reversals)")
+    ax.set_ylabel(r"energy at the minimum ($\epsilon\,\Delta_0^2$)")
+    ax.set_xticks(ns)
+    ax.legend(fontsize=LEGEND_FONT)
+    ax.set_title(_title(data, "elastic energy at large $\\gamma$"), fontsize=_FONT)
+    return save(fig, out_dir, "elastic_energy_large_gamma")
+
+
+def fivefold_profile(data: dict, out_dir: Path) -> list[Path]:
+    """theta(r) of every filament at the first (largest) gamma, per n."""
+    fig = Figure(figsize=(6.0, 4.2))
+    ax = fig.subplots()
+    for k, (n, t) in enumerate(_seeds(data)):
+        ax.plot(
+            t["radius_first"],
+            np.degrees(t["theta_r_first"]),
+            MARKERS[k % len(MARKERS)],
+            ms=3,
+            mfc="none" if k % 2 else None,
+            label=f"n = {n}",
+        )
+    g = _seeds(data)[0][1]["gamma"][0]
+    ax.set_xlabel(r"distance from the centreline $r$ ($\Delta_0$)")
+    ax.set_ylabel(r"filament tilt $\theta$ (degrees)")
+    ax.legend(fontsize=LEGEND_FONT, ncol=2, markerscale=1.5)
+    ax.set_title(_title(data, f"tilt profile at $\\gamma$ = {tidy(g)}"), fontsize=_FONT)
+    return save(fig, out_dir, "tilt_profile_first")
+
+
+def fivefold_surfaces(data: dict, out_dir: Path) -> list[Path]:
+    """Equivalent surfaces of the middle layer at the first gamma for up to four seeds, coloured
+    by their Gaussian curvature on one shared, symmetric scale."""
+    seeds = _seeds(data)
+    pick = [seeds[i] for i in np.unique(np.linspace(0, len(seeds) - 1, min(4, len(seeds))).astype(int))]
+    fig = Figure(figsize=(3.4 * len(pick) + 0.8, 3.8), layout="constrained")
+    vmax = max(np.nanpercentile(np.abs(t["surface_K_first"]), 95) for _, t in pick) or 1.0
+    from matplotlib.colors import Normalize
+
+    norm = Normalize(-vmax, vmax)
+    for k, (n, t) in enumerate(pick):
+        ax = fig.add_subplot(1, len(pick), k + 1, projection="3d")
+        X = t["surface_vertices_first"].astype(float)
+        K = t["surface_K_first"].astype(float)
+        faces = relaxed_faces(X)
+        face = np.nanmean(np.where(np.isfinite(K), K, np.nan)[faces], axis=1)
+        s = ax.plot_trisurf(
+            Triangulation(X[:, 0], X[:, 1], faces),
+            X[:, 2],
+            cmap="RdBu_r",
+            norm=norm,
+            linewidth=0.1,
+            edgecolor="0.4",
+        )
+        s.set_array(np.nan_to_num(face))
+        ext = np.ptp(X, axis=0)
+        ax.set_box_aspect((ext[0], ext[1], max(ext[2], 0.3 * ext[:2].max())))
+        ax.set_zticks([])
+        ax.set_title(
+            f"n = {n}" + ("" if t["attrs"]["surface_converged"] else " (not fully relaxed)"), fontsize=_FONT
+        )
+    fig.colorbar(s, ax=fig.axes, shrink=0.6, label=r"Gaussian curvature $K$ ($\Delta_0^{-2}$)")
+    g = seeds[0][1]["gamma"][0]
+    fig.suptitle(
+        _title(
+            data,
+            f"equivalent surfaces of the middle layer (z = L/2, a twist node for odd n) "
+            f"at $\\gamma$ = {tidy(g)}",
+        ),
+        fontsize=_FONT,
+    )
+    return save(fig, out_dir, "surfaces_first")
+
+
+def fivefold_gamma_star(data: dict, out_dir: Path) -> list[Path]:
+    """gamma*(n) and the fitted gamma_c(n) against the continuum gamma_c(k_n = n pi / L)."""
+    from ..theory.continuum import gamma_c
+
+    a = fivefold_analysis(data)
+    ns = [n for n in a["seeds"] if n > 0]
+    fig = Figure(figsize=(5.6, 4.0))
+    ax = fig.subplots()
+    gs = [a["gamma_star"][n] for n in ns]
+    ax.plot(
+        [n for n, g in zip(ns, gs) if g is not None],
+        [g for g in gs if g is not None],
+        "o",
+        label=r"$\gamma^*(n)$: lowest $\gamma$ with n reversals",
+    )
+    fits = [(n, a["fits"][n]) for n in ns if a["fits"][n]["ok"]]
+    above = [(n, f) for n, f in fits if f["gamma_c"] > f["gamma_c_err"]]
+    zero = [(n, f) for n, f in fits if f["gamma_c"] <= f["gamma_c_err"]]
+    what = r"$\gamma_c^\mathrm{fit}(n)$ (eq. GammaEstFit on the branch, $\gamma \geq \gamma^*$)"
+    if above:
+        ax.errorbar(
+            [n for n, _ in above],
+            [f["gamma_c"] for _, f in above],
+            [f["gamma_c_err"] for _, f in above],
+            fmt="s",
+            mfc="none",
+            capsize=3,
+            label=what,
+        )
+    if zero:  # 0 within the error: no point on a log axis, its 1-sigma upper bound instead
+        ax.plot(
+            [n for n, _ in zero],
+            [f["gamma_c"] + f["gamma_c_err"] for _, f in zero],
+            "v",
+            mfc="none",
+            ms=8,
+            label=what + r": 0 within the error, $1\sigma$ upper bound",
+        )
+    LR = next(iter(data["tasks"].values()))["attrs"]["length_ratio"]
+    nn = np.linspace(0.3, max(ns) + 0.5, 120)
+    cont = [gamma_c("torsion", "5", x * np.pi / LR) for x in nn]
+    ax.plot(
+        nn,
+        [np.nan if c is None else c for c in cont],
+        "k--",
+        lw=1.2,
+        label=r"continuum $\gamma_c(k_n = n\pi/L)$, torsional mode",
+    )
+    ax.set_yscale("log")
+    ax.set_xlabel("seed mode n")
+    ax.set_ylabel(r"critical fil-vK number")
+    ax.set_xticks(ns)
+    ax.legend(fontsize=LEGEND_FONT, loc="upper center", bbox_to_anchor=(0.5, -0.16))
+    ax.set_title(_title(data, "onset of the n-branches"), fontsize=_FONT)
+    return save(fig, out_dir, "gamma_star")
+
+
+def fivefold(data: dict, out_dir: Path) -> list[Path]:
+    return (
+        fivefold_tilt(data, out_dir)
+        + fivefold_energy(data, out_dir)
+        + fivefold_elastic(data, out_dir)
+        + fivefold_profile(data, out_dir)
+        + fivefold_surfaces(data, out_dir)
+        + fivefold_gamma_star(data, out_dir)
+    )
+
+
+def rigid_lengths(data: dict, out_dir: Path) -> list[Path]:
+    """<theta> and <delta theta> against L/R per R (extrapolated to l0 -> 0 where l0 was
+    scanned), power-law fits from L/R = 1 up and the predicted exponents -1/3 and -7/3 (dashed,
+    through the longest bundle)."""
+    from ..analysis.fits import fit_power_law
+
+    scan = rigid_scan(data)
+    fig = Figure(figsize=(10, 4.0))
+    axes = fig.subplots(1, 2)
+    for ax, (key, label) in zip(
+        axes, (("mean_tilt", r"$\langle\theta\rangle$"), ("mean_dtheta", r"$\langle\delta\theta\rangle$"))
+    ):
+        for k, (R, (x, ys)) in enumerate(scan.items()):
+            y = np.degrees(ys[key])
+            (pts,) = ax.plot(x, y, MARKERS[k], label=f"R = {R:g}")
+            fit = (x >= RIGID_FIT_MIN_LR) & (y > 0)
+            xx = np.geomspace(x.min(), x.max(), 100)
+            if fit.sum() >= 3:
+                law = fit_power_law(x[fit], y[fit])
+                xf = np.geomspace(x[fit].min(), x[fit].max(), 100)
+                ax.plot(
+                    xf,
+                    law(xf),
+                    "-",
+                    color=pts.get_color(),
+                    lw=0.8,
+                    label=f"fit: exponent {law.exponent:.2f} $\\pm$ {law.exponent_err:.2g}",
+                )
+            if y[-1] > 0:
+                ax.plot(xx, y[-1] * (xx / x[-1]) ** RIGID_EXPONENTS[key], "k--", lw=1)
+        ax.plot([], [], "k--", label=f"predicted exponent {RIGID_EXPONENTS[key]:.3g}")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        plain_log(ax)
+        ticks_at(ax.xaxis, np.concatenate([x for x, _ in scan.values()]))
+        ax.set_xlabel(r"aspect ratio $L/R$")
+        ax.set_ylabel(f"{label} (degrees)")
+        ax.legend(fontsize=LEGEND_FONT)
+    l0s = sorted({t["attrs"]["l0"] for t in data["tasks"].values()})
+    where = "extrapolated to $l_0 \\to 0$" if len(l0s) > 1 else f"$l_0$ = {l0s[0]:g}"
+    fig.suptitle(f"rigid 7-fold bundles, {where} ({data['attrs']['size']} size)", fontsize=_FONT)
+    return save(fig, out_dir, "rigid_tilt_vs_length_ratio")
+
+
+def rigid_sections(data: dict, out_dir: Path) -> list[Path]:
+    """Middle-layer cross-sections of the shortest bundles: filaments coloured by K_eff."""
+    tasks = sorted(data["tasks"].values(), key=lambda t: (t["attrs"]["R"], t["attrs"]["length_ratio"]))[:3]
+    fig = Figure(figsize=(3.8 * len(tasks) + 0.8, 3.6), layout="constrained")
+    vmax = max(np.nanpercentile(np.abs(t["keff_mid_first"]), 95) for t in tasks) or 1.0
+    axes = fig.subplots(1, len(tasks), squeeze=False, sharex=True, sharey=True)[0]
+    for ax, t in zip(axes, tasks):
+        xy = t["mid_layer_first"]
+        sc = ax.scatter(xy[:, 0], xy[:, 1], c=t["keff_mid_first"], cmap="RdBu_r", vmin=-vmax, vmax=vmax, s=22)
+        ax.set_aspect("equal")
+        ax.set_title(
+            f"R = {t['attrs']['R']:g}, L/R = {t['attrs']['length_ratio']:g}, $l_0$ = {t['attrs']['l0']:g}",
+            fontsize=_FONT,
+        )
+        ax.set_xlabel(r"$x$ ($\Delta_0$)")
+        ax.set_ylabel(r"$y$ ($\Delta_0$)")
+        ax.label_outer()
+    fig.colorbar(sc, ax=fig.axes, shrink=0.8, label=r"$K_\mathrm{eff}$ ($\Delta_0^{-2}$), middle layer")
+    fig.suptitle(f"rigid 7-fold bundles, middle layer ({data['attrs']['size']} size)", fontsize=_FONT)
+    return save(fig, out_dir, "rigid_keff_sections")
+
+
+def continuum(_data, out_dir: Path) -> list[Path]:
+    from ..plots import plot_stability_map
+    from ..theory.continuum import stability_curve
+
+    curves = [stability_curve(m, d, points=60) for m in ("splay", "torsion") for d in ("5", "7")]
+    return plot_stability_map(curves, out_dir / "stability_map.png")
+
+
+PANELS = {
+    "fivefold": fivefold,
+    "sevenfold-rigid": lambda d, o: rigid_lengths(d, o) + rigid_sections(d, o),
+    "continuum": continuum,
+}

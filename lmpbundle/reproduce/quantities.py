@@ -1,0 +1,83 @@
+"""What the report compares, read off the compact data (:func:`lmpbundle.reproduce.run.read_compact`),
+and the paper's own numbers: the branches of a 5-fold sweep (ranking, reversals, tilt fits,
+gamma*(n), the continuum gamma_c(k_n)) and the l0 -> 0 scan of a rigid run. The panels
+(:mod:`lmpbundle.reproduce.figures`) and the claims (:mod:`lmpbundle.reproduce.report`) share them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..analysis.fits import tilt_fit_record
+from ..theory.continuum import gamma_c as continuum_gamma_c
+
+PAPER_N0_TILT = {"theta0_deg": 22.1, "zeta": 32.0 / 3.0, "gamma_c": 0.0}  # eq. GammaEstFit, n = 0
+RIGID_EXPONENTS = {"mean_tilt": -1.0 / 3.0, "mean_dtheta": -7.0 / 3.0}  # predicted L/R power laws
+RTOL_ENERGY = 1e-7  # equal energies (relative) when ranking branches: minima found with etol <= 1e-10
+
+
+def by_seed(data: dict) -> dict[int, dict]:
+    return {v["attrs"]["seed"]: v for v in data["tasks"].values()}
+
+
+def branch_steps(task: dict) -> int:
+    """Steps from the first on which a branch keeps its seed's n reversals without interruption."""
+    ok = np.asarray(task["reversals"]) == task["attrs"]["seed"]
+    return len(ok) if ok.all() else int(np.argmin(ok))
+
+
+def gamma_star(task: dict) -> float | None:
+    """Lowest gamma down to which a branch keeps its seed's n reversals without interruption
+    from the first step (None if the first minimum has not got them)."""
+    k = branch_steps(task)
+    return float(np.min(task["gamma"][:k])) if k else None
+
+
+def fivefold_analysis(data: dict) -> dict:
+    """Branch ranking, reversals, fits, gamma*(n) and the continuum gamma_c(k_n) of a 5-fold run."""
+    seeds = by_seed(data)
+    out: dict = {"seeds": sorted(seeds)}
+    # energies of every branch on the gamma values they share (by step index)
+    steps = min(len(t["gamma"]) for t in seeds.values())
+    E = np.array([seeds[n]["E_total"][:steps] for n in out["seeds"]])
+    lowest = E.min(axis=0)
+    out["gamma"] = seeds[out["seeds"][0]]["gamma"][:steps]
+    out["n0_lowest"] = (np.abs(E[0] - lowest) <= RTOL_ENERGY * np.abs(lowest)) if 0 in seeds else None
+    # each branch's tilt is fitted where it still is that branch (its n reversals)
+    out["fits"] = {
+        n: tilt_fit_record(t["gamma"][: branch_steps(t)], t["mean_tilt"][: branch_steps(t)])
+        for n, t in seeds.items()
+    }
+    out["gamma_star"] = {n: gamma_star(t) for n, t in seeds.items()}
+    LR = seeds[out["seeds"][0]]["attrs"]["length_ratio"]
+    out["continuum_gamma_c"] = {
+        n: (0.0 if n == 0 else continuum_gamma_c("torsion", "5", n * np.pi / LR)) for n in seeds
+    }
+    return out
+
+
+def rigid_scan(data: dict) -> dict:
+    """``{R: (L/R values, {observable: values})}`` of a rigid run: the last minimum of each task,
+    extrapolated to l0 -> 0 (:func:`lmpbundle.workflow.protocols.richardson`, from the two smallest l0)
+    where the run scanned l0, else at its one l0. Angles in radians."""
+    from ..workflow.protocols import richardson
+
+    groups: dict = {}
+    for t in data["tasks"].values():
+        a = t["attrs"]
+        groups.setdefault((a["R"], a["length_ratio"]), []).append(t)
+    out: dict = {}
+    for (R, lr), ts in sorted(groups.items()):
+        l0 = np.array([t["attrs"]["l0"] for t in ts])
+        vals = {}
+        for key in ("mean_tilt", "mean_dtheta"):
+            v = np.array([t[key][-1] for t in ts])
+            vals[key] = richardson(l0, v) if len(ts) >= 2 else float(v[0])
+        xs, ys = out.setdefault(R, ([], {"mean_tilt": [], "mean_dtheta": []}))
+        xs.append(lr)
+        for key in vals:
+            ys[key].append(vals[key])
+    return {R: (np.array(x), {k: np.array(v) for k, v in y.items()}) for R, (x, y) in out.items()}
+
+
+RIGID_FIT_MIN_LR = 1.0  # the power laws are predicted for long bundles: fitted from L/R = 1 up

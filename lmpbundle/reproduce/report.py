@@ -1,0 +1,395 @@
+"""``lmpbundle reproduce``: the paper's figures recomputed end to end, compared claim by claim.
+
+For each figure: its protocol is run and reduced to compact data (:mod:`lmpbundle.reproduce.run`),
+the panels are drawn from that file (:mod:`lmpbundle.reproduce.figures`) and each claim of the
+paper becomes one row of the report (the quantities compared: :mod:`lmpbundle.reproduce.quantities`):
+the paper's statement | our number | size and protocol | verdict. ``--from-results`` redraws
+panels and report from compact data files alone, without running anything.
+
+Output directory ``OUT``::
+
+    OUT/reproduction.md                 the report (generated)
+    OUT/reproduction/comparison.json    its rows, machine-readable
+    OUT/reproduction/data/<figure>-<size>.h5       compact data
+    OUT/reproduction/figures/<figure>-<size>/*.{png,pdf}
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from dataclasses import asdict, dataclass
+from datetime import date
+from pathlib import Path
+
+import jinja2
+import numpy as np
+
+from .. import __version__
+from ..analysis.fits import fit_power_law
+from ..errors import InputError, require
+from ..lammps.environment import templates_directory
+from ..theory.continuum import gamma_c as continuum_gamma_c
+from .figures import PANELS
+from .quantities import (
+    PAPER_N0_TILT,
+    RIGID_EXPONENTS,
+    RIGID_FIT_MIN_LR,
+    RTOL_ENERGY,
+    by_seed,
+    fivefold_analysis,
+    rigid_scan,
+)
+from .run import FIGURES, SIZES, compact_run, read_compact, run_figure
+
+
+@dataclass(frozen=True)
+class Claim:
+    """One row of the report."""
+
+    figure: str
+    paper: str  # the paper's statement or number
+    ours: str  # lmpbundle's number, with its uncertainty
+    protocol: str  # size and protocol used
+    verdict: str  # "agrees", "differs", "reported" (no paper number to compare), "not run"
+    why: str = ""  # the cause where it differs, or how the number was read
+
+
+# ---- claims -----------------------------------------------------------------------------------
+
+
+def _protocol_text(data: dict) -> str:
+    t = next(iter(data["tasks"].values()))["attrs"]
+    cfg = tomllib.loads(data["attrs"]["config_toml"])
+    seeds = cfg.get("protocol", {}).get("seeds", [0])
+    planned, computed = data["attrs"]["minima_planned"], data["attrs"]["minima_computed"]
+    done = "" if computed == planned else f"; {computed} of {planned} minima computed so far"
+    return (
+        f"{data['attrs']['size']}: R = {t['R']:g} ({t['n_filaments']} filaments), "
+        f"L/R = {t['length_ratio']:g}, l0 = {t['l0']:g}, seeds n = {', '.join(map(str, seeds))}, "
+        f"rim seed tilt A = {t['amplitude']:g}{done}"
+    )
+
+
+def _fmt_fit(fit: dict) -> str:
+    if not fit["ok"]:
+        return f"no fit ({fit['reason']})"
+    return (
+        f"theta0 = {np.degrees(fit['theta0']):.2f} +- {np.degrees(fit['theta0_err']):.2f} deg, "
+        f"zeta = {fit['zeta']:.3g} +- {fit['zeta_err']:.2g}, "
+        f"gamma_c = {fit['gamma_c']:.3g} +- {fit['gamma_c_err']:.2g}"
+    )
+
+
+def fivefold_claims(data: dict) -> list[Claim]:
+    seeds = by_seed(data)
+    a = fivefold_analysis(data)
+    proto = _protocol_text(data)
+    rows = []
+    if 0 in seeds:
+        rev = np.asarray(seeds[0]["reversals"])
+        bad = np.flatnonzero(rev != 0)
+        rows.append(
+            Claim(
+                "fivefold",
+                "n = 0 produces a homogeneously twisted bundle (no reversal of twist handedness)",
+                f"{len(rev) - len(bad)} of {len(rev)} minima of the n = 0 branch have 0 reversals"
+                + (
+                    f"; reversals at gamma = {', '.join(f'{g:.3g}' for g in seeds[0]['gamma'][bad][:6])}"
+                    if len(bad)
+                    else ""
+                ),
+                proto,
+                "agrees" if not len(bad) else "differs",
+                "" if not len(bad) else "the seed relaxes into a wrinkled state at those gamma",
+            )
+        )
+        low = a["n0_lowest"]
+        others = [n for n in a["seeds"] if n != 0]
+        rows.append(
+            Claim(
+                "fivefold",
+                "n = 0 is the lowest energy state for all tested values of gamma",
+                f"n = 0 lowest (relative tolerance {RTOL_ENERGY:g}) at {int(low.sum())} of {len(low)} "
+                f"gamma values against n = {', '.join(map(str, others))}",
+                proto,
+                "agrees" if low.all() else "differs",
+                "" if low.all() else "at " + ", ".join(f"{g:.3g}" for g in a["gamma"][~low][:6]),
+            )
+        )
+        fit = a["fits"][0]
+        p = PAPER_N0_TILT
+        if fit["ok"]:
+            pulls = [
+                (np.degrees(fit["theta0"]) - p["theta0_deg"]) / max(np.degrees(fit["theta0_err"]), 1e-12),
+                (fit["zeta"] - p["zeta"]) / max(fit["zeta_err"], 1e-12),
+            ]
+            rel = [abs(np.degrees(fit["theta0"]) / p["theta0_deg"] - 1), abs(fit["zeta"] / p["zeta"] - 1)]
+            agree = all(r < 0.1 for r in rel)
+            why = (
+                f"theta0 differs from the paper's by {rel[0]:.1%} ({pulls[0]:+.1f} sigma), "
+                f"zeta by {rel[1]:.1%} ({pulls[1]:+.1f} sigma); verdict: both within 10 %. "
+                "zeta is in units of gamma, and the cohesion as implemented has Y R^2 / K = gamma / 2 "
+                "(docs/model.md, 'Open point (factor 2)'): "
+                f"zeta / 2 = {fit['zeta'] / 2:.3g} in the continuum's units"
+            )
+        else:
+            agree, why = False, "the fit failed"
+        rows.append(
+            Claim(
+                "fivefold",
+                "n = 0: <theta>(gamma) = theta0 / sqrt(1 + zeta / (gamma - gamma_c)) with "
+                "theta0 = 22.1 deg, zeta = 32/3, gamma_c = 0 (eq. GammaEstFit, from the continuum theory)",
+                _fmt_fit(fit),
+                proto,
+                "agrees" if agree else "differs",
+                why,
+            )
+        )
+    keeps = {n: (len(t["reversals"]) and int(t["reversals"][0]) == n) for n, t in seeds.items()}
+    rows.append(
+        Claim(
+            "fivefold",
+            "a seed with n reversals relaxes at large gamma into a branch with n reversals",
+            ", ".join(
+                f"n = {n}: {int(t['reversals'][0]) if len(t['reversals']) else '-'}"
+                for n, t in sorted(seeds.items())
+            )
+            + " reversals at the first gamma",
+            proto,
+            "agrees" if all(keeps.values()) else "differs",
+        )
+    )
+    gs = {n: g for n, g in a["gamma_star"].items() if n > 0 and g is not None}
+    if len(gs) >= 2:
+        ns = sorted(gs)
+        mono = all(gs[b] >= gs[a_] for a_, b in zip(ns, ns[1:]))
+        rows.append(
+            Claim(
+                "fivefold",
+                "gamma*(n), the lowest gamma at which the n-branch keeps its n reversals, grows with n",
+                "; ".join(
+                    f"n = {n}: gamma* = {gs[n]:.3g}"
+                    + (
+                        f", gamma_c^fit = {a['fits'][n]['gamma_c']:.3g} +- {a['fits'][n]['gamma_c_err']:.2g}"
+                        if a["fits"][n]["ok"]
+                        else ", no gamma_c^fit"
+                    )
+                    for n in ns
+                ),
+                proto,
+                "agrees" if mono else "differs",
+                "gamma* is read on the sweep's gamma grid (resolution one step); gamma_c^fit: eq. "
+                "GammaEstFit on the branch's own steps (gamma >= gamma*)",
+            )
+        )
+        ratio = [gs[n] / a["continuum_gamma_c"][n] for n in ns if a["continuum_gamma_c"][n]]
+        close = all(0.5 <= r <= 2 for r in ratio)
+        rows.append(
+            Claim(
+                "fivefold",
+                "gamma*(n) is close to the continuum gamma_c(k_n = n pi / L) of the torsional mode",
+                "; ".join(
+                    f"n = {n}: gamma* / gamma_c = {gs[n]:.3g} / {a['continuum_gamma_c'][n]:.3g}" for n in ns
+                ),
+                proto,
+                "agrees" if close else "differs",
+                "verdict: within a factor 2; the continuum is an infinite bundle in Y R^2 / K "
+                "(= gamma / 2 for the implemented cohesion), the n-branch loses its reversals where it "
+                "jumps to a lower branch",
+            )
+        )
+    meta = {n: t["attrs"]["metastable_steps"] for n, t in seeds.items() if t["attrs"]["metastable_steps"]}
+    rows.append(
+        Claim(
+            "fivefold",
+            "(check, not a claim of the paper) which steps are metastable: the next step's "
+            "configuration is lower at their B (E_total of a branch of minima cannot fall as B grows)",
+            "no metastable steps"
+            if not meta
+            else "; ".join(f"n = {n}: steps {', '.join(map(str, v))}" for n, v in sorted(meta.items())),
+            proto,
+            "agrees" if not meta else "differs",
+            ""
+            if not meta
+            else "the flagged steps were metastable: the next step found a lower state at "
+            "their B (a branch that leaves its n reversals for a lower branch)",
+        )
+    )
+    nonconv = {n: int((~t["converged"].astype(bool)).sum()) for n, t in seeds.items()}
+    if any(nonconv.values()):
+        rows.append(
+            Claim(
+                "fivefold",
+                "(check) every minimisation converged",
+                ", ".join(f"n = {n}: {c} not converged" for n, c in sorted(nonconv.items()) if c),
+                proto,
+                "differs",
+                "see the stop criteria in the compact data",
+            )
+        )
+    return rows
+
+
+def rigid_claims(data: dict) -> list[Claim]:
+    tasks = list(data["tasks"].values())
+    l0s = sorted({t["attrs"]["l0"] for t in tasks})
+    how = (
+        f"l0 = {', '.join(f'{v:g}' for v in l0s)} extrapolated to l0 -> 0 (Richardson)"
+        if len(l0s) > 1
+        else f"l0 = {l0s[0]:g}, not extrapolated to l0 -> 0"
+    )
+    rows = []
+    for R, (x, ys) in rigid_scan(data).items():
+        n_f = next(t["attrs"]["n_filaments"] for t in tasks if t["attrs"]["R"] == R)
+        proto = (
+            f"{data['attrs']['size']}: R = {R:g} ({n_f} filaments), L/R = {', '.join(f'{v:g}' for v in x)}, "
+            f"{how}; counter-twist and random starts, kicked"
+        )
+        fit = x >= RIGID_FIT_MIN_LR
+        for key, label in (("mean_tilt", "<theta>"), ("mean_dtheta", "<delta theta>")):
+            try:
+                law = fit_power_law(x[fit], np.degrees(ys[key][fit]))
+                ours = f"exponent {law.exponent:.3f} +- {law.exponent_err:.2g} (L/R >= {RIGID_FIT_MIN_LR:g})"
+                agree = abs(law.exponent - RIGID_EXPONENTS[key]) <= max(3 * law.exponent_err, 0.1)
+            except InputError as exc:
+                ours, agree = f"no fit ({exc})", False
+            rows.append(
+                Claim(
+                    "sevenfold-rigid",
+                    f"{label} ~ (L/R)^({RIGID_EXPONENTS[key]:.3g}) for long bundles",
+                    ours,
+                    proto,
+                    "agrees" if agree else "differs",
+                    "" if agree else "within 3 sigma or 0.1 of the predicted exponent: no",
+                )
+            )
+        y = ys["mean_tilt"]
+        rows.append(
+            Claim(
+                "sevenfold-rigid",
+                "the rigid 7-fold bundle tilts (mean tilt near 20 deg at L/R ~ 1) and the "
+                "tilt falls with L/R",
+                ", ".join(f"L/R = {v:g}: {np.degrees(w):.2f} deg" for v, w in zip(x, y)),
+                proto,
+                "agrees"
+                if (y[0] > np.radians(5) and np.all(np.diff(y[x >= RIGID_FIT_MIN_LR]) <= 0))
+                else "differs",
+            )
+        )
+    return rows
+
+
+def theory_claims(figure: str) -> list[Claim]:
+    if figure == "continuum":
+        g1 = continuum_gamma_c("torsion", "5", 0.1)
+        g7 = continuum_gamma_c("torsion", "7", 0.1)
+        return [
+            Claim(
+                "continuum",
+                "5-fold: the torsional mode is unstable at every kR above gamma_c(kR) -> 0 as kR -> 0; "
+                "7-fold: stable at small kR (no long-wavelength torsional instability)",
+                f"gamma_c(kR = 0.1) = {g1:.3g} (5-fold), {'none' if g7 is None else f'{g7:.3g}'} (7-fold)",
+                "lmpbundle.theory.continuum, Chebyshev collocation",
+                "agrees" if g1 is not None and g7 is None else "differs",
+            )
+        ]
+    if figure == "materials":
+        from ..theory.materials import MATERIALS
+
+        rows = []
+        for m in MATERIALS:
+            lo, hi = m.gamma_range()
+            rows.append(
+                Claim(
+                    "materials",
+                    f"{m.name}: gamma estimate",
+                    f"{lo:.3g} to {hi:.3g}",
+                    "lmpbundle.theory.materials (ranges of d, R, B, eps, sigma)",
+                    "reported",
+                    m.note,
+                )
+            )
+        return rows
+    return []
+
+
+CLAIMS = {"fivefold": fivefold_claims, "sevenfold-rigid": rigid_claims}
+NOT_RUN = {
+    "sevenfold": "<delta theta>(gamma) sharpens near gamma ~ 2,000 (R = 10, L/R up to 17.6), "
+    "~1,500 for L -> infinity",
+    "offcentre": "kappa_c is non-monotone in r_d and grows with gamma (R = 10, gamma = 1,580); "
+    "helical centreline",
+}
+
+
+# ---- the command ------------------------------------------------------------------------------
+
+
+def _data_files(data_dir: Path, figure: str) -> list[Path]:
+    """The compact data files of a figure present in ``data_dir``, reduced size first."""
+    return [p for size in SIZES if (p := data_dir / f"{figure}-{size}.h5").is_file()]
+
+
+def reproduce(
+    figures: list[str], size: str, out: Path, runs_dir: Path, from_results: bool = False, quiet: bool = False
+) -> dict:
+    """Run (unless ``from_results``), reduce, draw and report ``figures``; returns the report's
+    rows and the figure files (module docstring for the layout)."""
+    figures = list(FIGURES) if "all" in figures else list(dict.fromkeys(figures))
+    for f in figures:
+        require(f in FIGURES, "FIGURE", f, ", ".join(FIGURES + ("all",)))
+    require(size in SIZES, "--size", size, " or ".join(SIZES))
+    out = Path(out)
+    data_dir = out / "reproduction" / "data"
+    fig_dir = out / "reproduction" / "figures"
+    if not from_results:
+        for f in figures:
+            if f in CLAIMS:
+                run_dir = run_figure(f, size, runs_dir, quiet=quiet)
+                compact_run(f, size, run_dir, data_dir / f"{f}-{size}.h5")
+    rows: list[Claim] = []
+    files: dict = {}
+    for f in FIGURES:
+        if f in CLAIMS:
+            paths = _data_files(data_dir, f)
+            if not paths:
+                rows.append(
+                    Claim(
+                        f,
+                        NOT_RUN.get(f, f"the {f} figure"),
+                        "-",
+                        "-",
+                        "not run",
+                        f"no compact data in {data_dir}; run `lmpbundle reproduce {f}`",
+                    )
+                )
+            for path in paths:
+                data = read_compact(path)
+                rows += CLAIMS[f](data)
+                files.setdefault(f, []).extend(
+                    str(p.relative_to(out)) for p in PANELS[f](data, fig_dir / path.stem)
+                )
+        elif f in NOT_RUN:
+            rows.append(
+                Claim(f, NOT_RUN[f], "-", "-", "not run", "protocol not yet part of `lmpbundle reproduce`")
+            )
+        else:
+            rows += theory_claims(f)
+            if f in PANELS:
+                files[f] = [str(p.relative_to(out)) for p in PANELS[f](None, fig_dir / f)]
+    report = {
+        "lmpbundle": __version__,
+        "date": date.today().isoformat(),
+        "rows": [asdict(r) for r in rows],
+        "figures": files,
+    }
+    (out / "reproduction").mkdir(parents=True, exist_ok=True)
+    (out / "reproduction" / "comparison.json").write_text(json.dumps(report, indent=1) + "\n")
+    template = jinja2.Environment(
+        loader=jinja2.FileSystemLoader(templates_directory()),
+        keep_trailing_newline=True,
+        undefined=jinja2.StrictUndefined,
+    ).get_template("reproduction.md.j2")
+    (out / "reproduction.md").write_text(template.render(report=report, figures_order=FIGURES))
+    return report

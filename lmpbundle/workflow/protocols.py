@@ -1,0 +1,218 @@
+"""Protocols: the starting bundle of a task, the gamma path, and the rigid-filament minimisation.
+
+Rigid filaments (gamma -> 0): every filament is a straight line
+x_i(z) = a_i + b_i (z - L/2) (4 degrees of freedom), so E_bend = 0 and only E_coh acts.
+The lines are minimised by scipy's L-BFGS-B on the cohesion of any ``energy_gradient(xy)``
+(LAMMPS with the plugin in the sweeps, :class:`lmpbundle.lammps.session.LammpsSession` with B = 0;
+the numpy reference in tests), with the exact gradient by the chain rule
+(dE/da_i = sum_n g_in, dE/db_i = sum_n (z_n - L/2) g_in): 4 N_f parameters are few enough for
+scipy. The stop record mirrors the LAMMPS one: ``fnorm``/``fmax`` are the two-norm and max
+component of the gradient in (a, b). The untilted bundle is a stationary point by symmetry,
+so the rigid protocol starts from symmetry-breaking patterns and kicks its answer to check
+that it is a minimum (:func:`minimize_rigid_checked`). The slip zone at the ends makes the
+tilt depend on l0 at first order; scan l0 (a list in ``bundle.l0``) and extrapolate with
+:func:`richardson`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import minimize
+
+from ..energy.model import bending_from_gamma
+from ..energy.reference import cohesion
+from ..geometry.bundle import Bundle, apply_seed, extrude
+from ..geometry.crosssection import CrossSection, disclination, multi_disclination
+from ..minimize.settings import Minimizer
+from .config import RunConfig, Task
+
+
+def cross_section(config: RunConfig, task: Task) -> CrossSection:
+    defects = config.bundle.defects
+    if isinstance(defects, tuple):
+        return multi_disclination(task.R, defects)
+    return disclination(task.R, defects, task.r_d)
+
+
+def initial_bundle(config: RunConfig, task: Task) -> Bundle:
+    """The seeded, unrelaxed bundle a task starts from: the twist seed (a rotation of each
+    layer), or for the rigid protocol straight lines with the seed's slopes (the twist seed
+    projected onto lines, or the counter-twist pattern, :func:`counter_twist_slopes`)."""
+    bundle = extrude(cross_section(config, task), task.R, task.length_ratio, task.l0)
+    p = config.protocol
+    if p.kind == "rigid" and p.pattern == "counter-twist":
+        a = bundle.xy[:, 0]
+        return bundle.with_xy(
+            lines_to_xy(a, counter_twist_slopes(a, task.R, p.amplitude, p.counter_amplitude), bundle)
+        )
+    bundle = apply_seed(bundle, task.R, task.seed, p.amplitude)
+    if p.kind == "rigid":
+        a, b = fit_lines(bundle)
+        bundle = bundle.with_xy(lines_to_xy(a, b, bundle))
+    return bundle
+
+
+def counter_twist_slopes(
+    points: np.ndarray, R: float, theta_m: float, dtheta: float, angle: float = 0.0
+) -> np.ndarray:
+    """In-plane slopes dx/dz (N_f, 2) of the counter-twist pattern (the 7-fold buckling mode): a
+    mean tilt ``theta_m`` along the direction at ``angle`` plus two double-twist domains of
+    opposite handedness centred at +-R/2 across it,
+    t = theta_m e + dtheta [(1/4 - v^2/R^2) e + (u v / R^2) e_perp], (u, v) the coordinates
+    along e and e_perp."""
+    e = np.array([np.cos(angle), np.sin(angle)])
+    ep = np.array([-e[1], e[0]])
+    c = points - points.mean(axis=0)
+    u, v = c @ e, c @ ep
+    along = theta_m + dtheta * (0.25 - v**2 / R**2)
+    across = dtheta * u * v / R**2
+    return along[:, None] * e[None] + across[:, None] * ep[None]
+
+
+def bending_values(config: RunConfig, task: Task) -> np.ndarray:
+    """B for each gamma of the path (gamma = 2 eps R^2 / (B l0))."""
+    return np.array(
+        [bending_from_gamma(g, config.model.eps, task.R, task.l0) for g in config.protocol.gamma.values]
+    )
+
+
+def _heights(bundle: Bundle) -> np.ndarray:
+    return bundle.z - 0.5 * bundle.length
+
+
+def fit_lines(bundle: Bundle) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares straight lines through each filament: a (N_f, 2), b (N_f, 2)."""
+    h = _heights(bundle)
+    a = bundle.xy.mean(axis=1)
+    b = np.einsum("n,fnk->fk", h, bundle.xy - a[:, None]) / np.dot(h, h)
+    return a, b
+
+
+def lines_to_xy(a: np.ndarray, b: np.ndarray, bundle: Bundle) -> np.ndarray:
+    return a[:, None, :] + b[:, None, :] * _heights(bundle)[None, :, None]
+
+
+@dataclass(frozen=True)
+class RigidResult:
+    xy: np.ndarray
+    E_coh: float
+    E_initial: float
+    converged: bool
+    stop_criterion: str
+    fnorm: float
+    fmax: float
+    iterations: int
+    evaluations: int
+
+
+def reference_cohesion(bundle: Bundle, eps: float):
+    """``energy_gradient(xy) -> (E_coh, dE/dxy)`` of the numpy reference."""
+    return lambda xy: cohesion(xy, bundle.pairs, bundle.l0, eps)
+
+
+def minimize_rigid(bundle: Bundle, energy_gradient, minimizer: Minimizer) -> RigidResult:
+    """Minimise E_coh over straight filaments (see module docstring); ``energy_gradient(xy)``
+    returns E_coh and its gradient (N_f, N_v, 2). ``minimizer.etol`` is L-BFGS-B's relative
+    energy tolerance, ``ftol`` its gradient tolerance, ``maxiter`` and ``maxeval`` its
+    iteration and evaluation limits."""
+    a0, b0 = fit_lines(bundle)
+    h = _heights(bundle)
+    scale = max(0.5 * bundle.length, bundle.l0)  # b in units of the end displacement
+    nf = bundle.n_filaments
+
+    def fun(p):
+        a, c = p[: 2 * nf].reshape(nf, 2), p[2 * nf :].reshape(nf, 2)
+        xy = lines_to_xy(a, c / scale, bundle)
+        e, g = energy_gradient(xy)
+        g = np.asarray(g).reshape(xy.shape)
+        ga = g.sum(axis=1)
+        gc = np.einsum("n,fnk->fk", h, g) / scale
+        return e, np.concatenate([ga.ravel(), gc.ravel()])
+
+    p0 = np.concatenate([a0.ravel(), (b0 * scale).ravel()])
+    e0 = fun(p0)[0]
+    res = minimize(
+        fun,
+        p0,
+        jac=True,
+        method="L-BFGS-B",
+        options=dict(
+            ftol=max(minimizer.etol, 1e-15),
+            gtol=minimizer.ftol,
+            maxiter=int(minimizer.maxiter),
+            maxfun=int(minimizer.maxeval),
+            maxcor=20,
+        ),
+    )
+    a, c = res.x[: 2 * nf].reshape(nf, 2), res.x[2 * nf :].reshape(nf, 2)
+    grad = np.concatenate([res.jac[: 2 * nf], res.jac[2 * nf :] / scale])
+    return RigidResult(
+        lines_to_xy(a, c / scale, bundle),
+        float(res.fun),
+        float(e0),
+        bool(res.success),
+        str(res.message),
+        float(np.linalg.norm(grad)),
+        float(np.abs(grad).max()),
+        int(res.nit),
+        int(res.nfev),
+    )
+
+
+def minimize_rigid_checked(
+    bundle: Bundle,
+    R: float,
+    energy_gradient,
+    minimizer: Minimizer,
+    restarts: int,
+    theta_m: float,
+    dtheta: float,
+    seed: int,
+    checks: int = 2,
+    kick: float = 0.02,
+    rtol: float = 1e-6,
+) -> tuple[RigidResult, dict]:
+    """The lowest of several rigid minimisations, checked to be a minimum, not a saddle.
+
+    Starts: ``bundle`` and ``restarts`` counter-twist patterns (:func:`counter_twist_slopes`)
+    with a random direction, mean tilt uniform in [0, 2 theta_m] and counter-twist in
+    [0, 2 dtheta] (numpy generator seeded with ``seed``: reproducible). The lowest minimum is
+    then kicked (random slopes of rms ``kick``) and minimised again, up to ``checks`` times: if
+    that lands lower (by more than ``rtol`` relative: a distinct state, not the scatter of
+    imperfectly converged minimisations), the kicks start again; the lowest state found is kept.
+    Returns the result and a record of the starts and checks (JSON-serialisable)."""
+    rng = np.random.default_rng(seed)
+    starts = [bundle]
+    a0 = bundle.xy[:, 0]
+    for _ in range(restarts):
+        slopes = counter_twist_slopes(
+            a0, R, rng.uniform(0, 2 * theta_m), rng.uniform(0, 2 * dtheta), rng.uniform(0, 2 * np.pi)
+        )
+        starts.append(bundle.with_xy(lines_to_xy(a0, slopes, bundle)))
+    results = [minimize_rigid(b, energy_gradient, minimizer) for b in starts]
+    best = min(results, key=lambda r: r.E_coh)
+    energies = [r.E_coh for r in results]
+    kicks: list[float] = []
+    record: dict = {"start_energies": energies, "kicks": kicks, "rng_seed": seed}
+    tries = 0
+    while tries < checks:
+        a, b = fit_lines(bundle.with_xy(best.xy))
+        kicked = bundle.with_xy(lines_to_xy(a, b + kick * rng.standard_normal(b.shape), bundle))
+        again = minimize_rigid(kicked, energy_gradient, minimizer)
+        kicks.append(again.E_coh)
+        significant = again.E_coh < best.E_coh - rtol * abs(best.E_coh)
+        if again.E_coh < best.E_coh:
+            best = again
+        tries = 0 if significant else tries + 1
+    record["saddle_escapes"] = sum(1 for e in kicks if e < min(energies) - rtol * abs(e))
+    return best, record
+
+
+def richardson(h: np.ndarray, values: np.ndarray) -> float:
+    """Extrapolate ``values`` measured at spacings ``h`` to h -> 0, assuming an error linear
+    in h, from the two smallest spacings h1, h2: v0 = (h2 v1 - h1 v2) / (h2 - h1)."""
+    order = np.argsort(h)
+    (h1, h2), (v1, v2) = np.asarray(h, float)[order[:2]], np.asarray(values, float)[order[:2]]
+    return float((h2 * v1 - h1 * v2) / (h2 - h1))
