@@ -51,6 +51,33 @@ class RunInfo:
     converged: np.ndarray
     run_attrs: dict
 
+    @classmethod
+    def of_frames(
+        cls,
+        n_filaments: int,
+        n_layers: int,
+        l0: float,
+        pairs: np.ndarray,
+        meta: dict[str, list],
+        run_attrs: dict,
+    ) -> RunInfo:
+        """The info of frames whose :data:`FRAME_FIELDS` are the lists ``meta``."""
+        a = {k: np.array(meta[k]) for k in FRAME_FIELDS}
+        return cls(
+            n_filaments,
+            n_layers,
+            l0,
+            pairs,
+            task=a["task"],
+            step=a["step"],
+            seed=a["seed"],
+            gamma=a["gamma"],
+            B=a["B"],
+            E_total=a["E_total"],
+            converged=a["converged"],
+            run_attrs=run_attrs,
+        )
+
 
 class _FrameMetadata:
     """MDAnalysis on-the-fly transformation: restore the dump's origin and attach metadata."""
@@ -81,13 +108,9 @@ def load(path: str | Path, task: str | None = None):
     if path.is_file():
         b = read_bundle(path)
         u = mda.Universe(str(path), topology_format="DATA", atom_style=ATOM_STYLE, dt=1.0)
-        u.lmpbundle = RunInfo(
-            b.n_filaments,
-            b.n_layers,
-            b.l0,
-            b.pairs,
-            *(np.array([v]) for v in (path.stem, 0, -1, np.nan, np.nan, np.nan, True)),
-            {},
+        one = (path.stem, 0, -1, np.nan, np.nan, np.nan, True)  # a data file: one frame, no run
+        u.lmpbundle = RunInfo.of_frames(
+            b.n_filaments, b.n_layers, b.l0, b.pairs, {k: [v] for k, v in zip(FRAME_FIELDS, one)}, {}
         )
         return u
     if not (path / "results.h5").exists():
@@ -112,7 +135,8 @@ def load(path: str | Path, task: str | None = None):
             f"the tasks of {path} have different bundles; load one with task=, allowed: "
             + ", ".join(res["tasks"])
         )
-    frames, meta = [], {k: [] for k in FRAME_FIELDS}
+    frames: list[Path] = []
+    meta: dict[str, list] = {k: [] for k in FRAME_FIELDS}
     for n in names:
         t = res["tasks"][n]
         for k in range(len(t["gamma"])):
@@ -142,12 +166,12 @@ def load(path: str | Path, task: str | None = None):
             lammps_coordinate_convention="unscaled",
             dt=1.0,
         )
-    info = RunInfo(
+    info = RunInfo.of_frames(
         start.n_filaments,
         start.n_layers,
         float(res["tasks"][names[0]]["attrs"]["l0"]),
         start.pairs,
-        *(np.array(meta[k]) for k in FRAME_FIELDS),
+        meta,
         res["attrs"],
     )
     u.lmpbundle = info

@@ -34,7 +34,7 @@ from ..minimize import lbfgs
 from ..minimize.precondition import BundlePreconditioner
 from ..minimize.record import RESULT_EXPRESSIONS, StepFiles, StepRecord, result_print, step_header
 from ..minimize.settings import Minimizer
-from .datafiles import read_bundle, write_bundle
+from .datafiles import read_bundle, topology_path, write_bundle
 from .decks import angle_coeff_command, communication_cutoff, render_deck
 from .environment import lammps_environment, preload_mpi
 
@@ -68,6 +68,8 @@ class LammpsSession:
         workdir.mkdir(parents=True, exist_ok=True)
         if data_file is None:
             data_file, topology_file = write_bundle(bundle, workdir / f"{name}.data")
+        elif topology_file is None:
+            topology_file = topology_path(data_file)  # its companion, as read_bundle takes it
         deck = render_deck(
             data_file=str(Path(data_file).resolve()),
             topology_file=str(Path(topology_file).resolve()),
@@ -196,16 +198,18 @@ def minimize_step(
     session.command("run 0")
     session.command(f'print "{result_print()}"')
     energies = {k: float(session.lmp.extract_variable(k)) for k, _ in RESULT_EXPRESSIONS}
-    rec = StepRecord(
-        **energies,
-        stop_criterion=res.stop_criterion,
-        converged=res.converged,
-        fnorm=res.fnorm,
-        fmax=res.fmax,
-        iterations=res.iterations,
-        evaluations=res.evaluations,
-        E_initial=res.E_initial,
-        stage_criteria=res.stop_criterion,
+    rec = StepRecord.from_dict(
+        energies
+        | dict(
+            stop_criterion=res.stop_criterion,
+            converged=res.converged,
+            fnorm=res.fnorm,
+            fmax=res.fmax,
+            iterations=res.iterations,
+            evaluations=res.evaluations,
+            E_initial=res.E_initial,
+            stage_criteria=res.stop_criterion,
+        )
     )
     if dump is not None:
         session.command(

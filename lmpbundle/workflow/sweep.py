@@ -88,7 +88,7 @@ WIDE = 200  # console columns when stderr is not a terminal (no table cut at 80)
 
 def versions() -> dict:
     """Versions of the software a run used."""
-    out = {"lmpbundle": __version__}
+    out: dict[str, str | None] = {"lmpbundle": __version__}
     for pkg in ("lammps", "mpich", "numpy", "scipy", "h5py", "distributed"):
         try:
             out[pkg] = metadata.version(pkg)
@@ -475,7 +475,7 @@ def _run_log(path: Path, console: Console, quiet: bool):
     log.propagate = False
     to_file = logging.FileHandler(path)
     to_file.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
-    handlers = [to_file]
+    handlers: list[logging.Handler] = [to_file]
     if not quiet:
         if console.is_terminal:
             handlers.append(RichHandler(logging.WARNING, console=console, show_path=False))
@@ -532,7 +532,7 @@ class _Status:
             "cluster": where,
             "dashboard": dashboard,
         }
-        self._last = None
+        self._last: dict | None = None
 
     def write(self, states: list[TaskState], state: str) -> None:
         body = {
@@ -683,6 +683,7 @@ def execute(config: RunConfig, root: str | Path, force: bool = False, quiet: boo
         status.write(states, "running")
         futures = {}
         if pending and not stop.stopped():
+            assert client is not None, "connected above: a pending task has a step to compute"
             futures = {
                 s.task.name: client.submit(
                     run_task,
@@ -702,6 +703,7 @@ def execute(config: RunConfig, root: str | Path, force: bool = False, quiet: boo
                 _follow(run, pending, futures, run_id, display, states, status, stop, log)
         if stop.stopped():
             if futures:
+                assert client is not None  # they were submitted to it
                 client.cancel(list(futures.values()), force=True)
                 Event(_stop_name(run_id), client=client).set()
             for s in pending:
