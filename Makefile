@@ -6,6 +6,7 @@
 #   make test-slow   the long physics checks (minutes; CI runs them after make test)
 #   make lint        ruff check and mypy
 #   make format      ruff format and import sorting over the tree
+#   make bench       the benchmarks: python benchmarks/bench.py $(BENCH) (docs/benchmarks.md)
 PYTHON ?= python3
 VENV   ?= .venv
 BIN     = $(VENV)/bin
@@ -16,7 +17,9 @@ SOURCES := pyproject.toml CMakeLists.txt $(wildcard plugin/*) \
            $(shell find lmpbundle templates -type f -not -path '*/__pycache__/*' -not -name '*.pyc')
 STAMP   = $(VENV)/.installed
 
-.PHONY: install lint format demo test test-fast test-slow clean
+BENCH  ?= --size small
+
+.PHONY: install lint format demo test test-fast test-slow bench clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -47,6 +50,9 @@ test-fast: $(STAMP)
 
 test-slow: $(STAMP)
 	$(PYTEST) -m slow .
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/bench.py $(BENCH)
 
 clean:
 	rm -rf $(VENV) build runs/demo
