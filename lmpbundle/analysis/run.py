@@ -1,11 +1,12 @@
 """``lmpbundle analyze RUN_DIR``: every observable of every stored minimum into results.h5.
 
 For each task and each stored step (float64 positions from results.h5) it appends one row of
-:func:`lmpbundle.analysis.observables.observables` to ``/analysis/<task>`` plus the equivalent surface of
-the middle layer (:mod:`lmpbundle.analysis.surface`, also written as ``analysis/<task>/surface_KKKK.ply``
-in the run directory), flushing after each row: an interrupted analysis keeps its rows and the
-next call continues after them. Then the <theta>(gamma) fit of each sweep task (its seed mode
-n) goes into the task's ``tilt_fit`` attribute (JSON). Holds the run directory's lock.
+:func:`lmpbundle.analysis.observables.observables` to ``/analysis/<task>`` plus the equivalent
+surface of the middle layer (:mod:`lmpbundle.analysis.surface`, also written as
+``analysis/<task>/surface_KKKK.ply`` in the run directory), flushing after each row: an
+interrupted analysis keeps its rows and the next call continues after them. Then the
+<theta>(gamma) fit of each sweep task (its seed mode n) goes into the task's ``tilt_fit``
+attribute (JSON). Holds the run directory's lock (:class:`lmpbundle.workflow.storage.RunLock`).
 """
 
 from __future__ import annotations

@@ -1,5 +1,6 @@
-"""Where the compiled LAMMPS plugin and the deck templates live, and the environment that the
-wheel's LAMMPS needs (libmpi from the mpich wheel, LAMMPS_PLUGIN_PATH).
+"""Where the compiled LAMMPS plugin and the deck templates live, the environment that the
+wheel's LAMMPS needs (libmpi from the mpich wheel, LAMMPS_PLUGIN_PATH) and the cores this
+process may run LAMMPS on.
 
 ``plugin_directory`` is the ``lammps.plugins`` entry point: LAMMPS auto-loads every
 ``*plugin.so`` in it at start-up.

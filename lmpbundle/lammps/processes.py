@@ -2,7 +2,8 @@
 
 :func:`run_deck` runs one deck in a child process that dies with its parent
 (:func:`run_child`); :func:`lammps_energy` evaluates a bundle (``run 0``). Minimisations are
-the back-ends' (:mod:`lmpbundle.workflow.backends`), their records :mod:`lmpbundle.minimize.record`'s.
+the back-ends' (:mod:`lmpbundle.workflow.backends`), their records
+:mod:`lmpbundle.minimize.record`'s.
 
 Convergence of a deck's minimisation: it runs the caller's style (cg by default) and then, by
 default, a ``hftn`` polish stage from its result: E_coh has convex kinks (a compressed contact
