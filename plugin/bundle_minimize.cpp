@@ -17,6 +17,7 @@
 #include "output.h"
 #include "pair.h"
 #include "platform.h"
+#include "simd_clones.h"
 #include "update.h"
 
 #include <algorithm>
@@ -33,6 +34,115 @@ namespace {
 
 using PairReal = float;    // storage of the L-BFGS pairs (the direction need not be exact)
 constexpr size_t kChunk = 2048;    // vector entries per chunk of the fused passes (L1-resident)
+
+// The vector kernels of the L-BFGS iteration, each compiled for AVX-512, AVX2 and the baseline
+// (the clone chosen at load time; plugin/simd_clones.h): the L-BFGS vectors are as long as the
+// bundle has coordinates, so these loops are memory- and conversion-bound
+
+// sum_q a_q b_q
+LMPBUNDLE_SIMD_CLONES
+double kernel_dot(const double *__restrict a, const double *__restrict b, size_t n)
+{
+  double s = 0.0;
+#pragma omp simd reduction(+ : s)
+  for (size_t q = 0; q < n; ++q) s += a[q] * b[q];
+  return s;
+}
+
+// sum_q v_q^2 and max_q |v_q|
+LMPBUNDLE_SIMD_CLONES
+void kernel_norms(const double *__restrict v, size_t n, double out[2])
+{
+  double s = 0.0, mx = 0.0;
+#pragma omp simd reduction(+ : s) reduction(max : mx)
+  for (size_t q = 0; q < n; ++q) {
+    s += v[q] * v[q];
+    mx = std::max(mx, std::fabs(v[q]));
+  }
+  out[0] = s;
+  out[1] = mx;
+}
+
+// xt = x + alpha d
+LMPBUNDLE_SIMD_CLONES
+void kernel_step(const double *__restrict x, const double *__restrict d, double alpha, double *__restrict xt, size_t n)
+{
+#pragma omp simd
+  for (size_t q = 0; q < n; ++q) xt[q] = x[q] + alpha * d[q];
+}
+
+// the new pair s = xt - x, y = gt - g, z = pgt - pg (float32) and s.y, s.s, y.y
+LMPBUNDLE_SIMD_CLONES
+void kernel_new_pair(const double *__restrict x, const double *__restrict xt, const double *__restrict g,
+                     const double *__restrict gt, const double *__restrict pg, const double *__restrict pgt,
+                     PairReal *__restrict sn, PairReal *__restrict yn, PairReal *__restrict zn, size_t n, double out[3])
+{
+  double l0s = 0.0, l1s = 0.0, l2s = 0.0;
+#pragma omp simd reduction(+ : l0s, l1s, l2s)
+  for (size_t q = 0; q < n; ++q) {
+    const double sv = xt[q] - x[q], yv = gt[q] - g[q];
+    sn[q] = (PairReal) sv;
+    yn[q] = (PairReal) yv;
+    zn[q] = (PairReal) (pgt[q] - pg[q]);
+    l0s += sv * yv;
+    l1s += sv * sv;
+    l2s += yv * yv;
+  }
+  out[0] = l0s;
+  out[1] = l1s;
+  out[2] = l2s;
+}
+
+// over [q0, q1), for a stored pair (sv, yv, zv) and the new one (sn, yn, zn): adds s.gt,
+// y.pgt and (with the new pair) sn.yv, sv.yn, yn.zv, yv.zn to out[0..5]
+LMPBUNDLE_SIMD_CLONES
+void kernel_products(const PairReal *__restrict sv, const PairReal *__restrict yv, const PairReal *__restrict zv,
+                     const PairReal *__restrict sn, const PairReal *__restrict yn, const PairReal *__restrict zn,
+                     const double *__restrict gt, const double *__restrict pgt, size_t q0, size_t q1, bool pair,
+                     double out[6])
+{
+  double aa = 0.0, bb = 0.0, c1 = 0.0, c2 = 0.0, c3 = 0.0, c4 = 0.0;
+  if (pair) {
+#pragma omp simd reduction(+ : aa, bb, c1, c2, c3, c4)
+    for (size_t q = q0; q < q1; ++q) {
+      aa += sv[q] * gt[q];
+      bb += yv[q] * pgt[q];
+      c1 += (double) sn[q] * yv[q];
+      c2 += (double) sv[q] * yn[q];
+      c3 += (double) yn[q] * zv[q];
+      c4 += (double) yv[q] * zn[q];
+    }
+  } else {
+#pragma omp simd reduction(+ : aa, bb)
+    for (size_t q = q0; q < q1; ++q) {
+      aa += sv[q] * gt[q];
+      bb += yv[q] * pgt[q];
+    }
+  }
+  out[0] += aa;
+  out[1] += bb;
+  out[2] += c1;
+  out[3] += c2;
+  out[4] += c3;
+  out[5] += c4;
+}
+
+// over [q0, q1): d = -(gamma pg + sum_k (cz_k z_k + cs_k s_k))
+LMPBUNDLE_SIMD_CLONES
+void kernel_direction(double *__restrict d, const double *__restrict pg, double gamma, const PairReal *const *zs,
+                      const PairReal *const *ss, const double *cz, const double *cs, int stored, size_t q0, size_t q1)
+{
+#pragma omp simd
+  for (size_t q = q0; q < q1; ++q) d[q] = gamma * pg[q];
+  for (int k = 0; k < stored; ++k) {
+    const PairReal *__restrict z = zs[k], *__restrict sv = ss[k];
+    const double c1 = cz[k], c2 = cs[k];
+#pragma omp simd
+    for (size_t q = q0; q < q1; ++q) d[q] += c1 * z[q] + c2 * sv[q];
+  }
+#pragma omp simd
+  for (size_t q = q0; q < q1; ++q) d[q] = -d[q];
+}
 constexpr double kEpsEnergy = 1e-8;    // LAMMPS's EPS_ENERGY in the energy tolerance
 constexpr double kC1 = 1e-4, kC2 = 0.9;    // strong Wolfe conditions
 constexpr int kWolfeSteps = 20, kZoomSteps = 10, kHalvings = 30;
@@ -214,6 +324,11 @@ class Lbfgs : protected Pointers {
   std::vector<std::vector<PairReal>> S, Y, Z;
   std::vector<double> SY, YZ, rho, a, b;
   int stored = 0, newest = -1;
+  double bending = 0.0, pshift = 0.0;    // P's bending modulus and shift
+  double time_forces = 0.0, time_preconditioner = 0.0;    // wall time in evaluate() and P^-1
+
+  std::vector<double> tilt_weights();
+  void build_preconditioner(const std::vector<double> &weight);
 
   void setup_blocks();
   void setup_system();
@@ -232,9 +347,7 @@ class Lbfgs : protected Pointers {
 
 double Lbfgs::dot(const std::vector<double> &a, const std::vector<double> &b)
 {
-  double s = 0.0, all = 0.0;
-#pragma omp simd reduction(+ : s)
-  for (size_t k = 0; k < n; ++k) s += a[k] * b[k];
+  double s = kernel_dot(a.data(), b.data(), n), all = 0.0;
   MPI_Allreduce(&s, &all, 1, MPI_DOUBLE, MPI_SUM, world);
   return all;
 }
@@ -349,19 +462,24 @@ double Lbfgs::energy_forces(bool setup)
 
 double Lbfgs::evaluate(const std::vector<double> &at, std::vector<double> &grad)
 {
+  const double t = platform::walltime();
   map->to_atoms(at.data());
   const double e = energy_forces(false);
   map->gradient(grad.data());
   ++neval;
+  time_forces += platform::walltime() - t;
   return e;
 }
 
 void Lbfgs::precondition(const std::vector<double> &v, std::vector<double> &out)
 {
-  if (pre)
+  if (pre) {
+    const double t = platform::walltime();
     pre->apply(v.data(), out.data());
-  else
+    time_preconditioner += platform::walltime() - t;
+  } else {
     std::copy(v.begin(), v.begin() + n, out.begin());
+  }
 }
 
 // slot of the k-th newest stored pair (k = 0: the newest)
@@ -403,16 +521,9 @@ void Lbfgs::direction()
     cz[k] = -gamma * alpha[k];
     cs[k] = alpha[k] - beta[k];
   }
-  for (size_t q0 = 0; q0 < n; q0 += kChunk) {
-    const size_t q1 = std::min(n, q0 + kChunk);
-    for (size_t q = q0; q < q1; ++q) dir[q] = gamma * pg[q];
-    for (int k = 0; k < stored; ++k) {
-      const PairReal *z = zs[k], *sv = ss[k];
-      const double c1 = cz[k], c2 = cs[k];
-      for (size_t q = q0; q < q1; ++q) dir[q] += c1 * z[q] + c2 * sv[q];
-    }
-    for (size_t q = q0; q < q1; ++q) dir[q] = -dir[q];
-  }
+  for (size_t q0 = 0; q0 < n; q0 += kChunk)
+    kernel_direction(dir.data(), pg.data(), gamma, zs.data(), ss.data(), cz.data(), cs.data(), stored, q0,
+                     std::min(n, q0 + kChunk));
 }
 
 // After a step (x, g, pg: old; xt, gt, pgt: new): the pair (s, y, z) stored if its curvature is
@@ -423,21 +534,8 @@ void Lbfgs::update_products()
 {
   const int ring = set.memory + 1, k = (newest + 1) % ring;
   PairReal *sn = S[k].data(), *yn = Y[k].data(), *zn = Z[k].data();
-  double loc[3] = {0.0, 0.0, 0.0}, all[3];
-  double l0s = 0.0, l1s = 0.0, l2s = 0.0;
-#pragma omp simd reduction(+ : l0s, l1s, l2s)
-  for (size_t q = 0; q < n; ++q) {
-    const double sv = xt[q] - x[q], yv = gt[q] - g[q];
-    sn[q] = (PairReal) sv;
-    yn[q] = (PairReal) yv;
-    zn[q] = (PairReal) (pgt[q] - pg[q]);
-    l0s += sv * yv;
-    l1s += sv * sv;
-    l2s += yv * yv;
-  }
-  loc[0] = l0s;
-  loc[1] = l1s;
-  loc[2] = l2s;
+  double loc[3], all[3];
+  kernel_new_pair(x.data(), xt.data(), g.data(), gt.data(), pg.data(), pgt.data(), sn, yn, zn, n, loc);
   MPI_Allreduce(loc, all, 3, MPI_DOUBLE, MPI_SUM, world);
   const bool keep = all[0] > 1e-12 * std::sqrt(all[1]) * std::sqrt(all[2]);    // kinks can break it
   if (keep) {
@@ -456,34 +554,9 @@ void Lbfgs::update_products()
   for (size_t q0 = 0; q0 < n; q0 += kChunk) {
     const size_t q1 = std::min(n, q0 + kChunk);
     for (int j = 0; j < stored; ++j) {
-      const PairReal *sv = sj[j], *yv = yj[j], *zv = zj[j];
-      double aa = 0.0, bb = 0.0, c1 = 0.0, c2 = 0.0, c3 = 0.0, c4 = 0.0;
-      if (keep) {
-#pragma omp simd reduction(+ : aa, bb, c1, c2, c3, c4)
-        for (size_t q = q0; q < q1; ++q) {
-          aa += sv[q] * gt[q];
-          bb += yv[q] * pgt[q];
-          c1 += (double) sn[q] * yv[q];
-          c2 += (double) sv[q] * yn[q];
-          c3 += (double) yn[q] * zv[q];
-          c4 += (double) yv[q] * zn[q];
-        }
-      } else {
-#pragma omp simd reduction(+ : aa, bb)
-        for (size_t q = q0; q < q1; ++q) {
-          aa += sv[q] * gt[q];
-          bb += yv[q] * pgt[q];
-        }
-      }
-      double *l = &local[(size_t) per * j];
-      l[0] += aa;
-      l[1] += bb;
-      if (keep) {
-        l[2] += c1;
-        l[3] += c2;
-        l[4] += c3;
-        l[5] += c4;
-      }
+      double out[6] = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0};
+      kernel_products(sj[j], yj[j], zj[j], sn, yn, zn, gt.data(), pgt.data(), q0, q1, keep, out);
+      for (int r = 0; r < per; ++r) local[(size_t) per * j + r] += out[r];
     }
   }
   if (stored) MPI_Allreduce(local.data(), sums.data(), per * stored, MPI_DOUBLE, MPI_SUM, world);
@@ -505,7 +578,7 @@ void Lbfgs::update_products()
 // E at x + alpha d (into xt, gt, Et); returns the slope gt.d
 double Lbfgs::trial(double alpha)
 {
-  for (size_t q = 0; q < n; ++q) xt[q] = x[q] + alpha * dir[q];
+  kernel_step(x.data(), dir.data(), alpha, xt.data(), n);
   Et = evaluate(xt, gt);
   return dot(gt, dir);
 }
@@ -589,6 +662,37 @@ bool Lbfgs::backtrack(double dphi0, double &alpha)
   return false;
 }
 
+// C_f = (1 + t_f^2)^(-3/2) per filament, t_f the rms slope of its segments at x (the bending
+// stiffness of a segment tilted by t_f, relative to a straight one)
+std::vector<double> Lbfgs::tilt_weights()
+{
+  const int nl = blocks.count();
+  const double l0 = fix->spacing();
+  std::vector<double> loc(2 * blocks.nfil, 0.0), all(2 * blocks.nfil, 0.0), weight(blocks.nfil, 1.0);
+  for (int f = 0; f < blocks.nfil; ++f)
+    for (int l = 0; l + 1 < nl; ++l) {
+      const double *p = &x[(size_t) f * 2 * nl + 2 * l];
+      const double dx = p[2] - p[0], dy = p[3] - p[1];
+      loc[2 * f] += (dx * dx + dy * dy) / (l0 * l0);
+      loc[2 * f + 1] += 1.0;
+    }
+  MPI_Allreduce(loc.data(), all.data(), 2 * blocks.nfil, MPI_DOUBLE, MPI_SUM, world);
+  for (int f = 0; f < blocks.nfil; ++f)
+    if (all[2 * f + 1] > 0.0) weight[f] = std::pow(1.0 + all[2 * f] / all[2 * f + 1], -1.5);
+  return weight;
+}
+
+void Lbfgs::build_preconditioner(const std::vector<double> &weight)
+{
+  try {
+    pre = std::make_unique<StraightBundlePreconditioner>(world, blocks, fix->neighbour_start(), fix->neighbour_list(),
+                                                         weight, fix->cohesion(), pshift);
+  } catch (std::exception &e) {
+    error->all(FLERR, "bundle/minimize: {}", e.what());
+  }
+  pre->set_bending(bending, fix->spacing());
+}
+
 void Lbfgs::run()
 {
   const double t0 = platform::walltime();
@@ -619,29 +723,10 @@ void Lbfgs::run()
     const double shift = set.shift > 0.0 ? set.shift : (eps > 0.0 ? 0.01 * eps : 0.01 * B / (l0 * l0 * l0));
     if (!(shift > 0.0))
       error->all(FLERR, "bundle/minimize: preconditioner shift = {} (allowed: > 0; set shift, or eps > 0)", shift);
-    std::vector<double> weight(blocks.nfil, 1.0);
-    if (set.tilted) {    // C = (1 + t_f^2)^(-3/2), t_f the rms slope of filament f's segments at the start
-      map->positions(x.data());
-      const int nl = blocks.count();
-      std::vector<double> loc(2 * blocks.nfil, 0.0), all(2 * blocks.nfil, 0.0);
-      for (int f = 0; f < blocks.nfil; ++f)
-        for (int l = 0; l + 1 < nl; ++l) {
-          const double *a = &x[(size_t) f * 2 * nl + 2 * l];
-          const double dx = a[2] - a[0], dy = a[3] - a[1];
-          loc[2 * f] += (dx * dx + dy * dy) / (l0 * l0);
-          loc[2 * f + 1] += 1.0;
-        }
-      MPI_Allreduce(loc.data(), all.data(), 2 * blocks.nfil, MPI_DOUBLE, MPI_SUM, world);
-      for (int f = 0; f < blocks.nfil; ++f)
-        if (all[2 * f + 1] > 0.0) weight[f] = std::pow(1.0 + all[2 * f] / all[2 * f + 1], -1.5);
-    }
-    try {
-      pre = std::make_unique<StraightBundlePreconditioner>(world, blocks, fix->neighbour_start(), fix->neighbour_list(),
-                                                           weight, eps, shift);
-    } catch (std::exception &e) {
-      error->all(FLERR, "bundle/minimize: {}", e.what());
-    }
-    pre->set_bending(B, l0);
+    bending = B;
+    pshift = shift;
+    map->positions(x.data());
+    build_preconditioner(set.tilted ? tilt_weights() : std::vector<double>(blocks.nfil, 1.0));
   }
   const int m = set.memory;
   S.assign(m + 1, std::vector<PairReal>(n));
@@ -659,15 +744,10 @@ void Lbfgs::run()
   const double E0 = E;
   double fn[2];
   auto norms = [&](const std::vector<double> &v, double out[2]) {
-    double s = 0.0, mx = 0.0;
-#pragma omp simd reduction(+ : s) reduction(max : mx)
-    for (size_t q = 0; q < n; ++q) {
-      s += v[q] * v[q];
-      mx = std::max(mx, std::fabs(v[q]));
-    }
-    double r[2];
-    MPI_Allreduce(&s, &r[0], 1, MPI_DOUBLE, MPI_SUM, world);
-    MPI_Allreduce(&mx, &r[1], 1, MPI_DOUBLE, MPI_MAX, world);
+    double loc[2], r[2];
+    kernel_norms(v.data(), n, loc);
+    MPI_Allreduce(&loc[0], &r[0], 1, MPI_DOUBLE, MPI_SUM, world);
+    MPI_Allreduce(&loc[1], &r[1], 1, MPI_DOUBLE, MPI_MAX, world);
     out[0] = std::sqrt(r[0]);
     out[1] = r[1];
   };
@@ -733,11 +813,15 @@ void Lbfgs::run()
                    "  Iterations, force evaluations = {} {}\n\n"
                    "  Force two-norm initial, final = {:.17g} {:.17g}\n"
                    "  Force max component initial, final = {:.17g} {:.17g}\n"
-                   "  Final line search alpha = {:.17g}\n\n"
+                   "  Final line search alpha = {:.17g}\n"
+                   "  Time in force evaluations, preconditioner, the rest (s) = {:.6g} {:.6g} {:.6g}\n\n"
                    "  Neighbor list builds = {}\n\n"
                    "Loop time of {:.6g} on {} procs for {} steps with {} atoms\n\n",
-                   stop, E0, Eprev, E, set.memory, !pre ? "none" : set.tilted ? "tilted" : "straight", it, neval, fnorm0, fn[0], fmax0,
-                   fn[1], alpha, neighbor->ncalls, platform::walltime() - t0, comm->nprocs, it, atom->natoms);
+                   stop, E0, Eprev, E, set.memory, !pre ? "none" : set.tilted ? "tilted" : "straight", it, neval,
+                   fnorm0, fn[0], fmax0,
+                   fn[1], alpha, time_forces, time_preconditioner,
+                   platform::walltime() - t0 - time_forces - time_preconditioner, neighbor->ncalls,
+                   platform::walltime() - t0, comm->nprocs, it, atom->natoms);
 }
 
 }    // namespace

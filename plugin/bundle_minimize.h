@@ -8,7 +8,7 @@
    LAMMPS's minimize (energy tolerance: |E_k - E_{k-1}| <= etol (|E_k| + |E_{k-1}| + 1e-8) / 2;
    force tolerance: the 2-norm of the in-plane forces <= ftol; max iterations; max force
    evaluations) plus "linesearch failed". It prints a "Minimization stats" block in LAMMPS's
-   format. The algorithm is lmpbundle.lbfgs's (docs/minimizers.md): L-BFGS with H0 = gamma P^-1,
+   format. The algorithm is that of lmpbundle.minimize.lbfgs (docs/minimizers.md): L-BFGS with H0 = gamma P^-1,
    P the straight bundle's Hessian (bundle_precondition.h), a strong-Wolfe line search and the
    same fall-backs. A LAMMPS min_style cannot be a plugin of the pinned wheel: it ships no min.h. */
 #ifndef LMPBUNDLE_BUNDLE_MINIMIZE_H

@@ -140,7 +140,7 @@ def test_session_energy_gradient_is_the_reference(tmp_path):
     # re-neighbours and re-sorts inside the one-step run)
     b = wrinkled_bundle("7", R=3, length_ratio=2, seed_n=2, A=0.4, wrinkle=0.1)
     m = Model.from_gamma(300, 3, l0=b.l0)
-    with LammpsSession(b, m, tmp_path) as session:
+    with LammpsSession(b, m, tmp_path, skin=0.3) as session:
         wave = np.sin(np.arange(b.xy.size)).reshape(b.xy.shape)
         for xy in (b.xy, b.xy + 0.05 * wave, b.xy + 0.3 * wave, b.xy):
             e, g = session.energy_gradient(xy.ravel())

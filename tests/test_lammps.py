@@ -138,6 +138,7 @@ def test_two_rank_minimisation_through_reneighbouring(tmp_path):
         minimizer=mz,
         output_data="minimum.data",
         title="2 ranks",
+        skin=0.3,  # narrow, so that the run re-neighbours
     )
     deck = re.sub(r"^thermo\s+\d+$", "thermo          5", deck, flags=re.M).replace(
         "min_style",

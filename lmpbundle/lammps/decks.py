@@ -63,7 +63,17 @@ def _minimizer_vars(minimizer: Minimizer) -> dict:
     )
 
 
-def _system_vars(data_file: str, topology_file: str, model: Model, comm_cutoff: float, title: str) -> dict:
+#: Neighbour skin (Delta0) of every deck. LAMMPS rebuilds its lists when an atom has moved more
+#: than half of it. The atoms move only in x and y, and the ranks' domains are slabs in z
+#: (``processors 1 1 *``), so the ghosts never change and a rebuild only re-sorts the same atoms
+#: (at the cost of about a third of an evaluation); a wide skin saves most of them. It stays
+#: below the ghost cutoff (:func:`communication_cutoff`, >= 2), which it would otherwise raise.
+NEIGHBOR_SKIN = 2.0
+
+
+def _system_vars(
+    data_file: str, topology_file: str, model: Model, comm_cutoff: float, title: str, skin: float
+) -> dict:
     return dict(
         title=title,
         version=__version__,
@@ -74,7 +84,7 @@ def _system_vars(data_file: str, topology_file: str, model: Model, comm_cutoff: 
         l0=model.l0,
         eps=model.eps,
         comm_cutoff=comm_cutoff,
-        skin=0.3,
+        skin=skin,
         thermo_every=100,
     )
 
@@ -92,16 +102,17 @@ def render_deck(
     forces_file: str | None = None,
     title: str = "lmpbundle run",
     comment: tuple[str, ...] = (),
+    skin: float = NEIGHBOR_SKIN,
 ) -> str:
     """Text of a deck that reads ``data_file``, applies the model and minimises (``mode =
     "minimize"``) or just evaluates (``mode = "energy"``: ``run 0``); ``comment``: lines said
-    at the top, after the title."""
+    at the top, after the title; ``skin``: the neighbour skin (Delta0)."""
     require(mode in ("minimize", "energy"), "mode", mode, "minimize or energy")
     return (
         _environment()
         .get_template("minimize.in.j2")
         .render(
-            **_system_vars(data_file, topology_file, model, comm_cutoff, title),
+            **_system_vars(data_file, topology_file, model, comm_cutoff, title, skin),
             **_minimizer_vars(minimizer or Minimizer()),
             mode=mode,
             output_data=output_data,
@@ -160,7 +171,7 @@ def render_sweep_deck(
         _environment()
         .get_template("sweep.in.j2")
         .render(
-            **_system_vars(data_file, topology_file, model, comm_cutoff, title),
+            **_system_vars(data_file, topology_file, model, comm_cutoff, title, NEIGHBOR_SKIN),
             **_minimizer_vars(minimizer or Minimizer()),
             steps=steps,
             main_log=main_log,

@@ -35,7 +35,7 @@ from ..minimize.precondition import BundlePreconditioner
 from ..minimize.record import RESULT_EXPRESSIONS, StepFiles, StepRecord, result_print, step_header
 from ..minimize.settings import Minimizer
 from .datafiles import read_bundle, topology_path, write_bundle
-from .decks import angle_coeff_command, communication_cutoff, render_deck
+from .decks import NEIGHBOR_SKIN, angle_coeff_command, communication_cutoff, render_deck
 from .environment import lammps_environment, preload_mpi
 
 _CREATE = threading.Lock()  # LAMMPS's plugin registry is process-global
@@ -59,6 +59,7 @@ class LammpsSession:
         name: str = "session",
         data_file: Path | None = None,
         topology_file: Path | None = None,
+        skin: float = NEIGHBOR_SKIN,
     ):
         preload_mpi()
         os.environ["LAMMPS_PLUGIN_PATH"] = lammps_environment()["LAMMPS_PLUGIN_PATH"]  # read by lammps()
@@ -78,6 +79,7 @@ class LammpsSession:
             mode="energy",
             title=f"in-process LAMMPS ({name})",
             comment=DRIVER_COMMENT,
+            skin=skin,
         )
         self.deck_path = workdir / f"{name}.in"
         self.deck_path.write_text(deck)
