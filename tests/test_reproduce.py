@@ -3,8 +3,10 @@
 The assertions are what the physics fixes at this size, not that files appear: the n = 0 seed is
 the uniform twist and the lowest branch at every gamma, every seed n starts on a branch with n
 reversals, a branch's energy never falls as B grows (downward sweep), the rigid 7-fold bundle
-breaks the symmetry (tilts) and its tilt falls with L/R, and the report regenerated from the
-compact data alone repeats every number.
+breaks the symmetry (tilts) and its tilt falls with L/R, a 5-fold defect on the axis leaves the
+centreline straight (symmetry) while one off the axis bends it, the flexible 7-fold bundle tilts
+more about its centreline as gamma grows, and the report regenerated from the compact data alone
+repeats every number.
 """
 
 import json
@@ -24,7 +26,13 @@ from lmpbundle.reproduce.run import read_compact
 @pytest.fixture(scope="module")
 def reduced(tmp_path_factory):
     root = tmp_path_factory.mktemp("reproduce")
-    report = reproduce(["fivefold", "sevenfold-rigid"], "reduced", root / "out", root / "runs", quiet=True)
+    report = reproduce(
+        ["fivefold", "sevenfold-rigid", "offcentre", "sevenfold"],
+        "reduced",
+        root / "out",
+        root / "runs",
+        quiet=True,
+    )
     return root, report
 
 
@@ -66,6 +74,29 @@ def test_rigid_sevenfold_tilts_and_the_tilt_falls_with_length(reduced):
 
 
 @pytest.mark.slow
+def test_offcentre_defect_bends_the_centreline_and_a_central_one_does_not(reduced):
+    root, _ = reduced
+    tasks = {t["attrs"]["r_d"]: t for t in _data(root, "offcentre")["tasks"].values()}
+    assert sorted(tasks) == [0.0, 1.0, 2.0, 3.0]
+    assert all(t["converged"].all() for t in tasks.values())
+    R = tasks[0.0]["attrs"]["R"]
+    kappa = {r: float(t["kappa_c_mean"][-1]) * R for r, t in tasks.items()}
+    assert kappa[0.0] < 1e-2  # the 5-fold symmetric cross-section twists about a straight axis
+    assert kappa[1.0] > 10 * kappa[0.0] and kappa[1.0] > 0.05  # an off-axis defect bends it
+    c = tasks[0.0]["centreline_last"]
+    assert np.abs(c - c.mean(axis=0)).max() < 0.05  # (in Delta0)
+
+
+@pytest.mark.slow
+def test_sevenfold_tilts_about_its_centreline_more_as_gamma_grows(reduced):
+    root, _ = reduced
+    for t in _data(root, "sevenfold")["tasks"].values():
+        assert t["converged"].all()
+        assert np.all(np.diff(t["gamma"]) > 0)  # the sweep goes up
+        assert t["mean_dtheta"][-1] > 2 * t["mean_dtheta"][0]
+
+
+@pytest.mark.slow
 def test_report_rows_figures_and_regeneration_from_compact_data(reduced):
     root, report = reduced
     out = root / "out"
@@ -73,8 +104,11 @@ def test_report_rows_figures_and_regeneration_from_compact_data(reduced):
     assert any("homogeneously twisted" in r["paper"] and r["verdict"] == "agrees" for r in five)
     assert any("lowest energy" in r["paper"] and r["verdict"] == "agrees" for r in five)
     assert {r["verdict"] for r in report["rows"]} <= {"agrees", "differs", "reported", "not run"}
-    assert [r["verdict"] for r in report["rows"] if r["figure"] == "sevenfold"] == ["not run"]
-    for figure in ("fivefold", "sevenfold-rigid"):
+    off = [r for r in report["rows"] if r["figure"] == "offcentre"]
+    assert any("non-monotone" in r["paper"] and r["verdict"] in ("agrees", "differs") for r in off)
+    seven = [r for r in report["rows"] if r["figure"] == "sevenfold"]
+    assert any("sharpens" in r["paper"] and "L/R = 2: gamma = " in r["ours"] for r in seven)
+    for figure in ("fivefold", "sevenfold-rigid", "offcentre", "sevenfold"):
         pngs = [p for p in report["figures"][figure] if p.endswith(".png")]
         assert len(pngs) >= 2
         for p in pngs:
@@ -89,6 +123,8 @@ def test_report_rows_figures_and_regeneration_from_compact_data(reduced):
             "reproduce",
             "fivefold",
             "sevenfold-rigid",
+            "offcentre",
+            "sevenfold",
             "--from-results",
             "--out",
             str(out),

@@ -18,7 +18,16 @@ from ..analysis.fits import tilt_model
 from ..analysis.surface import relaxed_faces
 from ..plots import FONT as _FONT
 from ..plots import LEGEND_FONT, MARKERS, plain_log, save, ticks_at, tidy
-from .quantities import PAPER_N0_TILT, RIGID_EXPONENTS, RIGID_FIT_MIN_LR, fivefold_analysis, rigid_scan
+from .quantities import (
+    PAPER_N0_TILT,
+    PAPER_SEVENFOLD_THRESHOLD,
+    RIGID_EXPONENTS,
+    RIGID_FIT_MIN_LR,
+    fivefold_analysis,
+    offcentre_scan,
+    rigid_scan,
+    sevenfold_branches,
+)
 
 
 def _title(data: dict, what: str) -> str:
@@ -351,6 +360,177 @@ def rigid_sections(data: dict, out_dir: Path) -> list[Path]:
     return save(fig, out_dir, "rigid_keff_sections")
 
 
+def _keff_sections(tasks: list[dict], labels: list[str], title: str, out_dir: Path, stem: str) -> list[Path]:
+    """Middle-layer cross-sections of the last minimum of ``tasks``: filaments coloured by K_eff
+    on one symmetric colour scale."""
+    fig = Figure(figsize=(3.6 * len(tasks) + 0.8, 3.6), layout="constrained")
+    vmax = max(np.nanpercentile(np.abs(t["keff_mid_last"]), 95) for t in tasks) or 1.0
+    axes = fig.subplots(1, len(tasks), squeeze=False, sharex=True, sharey=True)[0]
+    for ax, t, label in zip(axes, tasks, labels):
+        xy = t["mid_layer_last"]
+        sc = ax.scatter(xy[:, 0], xy[:, 1], c=t["keff_mid_last"], cmap="RdBu_r", vmin=-vmax, vmax=vmax, s=14)
+        ax.set_aspect("equal")
+        ax.set_title(label, fontsize=_FONT)
+        ax.set_xlabel(r"$x$ ($\Delta_0$)")
+        ax.set_ylabel(r"$y$ ($\Delta_0$)")
+        ax.label_outer()
+    fig.colorbar(sc, ax=fig.axes, shrink=0.8, label=r"$K_\mathrm{eff}$ ($\Delta_0^{-2}$), middle layer")
+    fig.suptitle(title, fontsize=_FONT)
+    return save(fig, out_dir, stem)
+
+
+def _offcentre_title(data: dict, what: str) -> str:
+    t = next(iter(data["tasks"].values()))
+    return (
+        f"{what}: off-centre 5-fold, R = {t['attrs']['R']:g}, L/R = {t['attrs']['length_ratio']:g}, "
+        f"$\\gamma$ = {tidy(t['gamma'][-1])} ({data['attrs']['size']} size)"
+    )
+
+
+def offcentre_curvature(data: dict, out_dir: Path) -> list[Path]:
+    """kappa_c R and <theta> against r_d / R (the paper: kappa_c non-monotone in r_d)."""
+    scan = offcentre_scan(data)
+    R = next(iter(data["tasks"].values()))["attrs"]["R"]
+    fig = Figure(figsize=(6.4, 4.0))
+    ax = fig.subplots()
+    ax.plot(scan["r_d"] / R, scan["kappa_c"] * R, "o-", ms=5, label=r"$\kappa_c R$")
+    bad = ~scan["converged"]
+    if bad.any():
+        ax.plot(scan["r_d"][bad] / R, scan["kappa_c"][bad] * R, "x", color="red", ms=8, label="not converged")
+    ax.set_xlabel(r"defect distance from the axis $r_d / R$")
+    ax.set_ylabel(r"centreline curvature $\kappa_c R$ (mean over the layers)")
+    ax2 = ax.twinx()
+    ax2.plot(scan["r_d"] / R, np.degrees(scan["mean_tilt"]), "s--", color="0.45", ms=4, mfc="none")
+    ax2.set_ylabel(r"mean tilt $\langle\theta\rangle$ (degrees, grey)", color="0.35")
+    ax.legend(fontsize=LEGEND_FONT, loc="upper left")
+    ax.set_title(_offcentre_title(data, "centreline curvature"), fontsize=_FONT)
+    return save(fig, out_dir, "kappa_c_vs_rd")
+
+
+def offcentre_centrelines(data: dict, out_dir: Path) -> list[Path]:
+    """The centreline (x_c, y_c) against z for each r_d: a bent or helical centreline."""
+    tasks = sorted(data["tasks"].values(), key=lambda t: t["attrs"]["r_d"])
+    fig = Figure(figsize=(6.4, 5.0), layout="constrained")
+    ax_x, ax_y = fig.subplots(2, 1, sharex=True)
+    for k, t in enumerate(tasks):
+        c = t["centreline_last"]
+        z = np.arange(len(c)) * t["attrs"]["l0"]
+        kw = dict(lw=1.0, color=f"C{k % 10}", label=f"$r_d$ = {t['attrs']['r_d']:g}")
+        ax_x.plot(z, c[:, 0] - c[:, 0].mean(), **kw)
+        ax_y.plot(z, c[:, 1] - c[:, 1].mean(), **kw)
+    ax_x.set_ylabel(r"$x_c - \bar x_c$ ($\Delta_0$)")
+    ax_y.set_ylabel(r"$y_c - \bar y_c$ ($\Delta_0$)")
+    ax_y.set_xlabel(r"height $z$ ($\Delta_0$)")
+    ax_y.legend(fontsize=LEGEND_FONT, ncol=5, loc="upper center", bbox_to_anchor=(0.5, -0.3))
+    fig.suptitle(_offcentre_title(data, "centreline"), fontsize=_FONT)
+    return save(fig, out_dir, "centrelines")
+
+
+def offcentre(data: dict, out_dir: Path) -> list[Path]:
+    tasks = sorted(data["tasks"].values(), key=lambda t: t["attrs"]["r_d"])
+    pick = [tasks[0], tasks[len(tasks) // 2], tasks[-1]] if len(tasks) >= 3 else tasks
+    return (
+        offcentre_curvature(data, out_dir)
+        + offcentre_centrelines(data, out_dir)
+        + _keff_sections(
+            pick,
+            [f"$r_d$ = {t['attrs']['r_d']:g}" for t in pick],
+            _offcentre_title(data, "K_eff"),
+            out_dir,
+            "keff_sections",
+        )
+    )
+
+
+def _sevenfold_title(data: dict, what: str) -> str:
+    t = next(iter(data["tasks"].values()))["attrs"]
+    return (
+        f"{what}: 7-fold, R = {t['R']:g}, $l_0$ = {t['l0']:g} ({data['attrs']['size']} size), "
+        "sweep $\\gamma$ up"
+    )
+
+
+def sevenfold_dtheta(data: dict, out_dir: Path) -> list[Path]:
+    """<delta theta>(gamma) per L/R, each length's threshold (steepest rise) marked, the
+    paper's 2,000 (finite bundles) and 1,500 (L -> infinity) dashed."""
+    br = sevenfold_branches(data)
+    fig = Figure(figsize=(6.4, 4.4))
+    ax = fig.subplots()
+    for k, (lr, b) in enumerate(br["branches"].items()):
+        (line,) = ax.plot(
+            b["gamma"],
+            np.degrees(b["mean_dtheta"]),
+            MARKERS[k % len(MARKERS)] + "-",
+            ms=3.5,
+            lw=0.8,
+            label=f"L/R = {lr:g}",
+        )
+        if b["threshold"] is not None:
+            ax.axvline(b["threshold"], color=line.get_color(), lw=0.8, ls=":")
+    for key, style in (("finite", "k--"), ("infinite", "k-.")):
+        g = PAPER_SEVENFOLD_THRESHOLD[key]
+        ax.axvline(
+            g,
+            color="k",
+            ls=style[1:],
+            lw=1.0,
+            label=f"paper: {tidy(g)} ({'L/R <= 17.6' if key == 'finite' else 'L -> inf'})",
+        )
+    inf = br["threshold_infinite"]
+    if inf is not None and inf > 0:  # (a linear extrapolation in R/L can come out negative)
+        ax.axvline(inf, color="0.4", ls="-", lw=2, alpha=0.5, label=f"ours, L -> inf: {tidy(inf)}")
+    ax.set_xscale("log")
+    plain_log(ax)
+    ax.set_xlabel(r"fil-vK number $\gamma$")
+    ax.set_ylabel(r"$\langle\delta\theta\rangle$ (degrees)")
+    ax.legend(fontsize=LEGEND_FONT, loc="upper left")
+    ax.set_title(_sevenfold_title(data, "tilt about the centreline"), fontsize=_FONT)
+    return save(fig, out_dir, "dtheta_vs_gamma")
+
+
+def sevenfold_render(data: dict, out_dir: Path, trim: float = 0.1) -> list[Path]:
+    """3D rendering of the longest bundle's last minimum, the ends (a fraction ``trim`` of the
+    length at each end) trimmed, filaments coloured by their distance from the axis."""
+    t = max(data["tasks"].values(), key=lambda t: t["attrs"]["length_ratio"])
+    pos = t["positions_last"]  # (N_f, layers / stride, 2)
+    stride = (t["attrs"]["n_layers"] - 1) / max(pos.shape[1] - 1, 1)
+    z = np.arange(pos.shape[1]) * stride * t["attrs"]["l0"]
+    keep = (z >= trim * z[-1]) & (z <= (1 - trim) * z[-1])
+    r0 = np.hypot(*(pos[:, pos.shape[1] // 2] - pos[:, pos.shape[1] // 2].mean(axis=0)).T)
+    fig = Figure(figsize=(4.2, 6.4), layout="constrained")
+    ax = fig.add_subplot(projection="3d")
+    from matplotlib import colormaps
+
+    cmap = colormaps["viridis"]
+    for i in range(pos.shape[0]):
+        ax.plot(pos[i, keep, 0], pos[i, keep, 1], z[keep], lw=0.5, color=cmap(r0[i] / r0.max()))
+    ax.set_box_aspect((1, 1, min(4.0, (z[keep][-1] - z[keep][0]) / (2 * t["attrs"]["R"]))))
+    ax.set_xlabel(r"$x$ ($\Delta_0$)")
+    ax.set_ylabel(r"$y$ ($\Delta_0$)")
+    ax.set_zlabel(r"$z$ ($\Delta_0$)")
+    ax.set_title(
+        _sevenfold_title(data, "longest bundle") + f"\nL/R = {t['attrs']['length_ratio']:g}, "
+        f"$\\gamma$ = {tidy(t['gamma'][-1])}, ends trimmed by {trim:.0%}; colour: distance from the axis",
+        fontsize=_FONT,
+    )
+    return save(fig, out_dir, "render_longest")
+
+
+def sevenfold(data: dict, out_dir: Path) -> list[Path]:
+    tasks = sorted(data["tasks"].values(), key=lambda t: t["attrs"]["length_ratio"])
+    return (
+        sevenfold_dtheta(data, out_dir)
+        + _keff_sections(
+            tasks,
+            [f"L/R = {t['attrs']['length_ratio']:g}, $\\gamma$ = {tidy(t['gamma'][-1])}" for t in tasks],
+            _sevenfold_title(data, "K_eff at the last step"),
+            out_dir,
+            "keff_sections",
+        )
+        + sevenfold_render(data, out_dir)
+    )
+
+
 def continuum(_data, out_dir: Path) -> list[Path]:
     from ..plots import plot_stability_map
     from ..theory.continuum import stability_curve
@@ -362,5 +542,7 @@ def continuum(_data, out_dir: Path) -> list[Path]:
 PANELS = {
     "fivefold": fivefold,
     "sevenfold-rigid": lambda d, o: rigid_lengths(d, o) + rigid_sections(d, o),
+    "sevenfold": sevenfold,
+    "offcentre": offcentre,
     "continuum": continuum,
 }

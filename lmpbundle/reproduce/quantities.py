@@ -81,3 +81,57 @@ def rigid_scan(data: dict) -> dict:
 
 
 RIGID_FIT_MIN_LR = 1.0  # the power laws are predicted for long bundles: fitted from L/R = 1 up
+
+
+# ---- off-centre 5-fold and flexible 7-fold ------------------------------------------------------
+
+PAPER_SEVENFOLD_THRESHOLD = {"finite": 2000.0, "infinite": 1500.0}  # gamma where <delta theta> sharpens
+
+
+def offcentre_scan(data: dict) -> dict:
+    """The last minimum of each task of an off-centre run against r_d (sorted): ``r_d``, ``gamma``,
+    ``kappa_c`` (mean centreline curvature, 1 / Delta0), ``mean_tilt`` (rad), ``E_total``."""
+    tasks = sorted(data["tasks"].values(), key=lambda t: t["attrs"]["r_d"])
+    return {
+        "r_d": np.array([t["attrs"]["r_d"] for t in tasks]),
+        "gamma": np.array([t["gamma"][-1] for t in tasks]),
+        "kappa_c": np.array([t["kappa_c_mean"][-1] for t in tasks]),
+        "mean_tilt": np.array([t["mean_tilt"][-1] for t in tasks]),
+        "E_total": np.array([t["E_total"][-1] for t in tasks]),
+        "converged": np.array([bool(t["converged"][-1]) for t in tasks]),
+    }
+
+
+def interior_maximum(x: np.ndarray, y: np.ndarray) -> float | None:
+    """x of the largest y if it lies strictly inside the scan (y then non-monotone in x), else None."""
+    k = int(np.argmax(y))
+    return float(x[k]) if 0 < k < len(y) - 1 else None
+
+
+def sharpening_gamma(gamma: np.ndarray, dtheta: np.ndarray) -> float:
+    """The gamma at which <delta theta> rises fastest per logarithmic step of gamma: the geometric
+    midpoint of the step with the largest d<delta theta> / d ln gamma."""
+    slope = np.diff(dtheta) / np.diff(np.log(gamma))
+    k = int(np.argmax(slope))
+    return float(np.sqrt(gamma[k] * gamma[k + 1]))
+
+
+def sevenfold_branches(data: dict) -> dict:
+    """Per L/R (sorted) of a flexible 7-fold run: ``gamma``, ``mean_dtheta``, ``mean_tilt``
+    (rad), ``threshold`` (:func:`sharpening_gamma`), and ``threshold_infinite``: the thresholds
+    extrapolated linearly in R/L to L -> infinity (None with fewer than two lengths)."""
+    tasks = sorted(data["tasks"].values(), key=lambda t: t["attrs"]["length_ratio"])
+    out: dict = {"branches": {}}
+    for t in tasks:
+        lr = float(t["attrs"]["length_ratio"])
+        out["branches"][lr] = {
+            "gamma": np.asarray(t["gamma"]),
+            "mean_dtheta": np.asarray(t["mean_dtheta"]),
+            "mean_tilt": np.asarray(t["mean_tilt"]),
+            "threshold": sharpening_gamma(np.asarray(t["gamma"]), np.asarray(t["mean_dtheta"]))
+            if len(t["gamma"]) >= 2
+            else None,
+        }
+    pts = [(1.0 / lr, b["threshold"]) for lr, b in out["branches"].items() if b["threshold"] is not None]
+    out["threshold_infinite"] = float(np.polyfit(*zip(*pts), 1)[1]) if len(pts) >= 2 else None
+    return out

@@ -33,12 +33,16 @@ from ..theory.continuum import gamma_c as continuum_gamma_c
 from .figures import PANELS
 from .quantities import (
     PAPER_N0_TILT,
+    PAPER_SEVENFOLD_THRESHOLD,
     RIGID_EXPONENTS,
     RIGID_FIT_MIN_LR,
     RTOL_ENERGY,
     by_seed,
     fivefold_analysis,
+    interior_maximum,
+    offcentre_scan,
     rigid_scan,
+    sevenfold_branches,
 )
 from .run import FIGURES, SIZES, compact_run, read_compact, run_figure
 
@@ -280,6 +284,112 @@ def rigid_claims(data: dict) -> list[Claim]:
     return rows
 
 
+def _scan_text(data: dict, key: str, label: str) -> str:
+    """Size and protocol of a run that scans ``key`` (a task attribute) across its tasks."""
+    tasks = list(data["tasks"].values())
+    t = tasks[0]["attrs"]
+    cfg = tomllib.loads(data["attrs"]["config_toml"])
+    gam = cfg["protocol"]["gamma"]
+    if "values" in gam:
+        path = "gamma = " + ", ".join(f"{v:g}" for v in gam["values"])
+    else:
+        path = (
+            f"gamma {gam['start']:g} -> {gam['stop']:g} in {gam['steps']} {gam.get('spacing', 'log')} steps"
+        )
+    planned, computed = data["attrs"]["minima_planned"], data["attrs"]["minima_computed"]
+    done = "" if computed == planned else f"; {computed} of {planned} minima computed so far"
+    fixed = {"length_ratio": f"L/R = {t['length_ratio']:g}, ", "r_d": ""}
+    return (
+        f"{data['attrs']['size']}: R = {t['R']:g} ({t['n_filaments']} filaments), "
+        + "".join(v for k, v in fixed.items() if k != key)
+        + f"l0 = {t['l0']:g}, {label} = "
+        + ", ".join(f"{v:g}" for v in sorted({x["attrs"][key] for x in tasks}))
+        + f"; {path}, seed n = 0, rim seed tilt A = {t['amplitude']:g}{done}"
+    )
+
+
+def _convergence_row(figure: str, data: dict, proto: str) -> list[Claim]:
+    bad = {name: int((~t["converged"].astype(bool)).sum()) for name, t in data["tasks"].items()}
+    if not any(bad.values()):
+        return []
+    return [
+        Claim(
+            figure,
+            "(check) every minimisation converged",
+            ", ".join(f"{name}: {c} not converged" for name, c in sorted(bad.items()) if c),
+            proto,
+            "differs",
+            "see the stop criteria in the compact data",
+        )
+    ]
+
+
+def offcentre_claims(data: dict) -> list[Claim]:
+    scan = offcentre_scan(data)
+    proto = _scan_text(data, "r_d", "r_d")
+    R = next(iter(data["tasks"].values()))["attrs"]["R"]
+    peak = interior_maximum(scan["r_d"], scan["kappa_c"])
+    values = ", ".join(f"r_d = {r:g}: {k * R:.3g}" for r, k in zip(scan["r_d"], scan["kappa_c"]))
+    rows = [
+        Claim(
+            "offcentre",
+            "the centreline curvature kappa_c of an off-centre 5-fold bundle is non-monotone in the "
+            "defect's distance r_d from the axis (R = 10, gamma = 1,580)",
+            f"kappa_c R at the minimum: {values}; "
+            + (f"largest at r_d = {peak:g}" if peak is not None else "largest at an end of the scan"),
+            proto,
+            "agrees" if peak is not None else "differs",
+            "non-monotone = the largest kappa_c strictly inside the r_d scan",
+        ),
+        Claim(
+            "offcentre",
+            "kappa_c grows with gamma",
+            "-",
+            proto,
+            "not run",
+            "the protocol minimises at one gamma",
+        ),
+    ]
+    return rows + _convergence_row("offcentre", data, proto)
+
+
+def sevenfold_claims(data: dict) -> list[Claim]:
+    br = sevenfold_branches(data)
+    proto = _scan_text(data, "length_ratio", "L/R")
+    ths = {lr: b["threshold"] for lr, b in br["branches"].items() if b["threshold"] is not None}
+    rows = []
+    if ths:
+        longest = max(ths)
+        paper = PAPER_SEVENFOLD_THRESHOLD["finite"]
+        ok = paper / 2 <= ths[longest] <= 2 * paper
+        rows.append(
+            Claim(
+                "sevenfold",
+                "<delta theta>(gamma) of a flexible 7-fold bundle sharpens near gamma ~ 2,000 "
+                "(R = 10, L/R up to 17.6)",
+                "steepest rise of <delta theta> per ln gamma at "
+                + ", ".join(f"L/R = {lr:g}: gamma = {g:.3g}" for lr, g in sorted(ths.items())),
+                proto,
+                "agrees" if ok else "differs",
+                f"read at the longest bundle (L/R = {longest:g}), on the sweep's gamma grid; "
+                "agrees = within a factor 2 of the paper's",
+            )
+        )
+    inf = br["threshold_infinite"]
+    paper_inf = PAPER_SEVENFOLD_THRESHOLD["infinite"]
+    rows.append(
+        Claim(
+            "sevenfold",
+            "the threshold extrapolates to gamma ~ 1,500 for L -> infinity",
+            "-" if inf is None else f"gamma = {inf:.3g} (linear in R/L through the thresholds above)",
+            proto,
+            "not run" if inf is None else ("agrees" if paper_inf / 2 <= inf <= 2 * paper_inf else "differs"),
+            "needs two lengths or more" if inf is None else "agrees = within a factor 2 of the paper's",
+        )
+    )
+    return rows + _convergence_row("sevenfold", data, proto)
+
+
 def theory_claims(figure: str) -> list[Claim]:
     if figure == "continuum":
         g1 = continuum_gamma_c("torsion", "5", 0.1)
@@ -314,8 +424,13 @@ def theory_claims(figure: str) -> list[Claim]:
     return []
 
 
-CLAIMS = {"fivefold": fivefold_claims, "sevenfold-rigid": rigid_claims}
-NOT_RUN = {
+CLAIMS = {
+    "fivefold": fivefold_claims,
+    "sevenfold-rigid": rigid_claims,
+    "sevenfold": sevenfold_claims,
+    "offcentre": offcentre_claims,
+}
+NOT_RUN = {  # the claim a figure's row states while it has no compact data
     "sevenfold": "<delta theta>(gamma) sharpens near gamma ~ 2,000 (R = 10, L/R up to 17.6), "
     "~1,500 for L -> infinity",
     "offcentre": "kappa_c is non-monotone in r_d and grows with gamma (R = 10, gamma = 1,580); "
@@ -370,10 +485,6 @@ def reproduce(
                 files.setdefault(f, []).extend(
                     str(p.relative_to(out)) for p in PANELS[f](data, fig_dir / path.stem)
                 )
-        elif f in NOT_RUN:
-            rows.append(
-                Claim(f, NOT_RUN[f], "-", "-", "not run", "protocol not yet part of `lmpbundle reproduce`")
-            )
         else:
             rows += theory_claims(f)
             if f in PANELS:

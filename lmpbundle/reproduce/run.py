@@ -29,6 +29,10 @@ from ..workflow.storage import read_results
 FIGURES = ("fivefold", "sevenfold-rigid", "sevenfold", "offcentre", "continuum", "materials")
 SIZES = ("reduced", "paper")
 SIMULATED = ("fivefold", "sevenfold-rigid", "sevenfold", "offcentre")
+#: figures whose panels render the last minimum in 3D: its positions are kept, every
+#: RENDER_LAYER_STRIDE-th layer (float32)
+RENDERED = ("sevenfold",)
+RENDER_LAYER_STRIDE = 4
 
 
 # ---- configurations and runs ------------------------------------------------------------------
@@ -162,6 +166,9 @@ def compact_run(figure: str, size: str, run_dir: Path, out_file: Path) -> Path:
         T = an.vertex_tangents(first[:, mid - 1 : mid + 2], l0)[:, 1]
         surf = equivalent_surface(first[:, mid], T, t["pairs"])
         K_mid, _ = an.layer_keff(first[:, mid], T)  # the middle layer only, same tangents
+        last = pos[-1]
+        T_last = an.vertex_tangents(last[:, mid - 1 : mid + 2], l0)[:, 1]
+        K_mid_last, _ = an.layer_keff(last[:, mid], T_last)
         g.update(
             radius_first=r.astype(np.float32),
             theta_r_first=theta.astype(np.float32),
@@ -169,7 +176,12 @@ def compact_run(figure: str, size: str, run_dir: Path, out_file: Path) -> Path:
             keff_mid_first=K_mid.astype(np.float32),
             surface_vertices_first=surf.vertices.astype(np.float32),
             surface_K_first=surf.K.astype(np.float32),
+            mid_layer_last=last[:, mid].astype(np.float32),
+            keff_mid_last=K_mid_last.astype(np.float32),
+            centreline_last=an.centreline(last).astype(np.float32),
         )
+        if figure in RENDERED:
+            g["positions_last"] = last[:, ::RENDER_LAYER_STRIDE].astype(np.float32)
         g["attrs"] = {
             "R": float(a["R"]),
             "length_ratio": float(a["length_ratio"]),
