@@ -8,6 +8,7 @@ global backend is set).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -539,7 +540,8 @@ def continuum(_data, out_dir: Path) -> list[Path]:
     return plot_stability_map(curves, out_dir / "stability_map.png")
 
 
-PANELS = {
+#: the panels of each figure: (compact data, or None for the theory figures; directory) -> files
+PANELS: dict[str, Callable[..., list[Path]]] = {
     "fivefold": fivefold,
     "sevenfold-rigid": lambda d, o: rigid_lengths(d, o) + rigid_sections(d, o),
     "sevenfold": sevenfold,

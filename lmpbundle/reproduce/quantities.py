@@ -133,5 +133,9 @@ def sevenfold_branches(data: dict) -> dict:
             else None,
         }
     pts = [(1.0 / lr, b["threshold"]) for lr, b in out["branches"].items() if b["threshold"] is not None]
-    out["threshold_infinite"] = float(np.polyfit(*zip(*pts), 1)[1]) if len(pts) >= 2 else None
+    if len(pts) >= 2:
+        x, y = np.array(pts).T
+        out["threshold_infinite"] = float(np.polyfit(x, y, 1)[1])
+    else:
+        out["threshold_infinite"] = None
     return out
