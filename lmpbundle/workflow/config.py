@@ -56,8 +56,17 @@ class BundleSpec:
 
 @dataclass(frozen=True)
 class ModelSpec:
+    """``[model]``: the cohesion eps (> 0, so that gamma is defined) and the bending variant;
+    checked on construction, messages naming ``model.<key>``."""
+
     eps: float = 1.0
     bending: str = "paper"
+
+    def __post_init__(self):
+        object.__setattr__(self, "eps", _number("model.eps", self.eps, "eps > 0", lambda x: x > 0))
+        require(
+            self.bending in BENDING_VARIANTS, "model.bending", self.bending, " or ".join(BENDING_VARIANTS)
+        )
 
 
 @dataclass(frozen=True)
@@ -326,12 +335,7 @@ def parse_config(data: dict, default_name: str = "run", source_text: str = "") -
                     f"L = L/R * R >= 2 l0 (R = {R:g}, l0 = {l0:g})",
                 )
 
-    m = _check_keys("model", data.get("model", {}))
-    model = ModelSpec(
-        eps=_number("model.eps", m.get("eps", 1.0), "eps > 0", lambda x: x > 0),
-        bending=m.get("bending", "paper"),
-    )
-    require(model.bending in BENDING_VARIANTS, "model.bending", model.bending, " or ".join(BENDING_VARIANTS))
+    model = ModelSpec(**_check_keys("model", data.get("model", {})))  # validates itself
 
     p = _check_keys("protocol", data.get("protocol", {}))
     kind = p.get("kind", "sweep")
