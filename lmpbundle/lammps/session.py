@@ -200,19 +200,7 @@ def minimize_step(
     session.command("run 0")
     session.command(f'print "{result_print()}"')
     energies = {k: float(session.lmp.extract_variable(k)) for k, _ in RESULT_EXPRESSIONS}
-    rec = StepRecord.from_dict(
-        energies
-        | dict(
-            stop_criterion=res.stop_criterion,
-            converged=res.converged,
-            fnorm=res.fnorm,
-            fmax=res.fmax,
-            iterations=res.iterations,
-            evaluations=res.evaluations,
-            E_initial=res.E_initial,
-            stage_criteria=res.stop_criterion,
-        )
-    )
+    rec = StepRecord.from_result(res, **energies)
     if dump is not None:
         session.command(
             f"write_dump all custom {_q(dump)} id mol type x y z modify sort id format float %.17g"

@@ -85,6 +85,24 @@ class StepRecord:
         return cls(**known, extra={k: v for k, v in d.items() if k not in FIELDS})
 
     @classmethod
+    def from_result(cls, result, **fields) -> StepRecord:
+        """A record from a Python minimiser's result (:class:`lmpbundle.minimize.lbfgs.LbfgsResult`,
+        the rigid minimiser's): its stop, norms and counts (one stage: ``stage_criteria`` is its
+        stop), with the energies and any other ``fields`` given."""
+        stop = result.stop_criterion
+        return cls(
+            stop_criterion=stop,
+            converged=result.converged,
+            fnorm=result.fnorm,
+            fmax=result.fmax,
+            iterations=result.iterations,
+            evaluations=result.evaluations,
+            E_initial=result.E_initial,
+            stage_criteria=stop,
+            **fields,
+        )
+
+    @classmethod
     def from_log(cls, log: str, index: int | None = None, where: str = "step log") -> StepRecord:
         """A record from a LAMMPS log (a deck's step log, or any log of a ``minimize`` run):
         the energies of its last ``LMPBUNDLE_RESULT`` line, the stop and counts of its

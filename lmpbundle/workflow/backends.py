@@ -310,18 +310,11 @@ class RigidBackend(Backend):
         out = seed.with_xy(res.xy)
         files.dump.write_text(format_dump_frame(out))  # 4.
         write_bundle(out, files.data, title=f"lmpbundle {cfg.name} {task.name} rigid minimum")  # 5.
-        StepRecord(
+        StepRecord.from_result(
+            res,
             E_total=res.E_coh,
             E_bend=0.0,
             E_coh=res.E_coh,
-            stop_criterion=res.stop_criterion,
-            converged=res.converged,
-            fnorm=res.fnorm,
-            fmax=res.fmax,
-            iterations=res.iterations,
-            evaluations=res.evaluations,
-            E_initial=res.E_initial,
-            stage_criteria=res.stop_criterion,
             gamma=0.0,
             B=float("inf"),
             extra={"checks": checks},
