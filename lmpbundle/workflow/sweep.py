@@ -82,7 +82,7 @@ from .backends import backend_for
 from .config import RunConfig, Task
 from .protocols import initial_bundle
 
-POLL_S = 0.25  # the driver looks for new steps and finished tasks this often
+POLL_S = 1.0  # the driver looks for new steps and finished tasks this often (a step takes seconds)
 WIDE = 200  # console columns when stderr is not a terminal (no table cut at 80)
 
 
