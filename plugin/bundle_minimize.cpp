@@ -788,9 +788,13 @@ void Lbfgs::run()
     ++it;
     ++update->ntimestep;
     norms(g, fn);
-    if (every > 0 && it % every == 0)
+    if (every > 0 && it % every == 0) {
       utils::logmesg(lmp, "  bundle/minimize: iteration {} E {:.17g} fnorm {:.6g} evaluations {} time {:.6f}\n", it, E,
                      fn[0], neval, platform::walltime() - t0);
+      // as LAMMPS's thermo output does: the progress shows in the log file as it happens
+      if (comm->me == 0 && logfile) fflush(logfile);
+      if (comm->me == 0 && screen) fflush(screen);
+    }
     if (fn[0] <= set.ftol)
       stop = "force tolerance";
     else if (!backtracked && std::fabs(E - Eprev) <= set.etol * 0.5 * (std::fabs(E) + std::fabs(Eprev) + kEpsEnergy))
