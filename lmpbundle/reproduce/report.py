@@ -357,6 +357,12 @@ def sevenfold_claims(data: dict) -> list[Claim]:
     br = sevenfold_branches(data)
     proto = _scan_text(data, "length_ratio", "L/R")
     ths = {lr: b["threshold"] for lr, b in br["branches"].items() if b["threshold"] is not None}
+    partial = "; ".join(
+        f"L/R = {t['attrs']['length_ratio']:g} computed up to gamma = {t['gamma'][-1]:.4g} only (a steeper "
+        "rise may lie beyond)"
+        for t in data["tasks"].values()
+        if len(t["gamma"]) < t["attrs"]["n_steps_planned"]
+    )
     rows = []
     if ths:
         longest = max(ths)
@@ -372,7 +378,7 @@ def sevenfold_claims(data: dict) -> list[Claim]:
                 proto,
                 "agrees" if ok else "differs",
                 f"read at the longest bundle (L/R = {longest:g}), on the sweep's gamma grid; "
-                "agrees = within a factor 2 of the paper's",
+                "agrees = within a factor 2 of the paper's" + (f"; {partial}" if partial else ""),
             )
         )
     inf = br["threshold_infinite"]
@@ -384,7 +390,9 @@ def sevenfold_claims(data: dict) -> list[Claim]:
             "-" if inf is None else f"gamma = {inf:.3g} (linear in R/L through the thresholds above)",
             proto,
             "not run" if inf is None else ("agrees" if paper_inf / 2 <= inf <= 2 * paper_inf else "differs"),
-            "needs two lengths or more" if inf is None else "agrees = within a factor 2 of the paper's",
+            "needs two lengths or more"
+            if inf is None
+            else "agrees = within a factor 2 of the paper's" + (f"; {partial}" if partial else ""),
         )
     )
     return rows + _convergence_row("sevenfold", data, proto)
