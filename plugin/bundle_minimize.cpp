@@ -324,11 +324,10 @@ class Lbfgs : protected Pointers {
   std::vector<std::vector<PairReal>> S, Y, Z;
   std::vector<double> SY, YZ, rho, a, b;
   int stored = 0, newest = -1;
-  double bending = 0.0, pshift = 0.0;    // P's bending modulus and shift
   double time_forces = 0.0, time_preconditioner = 0.0;    // wall time in evaluate() and P^-1
 
   std::vector<double> tilt_weights();
-  void build_preconditioner(const std::vector<double> &weight);
+  void build_preconditioner(const std::vector<double> &weight, double B, double shift);
 
   void setup_blocks();
   void setup_system();
@@ -682,15 +681,15 @@ std::vector<double> Lbfgs::tilt_weights()
   return weight;
 }
 
-void Lbfgs::build_preconditioner(const std::vector<double> &weight)
+void Lbfgs::build_preconditioner(const std::vector<double> &weight, double B, double shift)
 {
   try {
     pre = std::make_unique<StraightBundlePreconditioner>(world, blocks, fix->neighbour_start(), fix->neighbour_list(),
-                                                         weight, fix->cohesion(), pshift);
+                                                         weight, fix->cohesion(), shift);
   } catch (std::exception &e) {
     error->all(FLERR, "bundle/minimize: {}", e.what());
   }
-  pre->set_bending(bending, fix->spacing());
+  pre->set_bending(B, fix->spacing());
 }
 
 void Lbfgs::run()
@@ -723,10 +722,8 @@ void Lbfgs::run()
     const double shift = set.shift > 0.0 ? set.shift : (eps > 0.0 ? 0.01 * eps : 0.01 * B / (l0 * l0 * l0));
     if (!(shift > 0.0))
       error->all(FLERR, "bundle/minimize: preconditioner shift = {} (allowed: > 0; set shift, or eps > 0)", shift);
-    bending = B;
-    pshift = shift;
     map->positions(x.data());
-    build_preconditioner(set.tilted ? tilt_weights() : std::vector<double>(blocks.nfil, 1.0));
+    build_preconditioner(set.tilted ? tilt_weights() : std::vector<double>(blocks.nfil, 1.0), B, shift);
   }
   const int m = set.memory;
   S.assign(m + 1, std::vector<PairReal>(n));
