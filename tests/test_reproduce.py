@@ -16,7 +16,9 @@ import sys
 import numpy as np
 import pytest
 
-from lmpbundle.reproduce.quantities import fivefold_analysis
+from lmpbundle.analysis.observables import layer_twist_splay
+from lmpbundle.geometry.crosssection import hexagonal_disk
+from lmpbundle.reproduce.quantities import counter_twist_domains, fivefold_analysis
 from lmpbundle.reproduce.report import reproduce
 from lmpbundle.reproduce.run import read_compact
 
@@ -71,6 +73,35 @@ def test_rigid_sevenfold_tilts_and_the_tilt_falls_with_length(reduced):
     tilt = np.degrees([t["mean_tilt"][0] for t in tasks])
     assert (tilt > 10.0).all()  # not the untilted stationary state
     assert np.all(np.diff(tilt[lr >= 1.0]) < 0)
+    for t in tasks:  # the counter-twist state: double twist odd across the mean tilt
+        d = counter_twist_domains(t)
+        assert d["double_twist_upper"] * d["double_twist_lower"] < 0
+        assert abs(d["double_twist_upper"] + d["double_twist_lower"]) < 0.2 * abs(
+            d["double_twist_upper"] - d["double_twist_lower"]
+        )
+
+
+@pytest.mark.parametrize("angle", [0.0, 0.7, -2.0])
+def test_counter_twist_domains_of_the_analytic_pattern(angle):
+    # t = theta_m e + dtheta [(1/4 - v^2/R^2) e + (u v / R^2) e_perp]: double twist 3 dtheta v / R^2
+    # and splay dtheta u / R^2 in the frame (u, v) of the mean tilt e, whatever its direction
+    from lmpbundle.workflow.protocols import counter_twist_slopes
+
+    R, theta_m, dtheta = 6.0, 0.3, 0.5
+    xy = hexagonal_disk(R).positions + np.array([0.4, -0.3])
+    slopes = counter_twist_slopes(xy, R, theta_m, dtheta, angle)
+    t = slopes / np.sqrt(1 + (slopes**2).sum(axis=1))[:, None]  # in-plane components of unit tangents
+    twist, splay = layer_twist_splay(xy, t)
+    layer = {"mid_layer_first": xy, "tilt_mid_first": t}
+    d = counter_twist_domains({**layer, "double_twist_mid_first": twist, "splay_mid_first": splay})
+    e = np.array([np.cos(angle), np.sin(angle)])
+    c = xy - xy.mean(axis=0)
+    u, v = c @ e, c @ np.array([-e[1], e[0]])
+    # the unit-tangent normalisation changes the densities at second order in the slopes
+    assert d["double_twist_upper"] == pytest.approx(3 * dtheta * v[v > 0].mean() / R**2, rel=0.25)
+    assert d["double_twist_lower"] == pytest.approx(3 * dtheta * v[v < 0].mean() / R**2, rel=0.25)
+    assert d["splay_ahead"] == pytest.approx(dtheta * u[u > 0].mean() / R**2, rel=0.25)
+    assert d["splay_behind"] == pytest.approx(dtheta * u[u < 0].mean() / R**2, rel=0.25)
 
 
 @pytest.mark.slow

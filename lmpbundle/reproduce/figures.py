@@ -24,10 +24,14 @@ from .quantities import (
     PAPER_SEVENFOLD_THRESHOLD,
     RIGID_EXPONENTS,
     RIGID_FIT_MIN_LR,
+    RIGID_MAPS_AT,
+    RIGID_SECTIONS_AT,
     fivefold_analysis,
     offcentre_scan,
     rigid_scan,
+    rigid_task,
     sevenfold_branches,
+    tilt_frame,
 )
 
 
@@ -339,26 +343,73 @@ def rigid_lengths(data: dict, out_dir: Path) -> list[Path]:
     return save(fig, out_dir, "rigid_tilt_vs_length_ratio")
 
 
+def _tilt_arrows(ax, xy: np.ndarray, t: np.ndarray) -> None:
+    """In-plane tangent components as arrows (a tilt of 0.5 rad is one Delta0 long)."""
+    ax.quiver(xy[:, 0], xy[:, 1], t[:, 0], t[:, 1], angles="xy", scale_units="xy", scale=0.5, width=0.004)
+
+
+def _rigid_label(t: dict) -> str:
+    a = t["attrs"]
+    return f"R = {a['R']:g}, L/R = {a['length_ratio']:g}, $l_0$ = {a['l0']:g}"
+
+
 def rigid_sections(data: dict, out_dir: Path) -> list[Path]:
-    """Middle-layer cross-sections of the shortest bundles: filaments coloured by K_eff."""
-    tasks = sorted(data["tasks"].values(), key=lambda t: (t["attrs"]["R"], t["attrs"]["length_ratio"]))[:3]
-    fig = Figure(figsize=(3.8 * len(tasks) + 0.8, 3.6), layout="constrained")
+    """Counter-twist cross-sections (the paper's R = 5, L/R = 1 and 2, or the nearest tasks run):
+    middle layer, filaments coloured by K_eff, arrows the in-plane tilt."""
+    tasks: list[dict] = []
+    R, ratios = RIGID_SECTIONS_AT
+    for lr in ratios:
+        t = rigid_task(data, R, lr)
+        if all(t is not u for u in tasks):
+            tasks.append(t)
+    fig = Figure(figsize=(4.2 * len(tasks) + 0.8, 4.0), layout="constrained")
     vmax = max(np.nanpercentile(np.abs(t["keff_mid_first"]), 95) for t in tasks) or 1.0
     axes = fig.subplots(1, len(tasks), squeeze=False, sharex=True, sharey=True)[0]
     for ax, t in zip(axes, tasks):
         xy = t["mid_layer_first"]
-        sc = ax.scatter(xy[:, 0], xy[:, 1], c=t["keff_mid_first"], cmap="RdBu_r", vmin=-vmax, vmax=vmax, s=22)
+        ax.scatter(xy[:, 0], xy[:, 1], s=30, facecolors="none", edgecolors="0.7", lw=0.6)  # rim: no K_eff
+        sc = ax.scatter(xy[:, 0], xy[:, 1], c=t["keff_mid_first"], cmap="RdBu_r", vmin=-vmax, vmax=vmax, s=30)
+        _tilt_arrows(ax, xy, t["tilt_mid_first"])
         ax.set_aspect("equal")
-        ax.set_title(
-            f"R = {t['attrs']['R']:g}, L/R = {t['attrs']['length_ratio']:g}, $l_0$ = {t['attrs']['l0']:g}",
-            fontsize=_FONT,
-        )
+        ax.set_title(_rigid_label(t), fontsize=_FONT)
         ax.set_xlabel(r"$x$ ($\Delta_0$)")
         ax.set_ylabel(r"$y$ ($\Delta_0$)")
         ax.label_outer()
     fig.colorbar(sc, ax=fig.axes, shrink=0.8, label=r"$K_\mathrm{eff}$ ($\Delta_0^{-2}$), middle layer")
-    fig.suptitle(f"rigid 7-fold bundles, middle layer ({data['attrs']['size']} size)", fontsize=_FONT)
+    fig.suptitle(
+        f"rigid 7-fold bundles, middle layer, arrows: in-plane tilt ({data['attrs']['size']} size)",
+        fontsize=_FONT,
+    )
     return save(fig, out_dir, "rigid_keff_sections")
+
+
+def rigid_maps(data: dict, out_dir: Path) -> list[Path]:
+    """Double-twist and splay densities of the middle layer (the paper's R = 7, L/R = 1.2, or the
+    nearest task run), in the frame whose x axis is the mean tilt (:func:`tilt_frame`)."""
+    t = rigid_task(data, *RIGID_MAPS_AT)
+    xy, tilt = tilt_frame(t)
+    fig = Figure(figsize=(9.6, 4.2), layout="constrained")
+    axes = fig.subplots(1, 2, sharex=True, sharey=True)
+    for ax, key, label, cmap in (
+        (axes[0], "double_twist_mid_first", r"double twist $\partial_x t_y - \partial_y t_x$", "PuOr_r"),
+        (axes[1], "splay_mid_first", r"splay $\nabla \cdot t$", "BrBG"),
+    ):
+        v = np.asarray(t[key], float)
+        vmax = np.nanpercentile(np.abs(v), 95) or 1.0
+        sc = ax.scatter(xy[:, 0], xy[:, 1], c=v, cmap=cmap, vmin=-vmax, vmax=vmax, s=26)
+        _tilt_arrows(ax, xy, tilt - tilt.mean(axis=0))
+        ax.set_aspect("equal")
+        ax.set_title(label, fontsize=_FONT)
+        ax.set_xlabel(r"$x'$ along the mean tilt ($\Delta_0$)")
+        ax.set_ylabel(r"$y'$ ($\Delta_0$)")
+        ax.label_outer()
+        fig.colorbar(sc, ax=ax, shrink=0.8, label=r"$\Delta_0^{-1}$")
+    fig.suptitle(
+        f"rigid 7-fold, {_rigid_label(t)}, middle layer; arrows: tilt minus its mean "
+        f"({data['attrs']['size']} size)",
+        fontsize=_FONT,
+    )
+    return save(fig, out_dir, "rigid_twist_splay_maps")
 
 
 def _keff_sections(tasks: list[dict], labels: list[str], title: str, out_dir: Path, stem: str) -> list[Path]:
@@ -543,7 +594,7 @@ def continuum(_data, out_dir: Path) -> list[Path]:
 #: the panels of each figure: (compact data, or None for the theory figures; directory) -> files
 PANELS: dict[str, Callable[..., list[Path]]] = {
     "fivefold": fivefold,
-    "sevenfold-rigid": lambda d, o: rigid_lengths(d, o) + rigid_sections(d, o),
+    "sevenfold-rigid": lambda d, o: rigid_lengths(d, o) + rigid_sections(d, o) + rigid_maps(d, o),
     "sevenfold": sevenfold,
     "offcentre": offcentre,
     "continuum": continuum,

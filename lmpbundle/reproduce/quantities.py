@@ -81,6 +81,51 @@ def rigid_scan(data: dict) -> dict:
 
 
 RIGID_FIT_MIN_LR = 1.0  # the power laws are predicted for long bundles: fitted from L/R = 1 up
+RIGID_MAPS_AT = (7.0, 1.2)  # (R, L/R) of the paper's double-twist and splay maps
+RIGID_SECTIONS_AT = (5.0, (1.0, 2.0))  # (R, L/R values) of its counter-twist cross-sections
+
+
+def rigid_task(data: dict, R: float, length_ratio: float) -> dict:
+    """The task of a rigid run nearest to (R, L/R) (R first, then L/R on a log scale), at its
+    smallest l0."""
+    tasks = list(data["tasks"].values())
+    Rs = np.array([t["attrs"]["R"] for t in tasks])
+    R_near = Rs[np.argmin(np.abs(Rs - R))]
+    at_R = [t for t in tasks if t["attrs"]["R"] == R_near]
+    return min(
+        at_R,
+        key=lambda t: (abs(np.log(t["attrs"]["length_ratio"] / length_ratio)), t["attrs"]["l0"]),
+    )
+
+
+def tilt_frame(task: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The middle layer of ``task``'s first minimum in the frame whose x axis is the mean tilt
+    direction, about the layer's centroid: positions (N_f, 2) and in-plane tangents (N_f, 2)."""
+    xy = np.asarray(task["mid_layer_first"], float)
+    t = np.asarray(task["tilt_mid_first"], float)
+    mean = t.mean(axis=0)
+    c, s = (mean / np.linalg.norm(mean)) if np.linalg.norm(mean) > 0 else (1.0, 0.0)
+    rot = np.array([[c, s], [-s, c]])  # rotates the mean tilt onto +x
+    return (xy - xy.mean(axis=0)) @ rot.T, t @ rot.T
+
+
+def counter_twist_domains(task: dict) -> dict:
+    """Mean double-twist density (1 / Delta0) over the filaments on either side of the mean
+    tilt (y' > 0 and y' < 0 in :func:`tilt_frame`) and mean splay density ahead of and behind
+    the centroid (x' > 0, x' < 0), middle layer of the first minimum. The counter-twist pattern
+    (two double-twist domains of opposite handedness at y' = +-R/2) has double twist odd in y'
+    and splay odd in x'."""
+    xy, _ = tilt_frame(task)
+    dt = np.asarray(task["double_twist_mid_first"], float)
+    sp = np.asarray(task["splay_mid_first"], float)
+    ok = np.isfinite(dt) & np.isfinite(sp)
+    up, ahead = xy[:, 1] > 0, xy[:, 0] > 0
+    return {
+        "double_twist_upper": float(dt[ok & up].mean()),
+        "double_twist_lower": float(dt[ok & ~up].mean()),
+        "splay_ahead": float(sp[ok & ahead].mean()),
+        "splay_behind": float(sp[ok & ~ahead].mean()),
+    }
 
 
 # ---- off-centre 5-fold and flexible 7-fold ------------------------------------------------------

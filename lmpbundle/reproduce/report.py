@@ -36,12 +36,15 @@ from .quantities import (
     PAPER_SEVENFOLD_THRESHOLD,
     RIGID_EXPONENTS,
     RIGID_FIT_MIN_LR,
+    RIGID_MAPS_AT,
     RTOL_ENERGY,
     by_seed,
+    counter_twist_domains,
     fivefold_analysis,
     interior_maximum,
     offcentre_scan,
     rigid_scan,
+    rigid_task,
     sevenfold_branches,
 )
 from .run import FIGURES, SIZES, compact_run, read_compact, run_figure
@@ -281,7 +284,28 @@ def rigid_claims(data: dict) -> list[Claim]:
                 else "differs",
             )
         )
+    rows.append(_domains_claim(data))
     return rows
+
+
+def _domains_claim(data: dict) -> Claim:
+    """The counter-twist state: double twist of opposite signs on either side of the mean tilt."""
+    t = rigid_task(data, *RIGID_MAPS_AT)
+    d = counter_twist_domains(t)
+    a = t["attrs"]
+    opposite = d["double_twist_upper"] * d["double_twist_lower"] < 0
+    return Claim(
+        "sevenfold-rigid",
+        "beside the mean tilt, two double-twist domains of opposite handedness (counter-twist; "
+        "maps at R = 7, L/R = 1.2)",
+        f"mean double twist {d['double_twist_upper']:+.3g} (y' > 0) and {d['double_twist_lower']:+.3g} "
+        f"(y' < 0) 1/Delta0; mean splay {d['splay_ahead']:+.3g} ahead, {d['splay_behind']:+.3g} behind "
+        "(x' along the mean tilt, middle layer)",
+        f"{data['attrs']['size']}: R = {a['R']:g}, L/R = {a['length_ratio']:g}, l0 = {a['l0']:g} "
+        "(the task nearest the paper's)",
+        "agrees" if opposite else "differs",
+        "" if opposite else "the double twist has the same sign on both sides of the mean tilt",
+    )
 
 
 def _scan_text(data: dict, key: str, label: str) -> str:

@@ -133,7 +133,7 @@ def _metastable(t: dict) -> list[int]:
 
 
 def compact_run(figure: str, size: str, run_dir: Path, out_file: Path) -> Path:
-    """Reduce a finished run to the compact data of its figure (module docstring)."""
+    """Reduce a finished run to the compact data of its figure (fields: docs/cli.md, "Compact data")."""
     res = read_results(run_dir, positions=True)
     groups = {}
     for name, t in res["tasks"].items():
@@ -166,6 +166,7 @@ def compact_run(figure: str, size: str, run_dir: Path, out_file: Path) -> Path:
         T = an.vertex_tangents(first[:, mid - 1 : mid + 2], l0)[:, 1]
         surf = equivalent_surface(first[:, mid], T, t["pairs"])
         K_mid, _ = an.layer_keff(first[:, mid], T)  # the middle layer only, same tangents
+        twist_mid, splay_mid = an.layer_twist_splay(first[:, mid], T[:, :2])
         last = pos[-1]
         T_last = an.vertex_tangents(last[:, mid - 1 : mid + 2], l0)[:, 1]
         K_mid_last, _ = an.layer_keff(last[:, mid], T_last)
@@ -174,6 +175,9 @@ def compact_run(figure: str, size: str, run_dir: Path, out_file: Path) -> Path:
             theta_r_first=theta.astype(np.float32),
             mid_layer_first=first[:, mid].astype(np.float32),
             keff_mid_first=K_mid.astype(np.float32),
+            tilt_mid_first=T[:, :2].astype(np.float32),
+            double_twist_mid_first=twist_mid.astype(np.float32),
+            splay_mid_first=splay_mid.astype(np.float32),
             surface_vertices_first=surf.vertices.astype(np.float32),
             surface_K_first=surf.K.astype(np.float32),
             mid_layer_last=last[:, mid].astype(np.float32),
