@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 from lmpbundle.errors import InputError
-from lmpbundle.workflow.cluster import jobqueue_cluster
-from lmpbundle.workflow.config import load_config, parse_config
+from lmpbundle.workflow.cluster import connect, jobqueue_cluster
+from lmpbundle.workflow.config import ClusterSpec, Resources, load_config, parse_config
 from lmpbundle.workflow.storage import read_results
 from lmpbundle.workflow.sweep import check_existing, execute, run_status
 
@@ -155,6 +155,20 @@ def test_two_local_workers_give_the_numbers_of_one(tmp_path):
     }
     assert len(pids[1]) == 1 and len(pids[2]) == 2 and os.getpid() not in pids[1] | pids[2]
     assert "LocalCluster of 2 worker processes" in (runs[2] / "run.log").read_text()
+
+
+def test_local_workers_run_without_dask_profiler_and_with_a_slow_system_monitor(tmp_path):
+    import dask
+
+    def settings():
+        get = dask.config.get
+        return (get("distributed.worker.profile.enabled"), get("distributed.admin.system-monitor.interval"))
+
+    assert settings() == (True, "500ms")  # Dask's defaults, in this process
+    with connect(ClusterSpec(), Resources(parallel_runs=2), 2, tmp_path) as (client, _):
+        per_worker = client.run(settings)
+        assert len(per_worker) == 2 and set(per_worker.values()) == {(False, "5s")}
+    assert settings() == (True, "500ms")  # nothing left behind
 
 
 def test_a_killed_worker_costs_only_the_step_in_progress(tmp_path):

@@ -36,7 +36,17 @@ CONNECT_TIMEOUT_S = 5
 # a task's key is "lmpbundle-<task>-<run id>", its prefix "lmpbundle": tasks take minutes to
 # hours, and adaptive jobqueue clusters size themselves on this expected duration
 TASK_PREFIX = "lmpbundle"
-_EXPECTED_DURATION = {"distributed.scheduler.default-task-durations": {TASK_PREFIX: "1h"}}
+# Dask's own periodic work is turned down: its statistical profiler samples every worker thread
+# every 10 ms and its system monitor runs twice a second, about 17 % of a core for an idle
+# two-worker LocalCluster (5 % with these settings), taken from the LAMMPS processes beside it;
+# a task waits on a child process, so the profile would show nothing anyway
+_DASK_SETTINGS = {
+    "distributed.scheduler.default-task-durations": {TASK_PREFIX: "1h"},
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.system-monitor.interval": "5s",
+    "distributed.admin.system-monitor.gil.enabled": False,
+    "distributed.admin.tick.interval": "1s",
+}
 
 
 def _jobqueue_class(kind: str):
@@ -91,15 +101,8 @@ def connect(spec: ClusterSpec, resources: Resources, n_tasks: int, log_directory
             yield client, f"scheduler {spec.address}"
         return
     if spec.kind == "local":
-        cluster = LocalCluster(
-            n_workers=resources.parallel_runs,
-            threads_per_worker=1,
-            processes=True,
-            resources={RESOURCE: resources.ranks_per_run},
-            silence_logs=logging.ERROR,
-            dashboard_address=":0",
-            preload=[__name__],
-        )
+        with dask.config.set(_DASK_SETTINGS):  # the workers take the config at their start
+            cluster = _local_cluster(resources)
         n = resources.parallel_runs
         what = f"LocalCluster of {n} worker process{'es' if n > 1 else ''}"
     else:
@@ -117,8 +120,20 @@ def connect(spec: ClusterSpec, resources: Resources, n_tasks: int, log_directory
         what = (
             f"{spec.kind} jobs of {spec.cores} cores ({per_job} tasks each), {spec.adapt_min} to {jobs} jobs"
         )
-    with dask.config.set(_EXPECTED_DURATION), cluster, Client(cluster, set_as_default=False) as client:
+    with dask.config.set(_DASK_SETTINGS), cluster, Client(cluster, set_as_default=False) as client:
         yield client, what
+
+
+def _local_cluster(resources: Resources) -> LocalCluster:
+    return LocalCluster(
+        n_workers=resources.parallel_runs,
+        threads_per_worker=1,
+        processes=True,
+        resources={RESOURCE: resources.ranks_per_run},
+        silence_logs=logging.ERROR,
+        dashboard_address=":0",
+        preload=[__name__],
+    )
 
 
 def dask_setup(worker) -> None:
