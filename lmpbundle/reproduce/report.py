@@ -65,16 +65,25 @@ class Claim:
 # ---- claims -----------------------------------------------------------------------------------
 
 
+def _size_text(data: dict, t: dict) -> str:
+    """The size of a run, "<size>: R = .. (N filaments), ", ``t`` a task's attributes."""
+    return f"{data['attrs']['size']}: R = {t['R']:g} ({t['n_filaments']} filaments), "
+
+
+def _done_text(data: dict) -> str:
+    """For an unfinished campaign "; N of M minima computed so far", else empty."""
+    planned, computed = data["attrs"]["minima_planned"], data["attrs"]["minima_computed"]
+    return "" if computed == planned else f"; {computed} of {planned} minima computed so far"
+
+
 def _protocol_text(data: dict) -> str:
+    """Size and protocol of a run of one bundle and several seeds (the 5-fold sweeps)."""
     t = next(iter(data["tasks"].values()))["attrs"]
     cfg = tomllib.loads(data["attrs"]["config_toml"])
     seeds = cfg.get("protocol", {}).get("seeds", [0])
-    planned, computed = data["attrs"]["minima_planned"], data["attrs"]["minima_computed"]
-    done = "" if computed == planned else f"; {computed} of {planned} minima computed so far"
     return (
-        f"{data['attrs']['size']}: R = {t['R']:g} ({t['n_filaments']} filaments), "
-        f"L/R = {t['length_ratio']:g}, l0 = {t['l0']:g}, seeds n = {', '.join(map(str, seeds))}, "
-        f"rim seed tilt A = {t['amplitude']:g}{done}"
+        _size_text(data, t) + f"L/R = {t['length_ratio']:g}, l0 = {t['l0']:g}, "
+        f"seeds n = {', '.join(map(str, seeds))}, rim seed tilt A = {t['amplitude']:g}{_done_text(data)}"
     )
 
 
@@ -251,7 +260,7 @@ def rigid_claims(data: dict) -> list[Claim]:
         n_f = next(t["attrs"]["n_filaments"] for t in tasks if t["attrs"]["R"] == R)
         proto = (
             f"{data['attrs']['size']}: R = {R:g} ({n_f} filaments), L/R = {', '.join(f'{v:g}' for v in x)}, "
-            f"{how}; counter-twist and random starts, kicked"
+            f"{how}; counter-twist and random starts, kicked{_done_text(data)}"
         )
         fit = x >= RIGID_FIT_MIN_LR
         for key, label in (("mean_tilt", "<theta>"), ("mean_dtheta", "<delta theta>")):
@@ -320,15 +329,13 @@ def _scan_text(data: dict, key: str, label: str) -> str:
         path = (
             f"gamma {gam['start']:g} -> {gam['stop']:g} in {gam['steps']} {gam.get('spacing', 'log')} steps"
         )
-    planned, computed = data["attrs"]["minima_planned"], data["attrs"]["minima_computed"]
-    done = "" if computed == planned else f"; {computed} of {planned} minima computed so far"
     fixed = {"length_ratio": f"L/R = {t['length_ratio']:g}, ", "r_d": ""}
     return (
-        f"{data['attrs']['size']}: R = {t['R']:g} ({t['n_filaments']} filaments), "
+        _size_text(data, t)
         + "".join(v for k, v in fixed.items() if k != key)
         + f"l0 = {t['l0']:g}, {label} = "
         + ", ".join(f"{v:g}" for v in sorted({x["attrs"][key] for x in tasks}))
-        + f"; {path}, seed n = 0, rim seed tilt A = {t['amplitude']:g}{done}"
+        + f"; {path}, seed n = 0, rim seed tilt A = {t['amplitude']:g}{_done_text(data)}"
     )
 
 
