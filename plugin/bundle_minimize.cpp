@@ -32,7 +32,6 @@ using namespace LAMMPS_NS;
 
 namespace {
 
-using PairReal = float;    // storage of the L-BFGS pairs (the direction need not be exact)
 constexpr size_t kChunk = 2048;    // vector entries per chunk of the fused passes (L1-resident)
 
 // The vector kernels of the L-BFGS iteration, each compiled for AVX-512, AVX2 and the baseline
@@ -71,19 +70,19 @@ void kernel_step(const double *__restrict x, const double *__restrict d, double 
   for (size_t q = 0; q < n; ++q) xt[q] = x[q] + alpha * d[q];
 }
 
-// the new pair s = xt - x, y = gt - g, z = pgt - pg (float32) and s.y, s.s, y.y
+// the new pair s = xt - x, y = gt - g, z = pgt - pg and s.y, s.s, y.y
 LMPBUNDLE_SIMD_CLONES
 void kernel_new_pair(const double *__restrict x, const double *__restrict xt, const double *__restrict g,
                      const double *__restrict gt, const double *__restrict pg, const double *__restrict pgt,
-                     PairReal *__restrict sn, PairReal *__restrict yn, PairReal *__restrict zn, size_t n, double out[3])
+                     double *__restrict sn, double *__restrict yn, double *__restrict zn, size_t n, double out[3])
 {
   double l0s = 0.0, l1s = 0.0, l2s = 0.0;
 #pragma omp simd reduction(+ : l0s, l1s, l2s)
   for (size_t q = 0; q < n; ++q) {
     const double sv = xt[q] - x[q], yv = gt[q] - g[q];
-    sn[q] = (PairReal) sv;
-    yn[q] = (PairReal) yv;
-    zn[q] = (PairReal) (pgt[q] - pg[q]);
+    sn[q] = sv;
+    yn[q] = yv;
+    zn[q] = pgt[q] - pg[q];
     l0s += sv * yv;
     l1s += sv * sv;
     l2s += yv * yv;
@@ -96,8 +95,8 @@ void kernel_new_pair(const double *__restrict x, const double *__restrict xt, co
 // over [q0, q1), for a stored pair (sv, yv, zv) and the new one (sn, yn, zn): adds s.gt,
 // y.pgt and (with the new pair) sn.yv, sv.yn, yn.zv, yv.zn to out[0..5]
 LMPBUNDLE_SIMD_CLONES
-void kernel_products(const PairReal *__restrict sv, const PairReal *__restrict yv, const PairReal *__restrict zv,
-                     const PairReal *__restrict sn, const PairReal *__restrict yn, const PairReal *__restrict zn,
+void kernel_products(const double *__restrict sv, const double *__restrict yv, const double *__restrict zv,
+                     const double *__restrict sn, const double *__restrict yn, const double *__restrict zn,
                      const double *__restrict gt, const double *__restrict pgt, size_t q0, size_t q1, bool pair,
                      double out[6])
 {
@@ -107,10 +106,10 @@ void kernel_products(const PairReal *__restrict sv, const PairReal *__restrict y
     for (size_t q = q0; q < q1; ++q) {
       aa += sv[q] * gt[q];
       bb += yv[q] * pgt[q];
-      c1 += (double) sn[q] * yv[q];
-      c2 += (double) sv[q] * yn[q];
-      c3 += (double) yn[q] * zv[q];
-      c4 += (double) yv[q] * zn[q];
+      c1 += sn[q] * yv[q];
+      c2 += sv[q] * yn[q];
+      c3 += yn[q] * zv[q];
+      c4 += yv[q] * zn[q];
     }
   } else {
 #pragma omp simd reduction(+ : aa, bb)
@@ -129,13 +128,13 @@ void kernel_products(const PairReal *__restrict sv, const PairReal *__restrict y
 
 // over [q0, q1): d = -(gamma pg + sum_k (cz_k z_k + cs_k s_k))
 LMPBUNDLE_SIMD_CLONES
-void kernel_direction(double *__restrict d, const double *__restrict pg, double gamma, const PairReal *const *zs,
-                      const PairReal *const *ss, const double *cz, const double *cs, int stored, size_t q0, size_t q1)
+void kernel_direction(double *__restrict d, const double *__restrict pg, double gamma, const double *const *zs,
+                      const double *const *ss, const double *cz, const double *cs, int stored, size_t q0, size_t q1)
 {
 #pragma omp simd
   for (size_t q = q0; q < q1; ++q) d[q] = gamma * pg[q];
   for (int k = 0; k < stored; ++k) {
-    const PairReal *__restrict z = zs[k], *__restrict sv = ss[k];
+    const double *__restrict z = zs[k], *__restrict sv = ss[k];
     const double c1 = cz[k], c2 = cs[k];
 #pragma omp simd
     for (size_t q = q0; q < q1; ++q) d[q] += c1 * z[q] + c2 * sv[q];
@@ -318,10 +317,13 @@ class Lbfgs : protected Pointers {
   // positions, gradient, P^-1 gradient at the current point; the trial point; the direction
   std::vector<double> x, g, pg, xt, gt, pgt, dir;
   double E = 0.0, Et = 0.0;
-  // the stored pairs (float32, a ring of memory + 1 slots): s, y and z = P^-1 y, their Gram
+  // the stored pairs (a ring of memory + 1 slots): s, y and z = P^-1 y, their Gram
   // matrices SY[i][j] = s_i.y_j and YZ[i][j] = y_i.z_j, rho_i = 1 / s_i.y_i, and at the current
   // point a_i = s_i.g, b_i = y_i.P^-1 g
-  std::vector<std::vector<PairReal>> S, Y, Z;
+  // (double: stored in float32, their rounding stalled the 7-fold minimisations some 1e-6 above
+  // the minimum, where the energy falls by 1e-11 per iteration, and stopped them there on the
+  // energy tolerance)
+  std::vector<std::vector<double>> S, Y, Z;
   std::vector<double> SY, YZ, rho, a, b;
   int stored = 0, newest = -1;
   double time_forces = 0.0, time_preconditioner = 0.0;    // wall time in evaluate() and P^-1
@@ -512,7 +514,7 @@ void Lbfgs::direction()
     beta[k] = rho[i] * yr;
   }
   // d = -(gamma P^-1 g + sum_k (-gamma alpha_k z_k + (alpha_k - beta_k) s_k)), in chunks
-  std::vector<const PairReal *> zs(stored), ss(stored);
+  std::vector<const double *> zs(stored), ss(stored);
   std::vector<double> cz(stored), cs(stored);
   for (int k = 0; k < stored; ++k) {
     zs[k] = Z[slot(k)].data();
@@ -532,7 +534,7 @@ void Lbfgs::direction()
 void Lbfgs::update_products()
 {
   const int ring = set.memory + 1, k = (newest + 1) % ring;
-  PairReal *sn = S[k].data(), *yn = Y[k].data(), *zn = Z[k].data();
+  double *sn = S[k].data(), *yn = Y[k].data(), *zn = Z[k].data();
   double loc[3], all[3];
   kernel_new_pair(x.data(), xt.data(), g.data(), gt.data(), pg.data(), pgt.data(), sn, yn, zn, n, loc);
   MPI_Allreduce(loc, all, 3, MPI_DOUBLE, MPI_SUM, world);
@@ -544,7 +546,7 @@ void Lbfgs::update_products()
   // per stored j: a_j, b_j and, for a new pair, s_k.y_j, s_j.y_k, y_k.z_j, y_j.z_k
   const int per = keep ? 6 : 2;
   std::vector<double> local((size_t) per * stored, 0.0), sums((size_t) per * stored, 0.0);
-  std::vector<const PairReal *> sj(stored), yj(stored), zj(stored);
+  std::vector<const double *> sj(stored), yj(stored), zj(stored);
   for (int j = 0; j < stored; ++j) {
     sj[j] = S[slot(j)].data();
     yj[j] = Y[slot(j)].data();
@@ -726,9 +728,9 @@ void Lbfgs::run()
     build_preconditioner(set.tilted ? tilt_weights() : std::vector<double>(blocks.nfil, 1.0), B, shift);
   }
   const int m = set.memory;
-  S.assign(m + 1, std::vector<PairReal>(n));
-  Y.assign(m + 1, std::vector<PairReal>(n));
-  Z.assign(m + 1, std::vector<PairReal>(n));
+  S.assign(m + 1, std::vector<double>(n));
+  Y.assign(m + 1, std::vector<double>(n));
+  Z.assign(m + 1, std::vector<double>(n));
   SY.assign((size_t) (m + 1) * (m + 1), 0.0);
   YZ.assign((size_t) (m + 1) * (m + 1), 0.0);
   for (auto *v : {&rho, &a, &b}) v->assign(m + 1, 0.0);
