@@ -36,10 +36,12 @@ PROFILE_GAMMAS = 5  # gamma values the tilt profile shows at most
 
 
 def write(fig: Figure, paths: list[Path]) -> list[Path]:
-    """Write ``fig`` to each path (format from the suffix; 150 dpi for raster output)."""
+    """Write ``fig`` to each path (format from the suffix; 150 dpi for raster output). A PDF
+    carries no creation date, so that a figure drawn again from the same data is the same file."""
     for p in paths:
         p.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(p, dpi=150, bbox_inches="tight")
+        meta = {"CreationDate": None} if p.suffix.lower() == ".pdf" else None
+        fig.savefig(p, dpi=150, bbox_inches="tight", metadata=meta)
     return paths
 
 

@@ -387,3 +387,18 @@ def test_stability_map_lists_only_curves_it_draws_on_shared_axes():
     assert any("5-fold" in t.get_text() and "stable at every kR" in t.get_text() for t in splay.texts)
     assert len(torsion.get_legend().get_texts()) == 2
     assert splay.get_ylim() == torsion.get_ylim()
+
+
+def test_a_figure_drawn_twice_is_the_same_file(tmp_path):
+    from matplotlib.figure import Figure
+
+    from lmpbundle.plots import save
+
+    files = []
+    for k in range(2):
+        fig = Figure()
+        fig.subplots().plot([0, 1, 2], [1, 0, 3])
+        files.append(save(fig, tmp_path / str(k), "line"))
+    for a, b in zip(*files):
+        assert a.read_bytes() == b.read_bytes(), a.suffix
+    assert b"/CreationDate" not in files[0][1].read_bytes()  # (two draws in one second would agree anyway)
