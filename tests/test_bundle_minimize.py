@@ -32,8 +32,11 @@ def test_same_minimum_as_the_python_lbfgs_on_one_and_two_ranks(tmp_path, defect,
     tight = dict(etol=1e-13, ftol=1e-9)
     ref = lammps_minimize(b, m, tmp_path / "py", Minimizer("lbfgs", **tight))
     assert ref.converged
-    for ranks in (1, 2):
-        rec = lammps_minimize(b, m, tmp_path / f"np{ranks}", Minimizer("bundle/lbfgs", **tight), ranks)
+    for ranks, memory in ((1, 16), (2, 5)):  # (the minimum does not depend on the memory)
+        mz = Minimizer("bundle/lbfgs", memory=memory, **tight)
+        rec = lammps_minimize(b, m, tmp_path / f"np{ranks}", mz, ranks)
+        logs = "".join(p.read_text() for p in (tmp_path / f"np{ranks}").glob("*log*"))
+        assert f"bundle/minimize, memory {memory}," in logs
         assert rec.converged and rec.stop_criterion in ("energy tolerance", "force tolerance")
         assert rec.E_total == pytest.approx(ref.E_total, rel=1e-9)
         assert rec.E_initial == pytest.approx(ref.E_initial, rel=1e-12)

@@ -256,6 +256,8 @@ def test_lbfgs_runs_on_one_rank_without_polish():
         ({"etol": 2.0}, "minimizer.etol"),
         ({"ftol": "small"}, "minimizer.ftol"),
         ({"maxiter": 2.5}, "minimizer.maxiter"),
+        ({"memory": 0}, "minimizer.memory"),
+        ({"memory": 101}, "minimizer.memory"),
         ({"style": "bfgs"}, "minimizer.style"),
         ({"style": "cg", "polish": "cg2"}, "minimizer.polish"),
     ],

@@ -60,6 +60,7 @@ def _minimizer_vars(minimizer: Minimizer) -> dict:
         polish=minimizer.polish,
         maxiter=int(minimizer.maxiter),
         maxeval=int(minimizer.maxeval),
+        memory=int(minimizer.memory),
     )
 
 

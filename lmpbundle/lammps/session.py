@@ -163,6 +163,7 @@ def minimize_function(
             ftol=minimizer.ftol,
             maxiter=int(minimizer.maxiter),
             maxeval=int(minimizer.maxeval),
+            memory=int(minimizer.memory),
             callback=callback,
         )
 

@@ -33,6 +33,8 @@ class Minimizer:
     ``polish``: an optional second stage (a LAMMPS style) after a deck style; ``"auto"``: hftn
     after a LAMMPS style, none after the L-BFGS styles; ``"none"`` or None: no polish.
 
+    ``memory``: the (s, y) pairs the two L-BFGS styles keep (LAMMPS's styles have none).
+
     The values are checked (and numbers made float and int) on construction; the fields keep
     the keys of ``[minimizer]``."""
 
@@ -42,6 +44,7 @@ class Minimizer:
     maxiter: int = 20000
     maxeval: int = 200000
     polish: str | None = "auto"
+    memory: int = 16
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731
@@ -66,6 +69,7 @@ class Minimizer:
         set_("ftol", number("minimizer.ftol", self.ftol, "ftol >= 0", lambda x: x >= 0))
         set_("maxiter", integer("minimizer.maxiter", self.maxiter, "integer >= 1", lambda x: x >= 1))
         set_("maxeval", integer("minimizer.maxeval", self.maxeval, "integer >= 1", lambda x: x >= 1))
+        set_("memory", integer("minimizer.memory", self.memory, "integer 1 .. 100", lambda x: 1 <= x <= 100))
 
     @property
     def in_process(self) -> bool:
