@@ -341,15 +341,20 @@ def test_every_example_config_is_valid():
     np.testing.assert_allclose(np.diff(np.log(g)), np.log(1e-5) / 50, rtol=1e-10)
 
 
-def test_rigid_sevenfold_breaks_the_symmetry_and_is_a_minimum(tmp_path):
-    """The untilted 7-fold bundle is a stationary point by symmetry; the counter-twist starts
-    and the kicks must find the tilted state below it (R = 3, L/R = 1), and no kick goes lower."""
-    text = """
+@pytest.mark.parametrize(
+    "length_ratio, below, tilt_deg",
+    [(1.0, 0.95, 10.0), pytest.param(12.0, 0.98, 5.0, marks=pytest.mark.slow)],
+)
+def test_rigid_sevenfold_breaks_the_symmetry_and_is_a_minimum(tmp_path, length_ratio, below, tilt_deg):
+    """The untilted 7-fold bundle is a stationary point by symmetry; the starts and the kicks
+    must find the tilted state below it (R = 3, L/R = 1; and L/R = 12, where the counter-twist
+    start makes neighbours cross), and no kick goes lower."""
+    text = f"""
 name = "rigid7"
 [bundle]
 defects = "7"
 R = 3.0
-length_ratio = 1.0
+length_ratio = {length_ratio}
 [protocol]
 kind = "rigid"
 pattern = "counter-twist"
@@ -367,10 +372,10 @@ etol = 1e-10
         np.broadcast_to(xy.mean(axis=1, keepdims=True), xy.shape).copy(), t["pairs"], Model(B=0.0, l0=0.2)
     )
     relaxed_straight = reference.energy(t["initial_xy"], t["pairs"], Model(B=0.0, l0=0.2))
-    assert t["E_coh"][0] < 0.95 * min(straight.E_coh, relaxed_straight.E_coh)
-    assert np.degrees(mean_tilt(xy, 0.2)) > 10.0
+    assert t["E_coh"][0] < below * min(straight.E_coh, relaxed_straight.E_coh)
+    assert np.degrees(mean_tilt(xy, 0.2)) > tilt_deg, np.degrees(mean_tilt(xy, 0.2))
     rec = json.loads((tmp_path / "run" / "tasks" / "n0" / "step_0000.json").read_text())
-    assert len(rec["checks"]["start_energies"]) == 2 and len(rec["checks"]["kicks"]) >= 2
+    assert len(rec["checks"]["start_energies"]) == 3 and len(rec["checks"]["kicks"]) >= 2
     assert min(rec["checks"]["kicks"]) >= t["E_coh"][0] - 1e-6 * t["E_coh"][0]
 
 

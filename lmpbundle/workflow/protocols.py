@@ -176,9 +176,13 @@ def minimize_rigid_checked(
 ) -> tuple[RigidResult, dict]:
     """The lowest of several rigid minimisations, checked to be a minimum, not a saddle.
 
-    Starts: ``bundle`` and ``restarts`` counter-twist patterns (:func:`counter_twist_slopes`)
+    Starts: ``bundle``, ``restarts`` counter-twist patterns (:func:`counter_twist_slopes`)
     with a random direction, mean tilt uniform in [0, 2 theta_m] and counter-twist in
-    [0, 2 dtheta] (numpy generator seeded with ``seed``: reproducible). The lowest minimum is
+    [0, 2 dtheta] (numpy generator seeded with ``seed``: reproducible), and the straight bundle
+    kicked (random slopes of rms ``kick``): in a long bundle a counter-twist start makes
+    neighbours cross (rigid lines that crossed stay crossed, at several times the straight
+    bundle's energy), the kicked straight bundle does not, and the untilted stationary point is
+    unstable, so the straight start finds the tilted state there. The lowest minimum is
     then kicked (random slopes of rms ``kick``) and minimised again, up to ``checks`` times: if
     that lands lower (by more than ``rtol`` relative: a distinct state, not the scatter of
     imperfectly converged minimisations), the kicks start again; the lowest state found is kept.
@@ -191,6 +195,8 @@ def minimize_rigid_checked(
             a0, R, rng.uniform(0, 2 * theta_m), rng.uniform(0, 2 * dtheta), rng.uniform(0, 2 * np.pi)
         )
         starts.append(bundle.with_xy(lines_to_xy(a0, slopes, bundle)))
+    sites, _ = fit_lines(bundle)
+    starts.append(bundle.with_xy(lines_to_xy(sites, kick * rng.standard_normal(sites.shape), bundle)))
     results = [minimize_rigid(b, energy_gradient, minimizer) for b in starts]
     best = min(results, key=lambda r: r.E_coh)
     energies = [r.E_coh for r in results]
