@@ -154,8 +154,28 @@ def _comparable(resolved: dict) -> dict:
     d = json.loads(json.dumps(resolved))
     d["resources"].pop("parallel_runs", None)
     d.pop("cluster", None)
+    # runs made before these keys existed: the values they ran with
     for key, default in (("pattern", "twist"), ("counter_amplitude", 0.0), ("restarts", 0)):
-        d["protocol"].setdefault(key, default)  # runs made before these keys existed
+        d["protocol"].setdefault(key, default)
+    d["minimizer"].setdefault("memory", 8)
+    return d
+
+
+def _differences(old: dict, new: dict, prefix: str = "") -> list[str]:
+    """The dotted keys whose values differ between two resolved configurations."""
+    out = []
+    for k in sorted(set(old) | set(new)):
+        a, b = old.get(k), new.get(k)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _differences(a, b, f"{prefix}{k}.")
+        elif a != b:
+            out.append(f"{prefix}{k}")
+    return out
+
+
+def _at(d: dict, dotted: str):
+    for k in dotted.split("."):
+        d = d.get(k) if isinstance(d, dict) else None
     return d
 
 
@@ -183,10 +203,15 @@ def check_existing(root: Path, config: RunConfig) -> bool:
     resolved = root / "config.resolved.json"
     if not resolved.exists():
         return False
-    old = json.loads(resolved.read_text())
-    if _comparable(old) != _comparable(config.resolved()):
+    old, new = _comparable(json.loads(resolved.read_text())), _comparable(config.resolved())
+    if old != new:
+        keys = _differences(old, new)
+        shown = (
+            ", ".join(f"{k} ({_at(old, k)!r} in the run, {_at(new, k)!r} here)" for k in keys if k != "tasks")
+            or "tasks"
+        )
         raise InputError(
-            f"run directory {root} holds a run of a different configuration; "
+            f"run directory {root} holds a run of a different configuration: {shown}; "
             "allowed: the same configuration (to resume), --force to start over, or another name"
         )
     return True
