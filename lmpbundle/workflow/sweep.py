@@ -174,9 +174,11 @@ def _differences(old: dict, new: dict, prefix: str = "") -> list[str]:
 
 
 def _at(d: dict, dotted: str):
+    """The value at a dotted key of a nested dict (None where it is absent)."""
+    v: object = d
     for k in dotted.split("."):
-        d = d.get(k) if isinstance(d, dict) else None
-    return d
+        v = v.get(k) if isinstance(v, dict) else None
+    return v
 
 
 def _refuse_foreign(root: Path) -> None:
