@@ -59,15 +59,19 @@ def fivefold_analysis(data: dict) -> dict:
 def rigid_scan(data: dict) -> dict:
     """``{R: (L/R values, {observable: values})}`` of a rigid run: the last minimum of each task,
     extrapolated to l0 -> 0 (:func:`lmpbundle.workflow.protocols.richardson`, from the two smallest l0)
-    where the run scanned l0, else at its one l0. Angles in radians."""
+    where the run scanned l0, else at its one l0; in an unfinished scan of l0 an (R, L/R) with one
+    l0 done so far is left out (its value is not comparable). Angles in radians."""
     from ..workflow.protocols import richardson
 
     groups: dict = {}
     for t in data["tasks"].values():
         a = t["attrs"]
         groups.setdefault((a["R"], a["length_ratio"]), []).append(t)
+    scanned = len({t["attrs"]["l0"] for t in data["tasks"].values()}) > 1
     out: dict = {}
     for (R, lr), ts in sorted(groups.items()):
+        if scanned and len(ts) < 2:
+            continue
         l0 = np.array([t["attrs"]["l0"] for t in ts])
         vals = {}
         for key in ("mean_tilt", "mean_dtheta"):
