@@ -842,7 +842,7 @@ void BundleMinimize::command(int narg, char **arg)
   s.ftol = utils::numeric(FLERR, arg[1], false, lmp);
   s.maxiter = utils::bnumeric(FLERR, arg[2], false, lmp);
   s.maxeval = utils::bnumeric(FLERR, arg[3], false, lmp);
-  s.memory = 16;
+  s.memory = 8;
   s.precondition = true;
   s.tilted = true;
   s.shift = 0.0;

@@ -114,16 +114,15 @@ def test_tiny_sweep_end_to_end(tmp_path, style):
             "steps = 2", "steps = 3"
         )
         execute(_config(tmp_path, other, "other.toml"), out, quiet=True)
-    # a run written before minimizer.memory existed ran with 8 pairs: it resumes with memory = 8,
-    # and the default (16) is refused by name
+    # a run written before minimizer.memory existed ran with 8 pairs, the default: it resumes,
+    # and memory = 16 is refused by name
     resolved = json.loads((out / "config.resolved.json").read_text())
     del resolved["minimizer"]["memory"]
     (out / "config.resolved.json").write_text(json.dumps(resolved))
+    assert execute(cfg, out, quiet=True).computed_steps == 0
+    more_text = TINY.replace("[minimizer]", f'[minimizer]\nstyle = "{style}"\nmemory = 16')
     with pytest.raises(InputError, match=r"minimizer.memory \(8 in the run, 16 here\)"):
-        execute(cfg, out, quiet=True)
-    legacy_text = TINY.replace("[minimizer]", f'[minimizer]\nstyle = "{style}"\nmemory = 8')
-    legacy = _config(tmp_path, legacy_text, "legacy.toml")
-    assert execute(legacy, out, quiet=True).computed_steps == 0
+        execute(_config(tmp_path, more_text, "memory16.toml"), out, quiet=True)
 
 
 def test_lbfgs_minima_are_at_or_below_the_decks_cg(tmp_path):

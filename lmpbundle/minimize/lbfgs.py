@@ -79,7 +79,7 @@ def minimize(
     ftol: float,
     maxiter: int,
     maxeval: int,
-    memory: int = 16,
+    memory: int = 8,
     callback: Callable | None = None,
 ) -> LbfgsResult:
     """Minimise ``fun(x) -> (E, grad)`` from ``x0`` (flat); ``precondition(g)`` applies P^-1

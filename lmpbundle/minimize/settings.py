@@ -44,7 +44,7 @@ class Minimizer:
     maxiter: int = 20000
     maxeval: int = 200000
     polish: str | None = "auto"
-    memory: int = 16
+    memory: int = 8
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731
