@@ -145,6 +145,11 @@ void kernel_direction(double *__restrict d, const double *__restrict pg, double 
 constexpr double kEpsEnergy = 1e-8;    // LAMMPS's EPS_ENERGY in the energy tolerance
 constexpr double kC1 = 1e-4, kC2 = 0.9;    // strong Wolfe conditions
 constexpr int kWolfeSteps = 20, kZoomSteps = 10, kHalvings = 30;
+// the tilted preconditioner is checked every kRefreshEvery iterations and rebuilt when its slope
+// stiffness has changed by more than kRefreshChange (relative): REBUILD_EVERY and
+// REBUILD_CHANGE of lmpbundle/minimize/precondition.py
+constexpr int kRefreshEvery = 25;
+constexpr double kRefreshChange = 0.25;
 
 /* ---------------------------------------------------------------------- */
 // Layer blocks and the atoms of this rank: which block entry each local atom is, on which rank.
@@ -328,8 +333,12 @@ class Lbfgs : protected Pointers {
   int stored = 0, newest = -1;
   double time_forces = 0.0, time_preconditioner = 0.0;    // wall time in evaluate() and P^-1
 
-  std::vector<double> tilt_weights();
+  double omega = 0.0;    // the slope stiffness of the tilted preconditioner
+  std::vector<double> next_layer();
+  std::vector<double> tilt_weights();    // and omega
   void build_preconditioner(const std::vector<double> &weight, double B, double shift);
+  void refresh_preconditioner(double B, double shift);
+  int refreshes = 0;
 
   void setup_blocks();
   void setup_system();
@@ -663,23 +672,60 @@ bool Lbfgs::backtrack(double dphi0, double &alpha)
   return false;
 }
 
-// C_f = (1 + t_f^2)^(-3/2) per filament, t_f the rms slope of its segments at x (the bending
-// stiffness of a segment tilted by t_f, relative to a straight one)
+// The first layer of the next non-empty rank's block (x, y per filament; empty on the last):
+// with it each rank has every segment that starts on one of its layers
+std::vector<double> Lbfgs::next_layer()
+{
+  const int nf = blocks.nfil, nl = blocks.count(), np = blocks.nprocs;
+  std::vector<double> mine(2 * nf, 0.0), all((size_t) 2 * nf * np, 0.0);
+  for (int f = 0; f < nf && nl > 0; ++f) {
+    mine[2 * f] = x[(size_t) f * 2 * nl];
+    mine[2 * f + 1] = x[(size_t) f * 2 * nl + 1];
+  }
+  MPI_Allgather(mine.data(), 2 * nf, MPI_DOUBLE, all.data(), 2 * nf, MPI_DOUBLE, world);
+  for (int r = blocks.me + 1; r < np; ++r)
+    if (blocks.count(r) > 0) return std::vector<double>(all.begin() + 2 * nf * r, all.begin() + 2 * nf * (r + 1));
+  return {};
+}
+
+// The tilted preconditioner's per-filament weights at x, and its slope stiffness (the same
+// quantities as lmpbundle/minimize/precondition.py, on any number of ranks):
+// C_f = (1 + t_f^2)^(-3/2), t_f the rms slope of filament f's segments (the bending stiffness of
+// a segment tilted by t_f, relative to a straight one), and omega = the mean over filaments of
+// (eps / 4) sum over f's neighbours j of <(Delta . t)^2> / l0^2, <> over f's segments,
+// Delta = x_f - x_j at the segment's lower layer, t its slope
 std::vector<double> Lbfgs::tilt_weights()
 {
-  const int nl = blocks.count();
+  const int nf = blocks.nfil, nl = blocks.count();
   const double l0 = fix->spacing();
-  std::vector<double> loc(2 * blocks.nfil, 0.0), all(2 * blocks.nfil, 0.0), weight(blocks.nfil, 1.0);
-  for (int f = 0; f < blocks.nfil; ++f)
-    for (int l = 0; l + 1 < nl; ++l) {
+  const std::vector<double> next = next_layer();
+  const std::vector<int> &start = fix->neighbour_start(), &list = fix->neighbour_list();
+  // per filament: sum of t^2, sum of (Delta . t)^2 over its neighbours, segments
+  std::vector<double> loc(3 * nf, 0.0), all(3 * nf, 0.0), weight(nf, 1.0);
+  const int segments = next.empty() ? nl - 1 : nl;
+  for (int f = 0; f < nf; ++f)
+    for (int l = 0; l < segments; ++l) {
       const double *p = &x[(size_t) f * 2 * nl + 2 * l];
-      const double dx = p[2] - p[0], dy = p[3] - p[1];
-      loc[2 * f] += (dx * dx + dy * dy) / (l0 * l0);
-      loc[2 * f + 1] += 1.0;
+      const double *q = l + 1 < nl ? p + 2 : &next[2 * f];
+      const double tx = (q[0] - p[0]) / l0, ty = (q[1] - p[1]) / l0;
+      double a = 0.0;
+      for (int k = start[f]; k < start[f + 1]; ++k) {
+        const double *o = &x[(size_t) list[k] * 2 * nl + 2 * l];
+        const double proj = (p[0] - o[0]) * tx + (p[1] - o[1]) * ty;
+        a += proj * proj;
+      }
+      loc[3 * f] += tx * tx + ty * ty;
+      loc[3 * f + 1] += a;
+      loc[3 * f + 2] += 1.0;
     }
-  MPI_Allreduce(loc.data(), all.data(), 2 * blocks.nfil, MPI_DOUBLE, MPI_SUM, world);
-  for (int f = 0; f < blocks.nfil; ++f)
-    if (all[2 * f + 1] > 0.0) weight[f] = std::pow(1.0 + all[2 * f] / all[2 * f + 1], -1.5);
+  MPI_Allreduce(loc.data(), all.data(), 3 * nf, MPI_DOUBLE, MPI_SUM, world);
+  double w = 0.0;
+  for (int f = 0; f < nf; ++f)
+    if (all[3 * f + 2] > 0.0) {
+      weight[f] = std::pow(1.0 + all[3 * f] / all[3 * f + 2], -1.5);
+      w += all[3 * f + 1] / all[3 * f + 2];
+    }
+  omega = nf > 0 ? 0.25 * fix->cohesion() * w / nf / (l0 * l0) : 0.0;
   return weight;
 }
 
@@ -691,7 +737,38 @@ void Lbfgs::build_preconditioner(const std::vector<double> &weight, double B, do
   } catch (std::exception &e) {
     error->all(FLERR, "bundle/minimize: {}", e.what());
   }
-  pre->set_bending(B, fix->spacing());
+  pre->set_bending(B, fix->spacing(), omega);
+}
+
+// The tilted preconditioner at the current point if its slope stiffness has moved by more than
+// kRefreshChange since it was built (a minimisation from a weakly twisted seed that twists up).
+// The stored pairs stay; what depends on P is taken anew: z_j = P^-1 y_j, the Gram matrix
+// y_i.z_j, P^-1 g and b_j = y_j.P^-1 g (clearing the pairs instead made the next step a
+// steepest-descent one, short enough near the minimum to stop the run on the energy tolerance)
+void Lbfgs::refresh_preconditioner(double B, double shift)
+{
+  const double built = omega;
+  const std::vector<double> weight = tilt_weights();
+  if (std::fabs(omega - built) <= kRefreshChange * std::max(built, shift)) {
+    omega = built;
+    return;
+  }
+  build_preconditioner(weight, B, shift);
+  ++refreshes;
+  precondition(g, pg);
+  const int ring = set.memory + 1;
+  for (int k = 0; k < stored; ++k) precondition(Y[slot(k)], Z[slot(k)]);
+  std::vector<double> local((size_t) stored * (stored + 1), 0.0), sums(local.size(), 0.0);
+  for (int i = 0; i < stored; ++i) {
+    for (int j = 0; j < stored; ++j)
+      local[(size_t) i * (stored + 1) + j] = kernel_dot(Y[slot(i)].data(), Z[slot(j)].data(), n);
+    local[(size_t) i * (stored + 1) + stored] = kernel_dot(Y[slot(i)].data(), pg.data(), n);
+  }
+  if (stored) MPI_Allreduce(local.data(), sums.data(), (int) local.size(), MPI_DOUBLE, MPI_SUM, world);
+  for (int i = 0; i < stored; ++i) {
+    for (int j = 0; j < stored; ++j) YZ[slot(i) * ring + slot(j)] = sums[(size_t) i * (stored + 1) + j];
+    b[slot(i)] = sums[(size_t) i * (stored + 1) + stored];
+  }
 }
 
 void Lbfgs::run()
@@ -706,7 +783,7 @@ void Lbfgs::run()
     error->all(FLERR, "bundle/minimize: atom IDs do not follow the lmpbundle layout (ID = (filament - 1) N_v + "
                "layer + 1 for N_f = {} filaments of N_v = {} layers)", blocks.nfil, blocks.nlayer);
   for (auto *v : {&x, &g, &pg, &xt, &gt, &pgt, &dir}) v->assign(n, 0.0);
-  double B = 0.0;
+  double B = 0.0, shift = 0.0;
   const double eps = fix->cohesion(), l0 = fix->spacing();
   if (set.precondition) {
     int dim = 0;
@@ -721,12 +798,13 @@ void Lbfgs::run()
       error->all(FLERR, "bundle/minimize precondition: {} angle types (allowed: 1)", atom->nangletypes);
     // bundle/bend: K = B; cosine: K = B / l0 (lmpbundle's two bending variants)
     B = utils::strmatch(force->angle_style, "^bundle/bend") ? k[1] : k[1] * l0;
-    const double shift = set.shift > 0.0 ? set.shift : (eps > 0.0 ? 0.01 * eps : 0.01 * B / (l0 * l0 * l0));
+    shift = set.shift > 0.0 ? set.shift : (eps > 0.0 ? 0.01 * eps : 0.01 * B / (l0 * l0 * l0));
     if (!(shift > 0.0))
       error->all(FLERR, "bundle/minimize: preconditioner shift = {} (allowed: > 0; set shift, or eps > 0)", shift);
     map->positions(x.data());
     build_preconditioner(set.tilted ? tilt_weights() : std::vector<double>(blocks.nfil, 1.0), B, shift);
   }
+  const double omega_start = omega;
   const int m = set.memory;
   S.assign(m + 1, std::vector<double>(n));
   Y.assign(m + 1, std::vector<double>(n));
@@ -786,6 +864,7 @@ void Lbfgs::run()
     atoms_at_x = true;
     ++it;
     ++update->ntimestep;
+    if (pre && set.tilted && it % kRefreshEvery == 0) refresh_preconditioner(B, shift);
     norms(g, fn);
     if (every > 0 && it % every == 0) {
       utils::logmesg(lmp, "  bundle/minimize: iteration {} E {:.17g} fnorm {:.6g} evaluations {} time {:.6f}\n", it, E,
@@ -806,6 +885,10 @@ void Lbfgs::run()
   }
   norms(g, fn);
   update->eflag_global = update->ntimestep;    // the energies tallied last are those of the minimum
+  const std::string preconditioner = !pre        ? std::string("none")
+                                     : set.tilted ? fmt::format("tilted, slope stiffness {:.8g}, rebuilt {} times, last {:.8g}",
+                                                                omega_start, refreshes, omega)
+                                                  : std::string("straight");
   if (comm->me == 0)
     utils::logmesg(lmp,
                    "Minimization stats:\n"
@@ -820,7 +903,7 @@ void Lbfgs::run()
                    "  Time in force evaluations, preconditioner, the rest (s) = {:.6g} {:.6g} {:.6g}\n\n"
                    "  Neighbor list builds = {}\n\n"
                    "Loop time of {:.6g} on {} procs for {} steps with {} atoms\n\n",
-                   stop, E0, Eprev, E, set.memory, !pre ? "none" : set.tilted ? "tilted" : "straight", it, neval,
+                   stop, E0, Eprev, E, set.memory, preconditioner, it, neval,
                    fnorm0, fn[0], fmax0,
                    fn[1], alpha, time_forces, time_preconditioner,
                    platform::walltime() - t0 - time_forces - time_preconditioner, neighbor->ncalls,

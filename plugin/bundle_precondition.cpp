@@ -81,21 +81,29 @@ StraightBundlePreconditioner::StraightBundlePreconditioner(MPI_Comm world_, cons
   recvbuf.assign(std::max<size_t>(blocks.size(), (size_t) displ), 0.0f);
 }
 
-void StraightBundlePreconditioner::set_bending(double B, double l0)
+void StraightBundlePreconditioner::set_bending(double B, double l0, double omega)
 {
   const int nv = blocks.nlayer, m0 = mode_start[blocks.me], nm = mode_start[blocks.me + 1] - m0;
   const double b = B / (l0 * l0 * l0);
+  // the along-filament operator b D^T D + omega D1^T D1: diagonal, first and second superdiagonal
+  // (D1^T D1: 1, 2, ..., 2, 1 on the diagonal, -1 beside it)
+  std::vector<double> s0(nv), s1(nv), s2(nv);
+  for (int i = 0; i < nv; ++i) {
+    s0[i] = b * M0[i] + omega * (i == 0 || i == nv - 1 ? 1.0 : 2.0);
+    s1[i] = b * M1[i] - (i + 1 < nv ? omega : 0.0);
+    s2[i] = b * M2[i];
+  }
   d.assign((size_t) nm * nv, 0.0);
   l1.assign((size_t) nm * nv, 0.0);
   l2.assign((size_t) nm * nv, 0.0);
-  // banded Cholesky A_m = L L^T of A_m = mu_m I + b D^T D
+  // banded Cholesky A_m = L L^T of A_m = mu_m I + b D^T D + omega D1^T D1
   for (int q = 0; q < nm; ++q) {
     const double c = mu[m0 + q];
     double *dq = &d[(size_t) q * nv], *a1 = &l1[(size_t) q * nv], *a2 = &l2[(size_t) q * nv];
     for (int i = 0; i < nv; ++i) {
-      a2[i] = i >= 2 ? b * M2[i - 2] * dq[i - 2] : 0.0;
-      a1[i] = i >= 1 ? (b * M1[i - 1] - a2[i] * (i >= 2 ? a1[i - 1] : 0.0)) * dq[i - 1] : 0.0;
-      const double diag = c + b * M0[i] - a1[i] * a1[i] - a2[i] * a2[i];
+      a2[i] = i >= 2 ? s2[i - 2] * dq[i - 2] : 0.0;
+      a1[i] = i >= 1 ? (s1[i - 1] - a2[i] * (i >= 2 ? a1[i - 1] : 0.0)) * dq[i - 1] : 0.0;
+      const double diag = c + s0[i] - a1[i] * a1[i] - a2[i] * a2[i];
       dq[i] = 1.0 / std::sqrt(diag);
     }
   }

@@ -8,11 +8,13 @@
    G the graph Laplacian of the neighbour pairs (N_f x N_f), D the second difference along a
    filament ((N_v - 2) x N_v), C = I for the straight bundle. A filament tilted by a slope t
    bends more softly: its segments are longer, l = l0 (1 + t^2)^(1/2), and "tilted" takes
-   C = diag((1 + t_f^2)^(-3/2)), t_f the rms slope of filament f at the start. With
-   C^(1/2) P C^(1/2)-congruence, P = (C^(1/2) (x) I) (H (x) I + (B / l0^3) I (x) D^T D) (C^(1/2) (x) I),
+   C = diag((1 + t_f^2)^(-3/2)), t_f the rms slope of filament f at the start, and adds the
+   slope stiffness omega C (x) D1^T D1 of a tilted state (D1 the first difference; omega from
+   the start, lmpbundle/minimize/precondition.py states it). With
+   C^(1/2) P C^(1/2)-congruence, P = (C^(1/2) (x) I) (H (x) I + (B / l0^3) I (x) D^T D + omega I (x) D1^T D1) (C^(1/2) (x) I),
    H = (eps/2) C^(-1/2) G C^(-1/2) + shift C^(-1) = U diag(mu) U^T, so that
    P^-1 g = (C^(-1/2) (x) I) U A_m^-1 U^T (C^(-1/2) (x) I) g with the pentadiagonal
-   A_m = mu_m I + (B / l0^3) D^T D: two matrix products (float32 BLAS, ranks split the layers)
+   A_m = mu_m I + (B / l0^3) D^T D + omega D1^T D1: two matrix products (float32 BLAS, ranks split the layers)
    around N_f banded Cholesky solves along the filaments (ranks split the modes; an all-to-all
    turns one split into the other).
 
@@ -44,8 +46,9 @@ class StraightBundlePreconditioner {
   StraightBundlePreconditioner(MPI_Comm world, const LayerBlocks &blocks, const std::vector<int> &nbr_start,
                                const std::vector<int> &nbr_list, const std::vector<double> &weight, double eps,
                                double shift);
-  // the bending stiffness (a new B along a sweep): factorises the banded systems
-  void set_bending(double B, double l0);
+  // the stiffnesses along the filaments, bending B and slope omega (docs/minimizers.md):
+  // factorises the banded systems
+  void set_bending(double B, double l0, double omega);
   // out = P^-1 g for vectors of this rank's layer block
   void apply(const double *g, double *out);
 

@@ -12,6 +12,7 @@ from lmpbundle.geometry.bundle import apply_seed, extrude
 from lmpbundle.geometry.crosssection import disclination
 from lmpbundle.lammps.datafiles import read_bundle
 from lmpbundle.lammps.session import LammpsSession
+from lmpbundle.minimize.precondition import slope_stiffness
 from lmpbundle.minimize.settings import Minimizer
 from lmpbundle.workflow.backends import minimize as lammps_minimize
 from lmpbundle.workflow.config import load_config
@@ -19,16 +20,18 @@ from lmpbundle.workflow.storage import read_results
 from lmpbundle.workflow.sweep import execute
 
 
-def _seeded(defect="5", R=3.0, length_ratio=4.0, n=1, gamma=300.0):
-    b = apply_seed(extrude(disclination(R, defect), R, length_ratio, 0.2), R, n)
+def _seeded(defect="5", R=3.0, length_ratio=4.0, n=1, gamma=300.0, A=1.0):
+    b = apply_seed(extrude(disclination(R, defect), R, length_ratio, 0.2), R, n, A)
     return b, Model(B=bending_from_gamma(gamma, 1.0, R, 0.2), eps=1.0, l0=0.2, bending="paper")
 
 
-@pytest.mark.parametrize("defect, R, n", [("5", 3.0, 1), ("7", 3.0, 1)])
-def test_same_minimum_as_the_python_lbfgs_on_one_and_two_ranks(tmp_path, defect, R, n):
-    # bundles whose minimum is one point (elsewhere E_coh's kinks hold local minima 1e-6 apart,
-    # and which one a path reaches depends on the last bits of its force sums)
-    b, m = _seeded(defect, R, n=n)
+@pytest.mark.parametrize("gamma, A", [(300.0, 0.3)])
+def test_same_minimum_as_the_python_lbfgs_on_one_and_two_ranks(tmp_path, gamma, A):
+    # 5-fold bundles whose minimum is one point from this seed (elsewhere E_coh's kinks and the
+    # twisted branches hold local minima 1e-8 to 1e-4 apart, and which one a path reaches
+    # depends on the last bits of its force sums: at R = 3, 5-fold gamma = 1,000 or 7-fold
+    # gamma = 30 .. 300 already; the 7-fold default runs on two ranks in the sweep test below)
+    b, m = _seeded("5", 3.0, n=1, gamma=gamma, A=A)
     tight = dict(etol=1e-13, ftol=1e-9)
     ref = lammps_minimize(b, m, tmp_path / "py", Minimizer("lbfgs", **tight))
     assert ref.converged
@@ -37,6 +40,9 @@ def test_same_minimum_as_the_python_lbfgs_on_one_and_two_ranks(tmp_path, defect,
         rec = lammps_minimize(b, m, tmp_path / f"np{ranks}", mz, ranks)
         logs = "".join(p.read_text() for p in (tmp_path / f"np{ranks}").glob("*log*"))
         assert f"bundle/minimize, memory {memory}," in logs
+        # the tilted preconditioner's slope stiffness at the start, on any number of ranks
+        omega = float(re.search(r"precondition tilted, slope stiffness (\S+),", logs).group(1))
+        assert omega == pytest.approx(slope_stiffness(b.xy, b.pairs, m.l0, m.eps), rel=1e-7)
         assert rec.converged and rec.stop_criterion in ("energy tolerance", "force tolerance")
         assert rec.E_total == pytest.approx(ref.E_total, rel=1e-9)
         assert rec.E_initial == pytest.approx(ref.E_initial, rel=1e-12)
@@ -45,6 +51,23 @@ def test_same_minimum_as_the_python_lbfgs_on_one_and_two_ranks(tmp_path, defect,
         e = reference.energy(xy, b.pairs, m)
         assert e.E_total == pytest.approx(rec.E_total, rel=1e-12)
         assert np.linalg.norm(e.gradient) == pytest.approx(rec.fnorm, rel=1e-6, abs=1e-12)
+
+
+def test_the_tilted_preconditioner_follows_a_bundle_that_twists_up(tmp_path):
+    # from a weakly twisted seed at a large gamma the bundle twists up: its slope stiffness grows
+    # past the 25 % at which bundle/minimize rebuilds P; the minimum is still the Python L-BFGS's
+    b, m = _seeded("5", 3.0, n=0, gamma=300.0, A=0.05)
+    tight = dict(etol=1e-13, ftol=1e-9)
+    ref = lammps_minimize(b, m, tmp_path / "py", Minimizer("lbfgs", **tight))
+    rec = lammps_minimize(b, m, tmp_path / "plugin", Minimizer("bundle/lbfgs", **tight))
+    log = "".join(p.read_text() for p in (tmp_path / "plugin").glob("*log*"))
+    start, rebuilt, last = re.search(
+        r"slope stiffness (\S+), rebuilt (\d+) times, last (\S+)\)", log
+    ).groups()
+    assert float(start) == pytest.approx(slope_stiffness(b.xy, b.pairs, m.l0, m.eps), rel=1e-7)
+    assert int(rebuilt) >= 1 and float(last) > 2 * float(start)
+    assert ref.converged and rec.converged
+    assert rec.E_total == pytest.approx(ref.E_total, rel=1e-8)  # the minima of paths here spread 7e-9
 
 
 def _minimize_in_session(session, tmp_path, args):

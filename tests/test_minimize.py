@@ -1,4 +1,5 @@
-"""The preconditioner is the straight bundle's Hessian; the preconditioned L-BFGS finds minima."""
+"""The preconditioner is the straight bundle's Hessian with the slope stiffness of a tilted one; the
+preconditioned L-BFGS finds minima."""
 
 import numpy as np
 import pytest
@@ -7,9 +8,14 @@ from scipy import sparse
 from lmpbundle.energy import reference
 from lmpbundle.energy.model import Model
 from lmpbundle.geometry.bundle import apply_seed, extrude
-from lmpbundle.geometry.crosssection import disclination
+from lmpbundle.geometry.crosssection import disclination, hexagonal_disk
 from lmpbundle.minimize import lbfgs
-from lmpbundle.minimize.precondition import BundlePreconditioner, pair_laplacian, second_difference
+from lmpbundle.minimize.precondition import (
+    BundlePreconditioner,
+    first_difference,
+    pair_laplacian,
+    second_difference,
+)
 
 
 def seeded(defect="5", R=3.0, length_ratio=2.0, gamma=300.0, l0=0.2):
@@ -18,10 +24,11 @@ def seeded(defect="5", R=3.0, length_ratio=2.0, gamma=300.0, l0=0.2):
     return b, Model.from_gamma(gamma, R, l0=l0)
 
 
-def assembled(b, m, shift):
+def assembled(b, m, shift, omega=0.0):
     """P of lmpbundle.minimize.precondition as one sparse matrix on the flat (N_f, N_v, 2) layout."""
-    D = second_difference(b.n_layers)
-    P = (m.B / m.l0**3) * sparse.kron(sparse.identity(b.n_filaments), D.T @ D) + 0.5 * m.eps * sparse.kron(
+    D, D1 = second_difference(b.n_layers), first_difference(b.n_layers)
+    along = (m.B / m.l0**3) * (D.T @ D) + omega * (D1.T @ D1)
+    P = sparse.kron(sparse.identity(b.n_filaments), along) + 0.5 * m.eps * sparse.kron(
         sparse.csr_matrix(pair_laplacian(b.pairs, b.n_filaments)), sparse.identity(b.n_layers)
     )
     return sparse.kron(P, sparse.identity(2)) + shift * sparse.identity(2 * b.n_filaments * b.n_layers)
@@ -31,14 +38,55 @@ def assembled(b, m, shift):
 def test_preconditioner_inverts_the_assembled_matrix():
     b, m = seeded(defect="7", R=3.0, length_ratio=2.0, gamma=300.0)
     pre = BundlePreconditioner.for_bundle(b, m, shift=0.05)
+    assert pre.omega > 0  # the seed is twisted
     v = np.random.default_rng(1).standard_normal(b.xy.size)
-    Pv = assembled(b, m, 0.05) @ v
+    Pv = assembled(b, m, 0.05, pre.omega) @ v
     np.testing.assert_allclose(pre.apply(Pv), v, atol=2e-4 * np.abs(v).max())  # float32 transforms
-    # a new B along a sweep: the same eigenvectors, the new stiffness
+    # a new B along a sweep, the slope term of the same state
     m2 = Model(B=3 * m.B, eps=m.eps, l0=m.l0)
     np.testing.assert_allclose(
-        pre.for_model(m2, shift=0.05).apply(assembled(b, m2, 0.05) @ v), v, atol=2e-4 * np.abs(v).max()
+        pre.for_model(m2, shift=0.05).apply(assembled(b, m2, 0.05, pre.omega) @ v),
+        v,
+        atol=2e-4 * np.abs(v).max(),
     )
+    # and of another state: the straight bundle has none
+    straight = pre.for_model(m2, shift=0.05, xy=extrude(disclination(3.0, "7"), 3.0, 2.0, 0.2).xy)
+    assert straight.omega == 0.0
+    np.testing.assert_allclose(straight.apply(assembled(b, m2, 0.05) @ v), v, atol=2e-4 * np.abs(v).max())
+
+
+@pytest.mark.fast
+@pytest.mark.parametrize("tilt", [0.0, 0.2, 0.4])
+def test_slope_term_is_the_hessian_of_a_tilted_bundle_along_its_length(tilt):
+    # a hexagonal bundle sheared to the uniform slope (tilt, 0); long-wavelength displacements of
+    # every filament alike, sin(k z) e: the cohesion's curvature along them (central differences
+    # of the numpy reference gradient, averaged over the directions e = x, y) against P's (bending
+    # plus omega D1^T D1); the straight bundle's P misses it by orders of magnitude
+    b = extrude(hexagonal_disk(3.0), 3.0, 2.0, 0.2)
+    z = np.arange(b.n_layers) * b.l0
+    xy = b.xy.copy()
+    xy[..., 0] += tilt * z
+    m = Model(B=1e-4, eps=1.0, l0=b.l0)
+    pre = BundlePreconditioner.for_bundle(b.with_xy(xy), m)
+    D, D1 = second_difference(b.n_layers).toarray(), first_difference(b.n_layers).toarray()
+    for k in (1, 3):
+        true = bend = slope = 0.0
+        for e in ((1.0, 0.0), (0.0, 1.0)):
+            v = np.sin(np.pi * k * z / z[-1])[None, :, None] * np.array(e) * np.ones_like(xy)
+            h = 1e-5
+            Hv = (
+                reference.energy(xy + h * v, b.pairs, m).gradient
+                - reference.energy(xy - h * v, b.pairs, m).gradient
+            ) / (2 * h)
+            true += np.sum(v * Hv)
+            u = v.transpose(0, 2, 1)
+            bend += m.B / m.l0**3 * np.sum((u @ D.T) ** 2)
+            slope += pre.omega * np.sum((u @ D1.T) ** 2)
+        if tilt == 0.0:
+            assert pre.omega == 0.0 and true == pytest.approx(bend, rel=1e-5)  # bending alone
+        else:
+            assert 0.7 < true / (bend + slope) < 1.5
+            assert true / bend > 100  # the straight bundle's P: orders of magnitude too soft
 
 
 @pytest.mark.fast

@@ -31,7 +31,7 @@ from threadpoolctl import threadpool_limits
 from ..energy.model import Model
 from ..geometry.bundle import Bundle
 from ..minimize import lbfgs
-from ..minimize.precondition import BundlePreconditioner
+from ..minimize.precondition import REBUILD_EVERY, BundlePreconditioner
 from ..minimize.record import RESULT_EXPRESSIONS, StepFiles, StepRecord, result_print, step_header
 from ..minimize.settings import Minimizer
 from .datafiles import read_bundle, topology_path, write_bundle
@@ -153,7 +153,17 @@ def minimize_function(
     fun, start: np.ndarray, minimizer: Minimizer, preconditioner: BundlePreconditioner, callback=None
 ) -> lbfgs.LbfgsResult:
     """Preconditioned L-BFGS on any ``fun(flat xy) -> (E, grad)`` (a session's or the numpy
-    reference's) with ``minimizer``'s tolerances and caps, BLAS on one thread."""
+    reference's) with ``minimizer``'s tolerances and caps, BLAS on one thread; P rebuilt with
+    the slope stiffness of the current state when it has moved (``BundlePreconditioner.rebuilt``)."""
+    current = [preconditioner]
+
+    def rebuild(x):
+        new = current[0].rebuilt(x.reshape(current[0].shape[:2] + (2,)))
+        if new is None:
+            return None
+        current[0] = new
+        return new.apply
+
     with threadpool_limits(1, user_api="blas"):
         return lbfgs.minimize(
             fun,
@@ -165,6 +175,8 @@ def minimize_function(
             maxeval=int(minimizer.maxeval),
             memory=int(minimizer.memory),
             callback=callback,
+            rebuild=rebuild,
+            rebuild_every=REBUILD_EVERY,
         )
 
 
@@ -268,7 +280,7 @@ def run_sweep_job(job_file: Path) -> None:
                 session,
                 xy,
                 minimizer,
-                base.for_model(model),
+                base.for_model(model, xy=xy),  # the slope term of this step's start
                 files.log,  # 2.-5.
                 files.dump,
                 files.data,

@@ -81,9 +81,12 @@ def minimize(
     maxeval: int,
     memory: int = 8,
     callback: Callable | None = None,
+    rebuild: Callable | None = None,
+    rebuild_every: int = 25,
 ) -> LbfgsResult:
     """Minimise ``fun(x) -> (E, grad)`` from ``x0`` (flat); ``precondition(g)`` applies P^-1
-    (symmetric positive definite). ``callback(iteration, E, evaluations)`` after every iteration."""
+    (symmetric positive definite). ``callback(iteration, E, evaluations)`` after every iteration;
+    ``rebuild(x)`` every ``rebuild_every`` iterations: a new ``precondition`` or None (keep)."""
     f = _Counted(fun)
     x = np.array(x0, dtype=float).ravel()
     E, g = f(x)
@@ -122,6 +125,8 @@ def minimize(
             stored = min(stored + 1, memory)
         it += 1
         E_old, x, E, g = E, x_new, E_new, g_new
+        if rebuild is not None and it % rebuild_every == 0:
+            precondition = rebuild(x) or precondition
         if callback is not None:
             callback(it, E, f.count)
         if np.linalg.norm(g) <= ftol:

@@ -161,24 +161,17 @@ def _comparable(resolved: dict) -> dict:
     return d
 
 
-def _differences(old: dict, new: dict, prefix: str = "") -> list[str]:
-    """The dotted keys whose values differ between two resolved configurations."""
+def _differences(old: dict, new: dict, prefix: str = "") -> list[tuple[str, object, object]]:
+    """(dotted key, old value, new value) wherever two resolved configurations differ (None
+    where a key is absent)."""
     out = []
     for k in sorted(set(old) | set(new)):
         a, b = old.get(k), new.get(k)
         if isinstance(a, dict) and isinstance(b, dict):
             out += _differences(a, b, f"{prefix}{k}.")
         elif a != b:
-            out.append(f"{prefix}{k}")
+            out.append((f"{prefix}{k}", a, b))
     return out
-
-
-def _at(d: dict, dotted: str):
-    """The value at a dotted key of a nested dict (None where it is absent)."""
-    v: object = d
-    for k in dotted.split("."):
-        v = v.get(k) if isinstance(v, dict) else None
-    return v
 
 
 def _refuse_foreign(root: Path) -> None:
@@ -207,11 +200,8 @@ def check_existing(root: Path, config: RunConfig) -> bool:
         return False
     old, new = _comparable(json.loads(resolved.read_text())), _comparable(config.resolved())
     if old != new:
-        keys = _differences(old, new)
-        shown = (
-            ", ".join(f"{k} ({_at(old, k)!r} in the run, {_at(new, k)!r} here)" for k in keys if k != "tasks")
-            or "tasks"
-        )
+        differ = [f"{k} ({a!r} in the run, {b!r} here)" for k, a, b in _differences(old, new) if k != "tasks"]
+        shown = ", ".join(differ) or "tasks"
         raise InputError(
             f"run directory {root} holds a run of a different configuration: {shown}; "
             "allowed: the same configuration (to resume), --force to start over, or another name"
