@@ -337,7 +337,7 @@ class Lbfgs : protected Pointers {
   std::vector<double> next_layer();
   std::vector<double> tilt_weights();    // and omega
   void build_preconditioner(const std::vector<double> &weight, double B, double shift);
-  void refresh_preconditioner(double B, double shift);
+  bool refresh_preconditioner(double B, double shift);
   int refreshes = 0;
 
   void setup_blocks();
@@ -741,34 +741,22 @@ void Lbfgs::build_preconditioner(const std::vector<double> &weight, double B, do
 }
 
 // The tilted preconditioner at the current point if its slope stiffness has moved by more than
-// kRefreshChange since it was built (a minimisation from a weakly twisted seed that twists up).
-// The stored pairs stay; what depends on P is taken anew: z_j = P^-1 y_j, the Gram matrix
-// y_i.z_j, P^-1 g and b_j = y_j.P^-1 g (clearing the pairs instead made the next step a
-// steepest-descent one, short enough near the minimum to stop the run on the energy tolerance)
-void Lbfgs::refresh_preconditioner(double B, double shift)
+// kRefreshChange since it was built (a minimisation from a weakly twisted seed that twists up);
+// true if it was rebuilt. The stored pairs are cleared (they fit the old P; keeping them with z
+// taken anew needed more evaluations: 975 against 676 on the 7-fold case of docs/benchmarks.md)
+bool Lbfgs::refresh_preconditioner(double B, double shift)
 {
   const double built = omega;
   const std::vector<double> weight = tilt_weights();
   if (std::fabs(omega - built) <= kRefreshChange * std::max(built, shift)) {
     omega = built;
-    return;
+    return false;
   }
   build_preconditioner(weight, B, shift);
   ++refreshes;
+  stored = 0;
   precondition(g, pg);
-  const int ring = set.memory + 1;
-  for (int k = 0; k < stored; ++k) precondition(Y[slot(k)], Z[slot(k)]);
-  std::vector<double> local((size_t) stored * (stored + 1), 0.0), sums(local.size(), 0.0);
-  for (int i = 0; i < stored; ++i) {
-    for (int j = 0; j < stored; ++j)
-      local[(size_t) i * (stored + 1) + j] = kernel_dot(Y[slot(i)].data(), Z[slot(j)].data(), n);
-    local[(size_t) i * (stored + 1) + stored] = kernel_dot(Y[slot(i)].data(), pg.data(), n);
-  }
-  if (stored) MPI_Allreduce(local.data(), sums.data(), (int) local.size(), MPI_DOUBLE, MPI_SUM, world);
-  for (int i = 0; i < stored; ++i) {
-    for (int j = 0; j < stored; ++j) YZ[slot(i) * ring + slot(j)] = sums[(size_t) i * (stored + 1) + j];
-    b[slot(i)] = sums[(size_t) i * (stored + 1) + stored];
-  }
+  return true;
 }
 
 void Lbfgs::run()
@@ -864,7 +852,8 @@ void Lbfgs::run()
     atoms_at_x = true;
     ++it;
     ++update->ntimestep;
-    if (pre && set.tilted && it % kRefreshEvery == 0) refresh_preconditioner(B, shift);
+    // (the energy test waits for a step with the new P: the first after clearing is a short one)
+    const bool rebuilt = pre && set.tilted && it % kRefreshEvery == 0 && refresh_preconditioner(B, shift);
     norms(g, fn);
     if (every > 0 && it % every == 0) {
       utils::logmesg(lmp, "  bundle/minimize: iteration {} E {:.17g} fnorm {:.6g} evaluations {} time {:.6f}\n", it, E,
@@ -875,7 +864,7 @@ void Lbfgs::run()
     }
     if (fn[0] <= set.ftol)
       stop = "force tolerance";
-    else if (!backtracked && std::fabs(E - Eprev) <= set.etol * 0.5 * (std::fabs(E) + std::fabs(Eprev) + kEpsEnergy))
+    else if (!backtracked && !rebuilt && std::fabs(E - Eprev) <= set.etol * 0.5 * (std::fabs(E) + std::fabs(Eprev) + kEpsEnergy))
       stop = "energy tolerance";
   }
   if (!atoms_at_x) {    // the atoms hold the last trial: put back the minimum (not counted)

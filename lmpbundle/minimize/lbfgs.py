@@ -15,7 +15,8 @@ go a few evaluations past the cap); and ``linesearch failed``: no strong-Wolfe s
 L-BFGS direction nor, after clearing the memory, along -P^-1 grad E, and no sufficient decrease
 on halving the step along the latter 30 times. The first two count as converged; the energy
 test is not applied after a backtracking step (a short step at a kink of E_coh, not a sign of a
-minimum).
+minimum) nor on the iteration that rebuilt P (the next step, with the pairs cleared, is a short
+one).
 """
 
 from __future__ import annotations
@@ -86,7 +87,8 @@ def minimize(
 ) -> LbfgsResult:
     """Minimise ``fun(x) -> (E, grad)`` from ``x0`` (flat); ``precondition(g)`` applies P^-1
     (symmetric positive definite). ``callback(iteration, E, evaluations)`` after every iteration;
-    ``rebuild(x)`` every ``rebuild_every`` iterations: a new ``precondition`` or None (keep)."""
+    ``rebuild(x)`` every ``rebuild_every`` iterations: a new ``precondition`` (the stored pairs
+    are then cleared) or None (keep)."""
     f = _Counted(fun)
     x = np.array(x0, dtype=float).ravel()
     E, g = f(x)
@@ -125,13 +127,20 @@ def minimize(
             stored = min(stored + 1, memory)
         it += 1
         E_old, x, E, g = E, x_new, E_new, g_new
+        rebuilt = None
         if rebuild is not None and it % rebuild_every == 0:
-            precondition = rebuild(x) or precondition
+            rebuilt = rebuild(x)
+        if rebuilt is not None:  # a new P: the pairs, made with the old one, go
+            precondition, stored = rebuilt, 0
         if callback is not None:
             callback(it, E, f.count)
         if np.linalg.norm(g) <= ftol:
             stop = "force tolerance"
-        elif attempt != "backtracking" and abs(E - E_old) <= etol * 0.5 * (abs(E) + abs(E_old) + _EPS_ENERGY):
+        elif (
+            attempt != "backtracking"
+            and rebuilt is None
+            and abs(E - E_old) <= etol * 0.5 * (abs(E) + abs(E_old) + _EPS_ENERGY)
+        ):
             stop = "energy tolerance"
     return LbfgsResult(
         x=x,
