@@ -109,11 +109,12 @@ def test_offcentre_defect_bends_the_centreline_and_a_central_one_does_not(reduce
     root, _ = reduced
     tasks = {t["attrs"]["r_d"]: t for t in _data(root, "offcentre")["tasks"].values()}
     assert sorted(tasks) == [0.0, 1.0, 2.0, 3.0]
-    assert all(t["converged"].all() for t in tasks.values())
+    assert all(t["converged"].all() and list(t["gamma"]) == [1580.0, 5000.0] for t in tasks.values())
     R = tasks[0.0]["attrs"]["R"]
-    kappa = {r: float(t["kappa_c_mean"][-1]) * R for r, t in tasks.items()}
-    assert kappa[0.0] < 1e-2  # the 5-fold symmetric cross-section twists about a straight axis
-    assert kappa[1.0] > 10 * kappa[0.0] and kappa[1.0] > 0.05  # an off-axis defect bends it
+    for step in (0, 1):
+        kappa = {r: float(t["kappa_c_mean"][step]) * R for r, t in tasks.items()}
+        assert kappa[0.0] < 1e-2  # the 5-fold symmetric cross-section twists about a straight axis
+        assert kappa[1.0] > 10 * kappa[0.0] and kappa[1.0] > 0.05  # an off-axis defect bends it
     c = tasks[0.0]["centreline_last"]
     assert np.abs(c - c.mean(axis=0)).max() < 0.05  # (in Delta0)
 
@@ -137,6 +138,7 @@ def test_report_rows_figures_and_regeneration_from_compact_data(reduced):
     assert {r["verdict"] for r in report["rows"]} <= {"agrees", "differs", "reported", "not run"}
     off = [r for r in report["rows"] if r["figure"] == "offcentre"]
     assert any("non-monotone" in r["paper"] and r["verdict"] in ("agrees", "differs") for r in off)
+    assert any("grows with gamma" in r["paper"] and r["verdict"] in ("agrees", "differs") for r in off)
     seven = [r for r in report["rows"] if r["figure"] == "sevenfold"]
     assert any("sharpens" in r["paper"] and "L/R = 2: gamma = " in r["ours"] for r in seven)
     for figure in ("fivefold", "sevenfold-rigid", "offcentre", "sevenfold"):

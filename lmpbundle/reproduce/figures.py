@@ -412,15 +412,18 @@ def rigid_maps(data: dict, out_dir: Path) -> list[Path]:
     return save(fig, out_dir, "rigid_twist_splay_maps")
 
 
-def _keff_sections(tasks: list[dict], labels: list[str], title: str, out_dir: Path, stem: str) -> list[Path]:
-    """Middle-layer cross-sections of the last minimum of ``tasks``: filaments coloured by K_eff
-    on one symmetric colour scale."""
+def _keff_sections(
+    tasks: list[dict], labels: list[str], title: str, out_dir: Path, stem: str, minimum: str = "last"
+) -> list[Path]:
+    """Middle-layer cross-sections of the ``minimum`` ("first" or "last") of ``tasks``: filaments
+    coloured by K_eff on one symmetric colour scale."""
+    keff, mid = f"keff_mid_{minimum}", f"mid_layer_{minimum}"
     fig = Figure(figsize=(3.6 * len(tasks) + 0.8, 3.6), layout="constrained")
-    vmax = max(np.nanpercentile(np.abs(t["keff_mid_last"]), 95) for t in tasks) or 1.0
+    vmax = max(np.nanpercentile(np.abs(t[keff]), 95) for t in tasks) or 1.0
     axes = fig.subplots(1, len(tasks), squeeze=False, sharex=True, sharey=True)[0]
     for ax, t, label in zip(axes, tasks, labels):
-        xy = t["mid_layer_last"]
-        sc = ax.scatter(xy[:, 0], xy[:, 1], c=t["keff_mid_last"], cmap="RdBu_r", vmin=-vmax, vmax=vmax, s=14)
+        xy = t[mid]
+        sc = ax.scatter(xy[:, 0], xy[:, 1], c=t[keff], cmap="RdBu_r", vmin=-vmax, vmax=vmax, s=14)
         ax.set_aspect("equal")
         ax.set_title(label, fontsize=_FONT)
         ax.set_xlabel(r"$x$ ($\Delta_0$)")
@@ -431,36 +434,50 @@ def _keff_sections(tasks: list[dict], labels: list[str], title: str, out_dir: Pa
     return save(fig, out_dir, stem)
 
 
-def _offcentre_title(data: dict, what: str) -> str:
+def _offcentre_title(data: dict, what: str, gamma: float | None = None) -> str:
     t = next(iter(data["tasks"].values()))
+    at = f", $\\gamma$ = {tidy(gamma)}" if gamma is not None else ""
     return (
-        f"{what}: off-centre 5-fold, R = {t['attrs']['R']:g}, L/R = {t['attrs']['length_ratio']:g}, "
-        f"$\\gamma$ = {tidy(t['gamma'][-1])} ({data['attrs']['size']} size)"
+        f"{what}: off-centre 5-fold, R = {t['attrs']['R']:g}, L/R = {t['attrs']['length_ratio']:g}{at} "
+        f"({data['attrs']['size']} size)"
     )
 
 
 def offcentre_curvature(data: dict, out_dir: Path) -> list[Path]:
-    """kappa_c R and <theta> against r_d / R (the paper: kappa_c non-monotone in r_d)."""
+    """kappa_c R and <theta> against r_d / R, one curve per gamma (the paper: kappa_c
+    non-monotone in r_d, growing with gamma)."""
     scan = offcentre_scan(data)
     R = next(iter(data["tasks"].values()))["attrs"]["R"]
+    x = scan["r_d"] / R
     fig = Figure(figsize=(6.4, 4.0))
     ax = fig.subplots()
-    ax.plot(scan["r_d"] / R, scan["kappa_c"] * R, "o-", ms=5, label=r"$\kappa_c R$")
-    bad = ~scan["converged"]
+    ax2 = ax.twinx()
+    for k, g in enumerate(scan["gamma"]):
+        ax.plot(
+            x, scan["kappa_c"][k] * R, "o-", color=f"C{k}", ms=5, label=rf"$\kappa_c R$, $\gamma$ = {tidy(g)}"
+        )
+        ax2.plot(x, np.degrees(scan["mean_tilt"][k]), "s--", color=f"C{k}", alpha=0.5, ms=4, mfc="none")
+    bad = np.isfinite(scan["kappa_c"]) & ~scan["converged"]
     if bad.any():
-        ax.plot(scan["r_d"][bad] / R, scan["kappa_c"][bad] * R, "x", color="red", ms=8, label="not converged")
+        ax.plot(
+            np.broadcast_to(x, bad.shape)[bad],
+            scan["kappa_c"][bad] * R,
+            "x",
+            color="red",
+            ms=8,
+            label="not converged",
+        )
     ax.set_xlabel(r"defect distance from the axis $r_d / R$")
     ax.set_ylabel(r"centreline curvature $\kappa_c R$ (mean over the layers)")
-    ax2 = ax.twinx()
-    ax2.plot(scan["r_d"] / R, np.degrees(scan["mean_tilt"]), "s--", color="0.45", ms=4, mfc="none")
-    ax2.set_ylabel(r"mean tilt $\langle\theta\rangle$ (degrees, grey)", color="0.35")
+    ax2.set_ylabel(r"mean tilt $\langle\theta\rangle$ (degrees, dashed)")
     ax.legend(fontsize=LEGEND_FONT, loc="upper left")
     ax.set_title(_offcentre_title(data, "centreline curvature"), fontsize=_FONT)
     return save(fig, out_dir, "kappa_c_vs_rd")
 
 
 def offcentre_centrelines(data: dict, out_dir: Path) -> list[Path]:
-    """The centreline (x_c, y_c) against z for each r_d: a bent or helical centreline."""
+    """The centreline (x_c, y_c) against z for each r_d at the last gamma: a bent or helical
+    centreline."""
     tasks = sorted(data["tasks"].values(), key=lambda t: t["attrs"]["r_d"])
     fig = Figure(figsize=(6.4, 5.0), layout="constrained")
     ax_x, ax_y = fig.subplots(2, 1, sharex=True)
@@ -474,7 +491,8 @@ def offcentre_centrelines(data: dict, out_dir: Path) -> list[Path]:
     ax_y.set_ylabel(r"$y_c - \bar y_c$ ($\Delta_0$)")
     ax_y.set_xlabel(r"height $z$ ($\Delta_0$)")
     ax_y.legend(fontsize=LEGEND_FONT, ncol=5, loc="upper center", bbox_to_anchor=(0.5, -0.3))
-    fig.suptitle(_offcentre_title(data, "centreline"), fontsize=_FONT)
+    last = max((t["gamma"] for t in tasks), key=len)[-1]
+    fig.suptitle(_offcentre_title(data, "centreline", last), fontsize=_FONT)
     return save(fig, out_dir, "centrelines")
 
 
@@ -487,9 +505,10 @@ def offcentre(data: dict, out_dir: Path) -> list[Path]:
         + _keff_sections(
             pick,
             [f"$r_d$ = {t['attrs']['r_d']:g}" for t in pick],
-            _offcentre_title(data, "K_eff"),
+            _offcentre_title(data, "K_eff", tasks[0]["gamma"][0]),
             out_dir,
             "keff_sections",
+            minimum="first",
         )
     )
 

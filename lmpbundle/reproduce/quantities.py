@@ -138,17 +138,23 @@ PAPER_SEVENFOLD_THRESHOLD = {"finite": 2000.0, "infinite": 1500.0}  # gamma wher
 
 
 def offcentre_scan(data: dict) -> dict:
-    """The last minimum of each task of an off-centre run against r_d (sorted): ``r_d``, ``gamma``,
-    ``kappa_c`` (mean centreline curvature, 1 / Delta0), ``mean_tilt`` (rad), ``E_total``."""
+    """The minima of an off-centre run against r_d (sorted) and gamma (in the protocol's order):
+    ``r_d`` (n_r,), ``gamma`` (n_g,), and (n_g, n_r) arrays ``kappa_c`` (mean centreline
+    curvature, 1 / Delta0), ``mean_tilt`` (rad), ``E_total`` and ``converged``; NaN (False) where
+    a task of an unfinished run has no minimum at that gamma yet."""
     tasks = sorted(data["tasks"].values(), key=lambda t: t["attrs"]["r_d"])
-    return {
-        "r_d": np.array([t["attrs"]["r_d"] for t in tasks]),
-        "gamma": np.array([t["gamma"][-1] for t in tasks]),
-        "kappa_c": np.array([t["kappa_c_mean"][-1] for t in tasks]),
-        "mean_tilt": np.array([t["mean_tilt"][-1] for t in tasks]),
-        "E_total": np.array([t["E_total"][-1] for t in tasks]),
-        "converged": np.array([bool(t["converged"][-1]) for t in tasks]),
-    }
+    gamma = max((t["gamma"] for t in tasks), key=len)
+    out: dict = {"r_d": np.array([t["attrs"]["r_d"] for t in tasks]), "gamma": np.asarray(gamma, float)}
+    for key, field in (("kappa_c", "kappa_c_mean"), ("mean_tilt", "mean_tilt"), ("E_total", "E_total")):
+        v = np.full((len(gamma), len(tasks)), np.nan)
+        for j, t in enumerate(tasks):
+            v[: len(t[field]), j] = t[field]
+        out[key] = v
+    ok = np.zeros((len(gamma), len(tasks)), bool)
+    for j, t in enumerate(tasks):
+        ok[: len(t["converged"]), j] = np.asarray(t["converged"], bool)
+    out["converged"] = ok
+    return out
 
 
 def interior_maximum(x: np.ndarray, y: np.ndarray) -> float | None:

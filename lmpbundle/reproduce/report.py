@@ -359,28 +359,49 @@ def offcentre_claims(data: dict) -> list[Claim]:
     scan = offcentre_scan(data)
     proto = _scan_text(data, "r_d", "r_d")
     R = next(iter(data["tasks"].values()))["attrs"]["R"]
-    peak = interior_maximum(scan["r_d"], scan["kappa_c"])
-    values = ", ".join(f"r_d = {r:g}: {k * R:.3g}" for r, k in zip(scan["r_d"], scan["kappa_c"]))
+    r_d, gamma, kappa = scan["r_d"], scan["gamma"], scan["kappa_c"] * R
+    peak = interior_maximum(r_d, kappa[0])
+    values = ", ".join(f"r_d = {r:g}: {k:.3g}" for r, k in zip(r_d, kappa[0]))
     rows = [
         Claim(
             "offcentre",
             "the centreline curvature kappa_c of an off-centre 5-fold bundle is non-monotone in the "
             "defect's distance r_d from the axis (R = 10, gamma = 1,580)",
-            f"kappa_c R at the minimum: {values}; "
+            f"kappa_c R at gamma = {gamma[0]:g}: {values}; "
             + (f"largest at r_d = {peak:g}" if peak is not None else "largest at an end of the scan"),
             proto,
             "agrees" if peak is not None else "differs",
             "non-monotone = the largest kappa_c strictly inside the r_d scan",
-        ),
-        Claim(
-            "offcentre",
-            "kappa_c grows with gamma",
-            "-",
-            proto,
-            "not run",
-            "the protocol minimises at one gamma",
-        ),
+        )
     ]
+    # growth with gamma: off the axis (on it the centreline stays straight by symmetry), where
+    # both gammas have a minimum
+    both = (r_d > 0) & np.isfinite(kappa[0]) & np.isfinite(kappa[-1])
+    if len(gamma) < 2 or not both.any():
+        rows.append(
+            Claim(
+                "offcentre", "kappa_c grows with gamma", "-", proto, "not run", "no second gamma computed yet"
+            )
+        )
+    else:
+        grows = kappa[-1][both] > kappa[0][both]
+        pairs = ", ".join(
+            f"r_d = {r:g}: {a:.3g} -> {b:.3g}" for r, a, b in zip(r_d[both], kappa[0][both], kappa[-1][both])
+        )
+        rows.append(
+            Claim(
+                "offcentre",
+                "kappa_c grows with gamma",
+                f"kappa_c R from gamma = {gamma[0]:g} to {gamma[-1]:g}: {pairs}; larger at "
+                f"{int(grows.sum())} of {int(both.sum())} off-axis r_d",
+                proto,
+                "agrees" if grows.all() else "differs",
+                "grows = larger at the higher gamma at every off-axis r_d"
+                + (
+                    "" if grows.all() else f" (not at r_d = {', '.join(f'{r:g}' for r in r_d[both][~grows])})"
+                ),
+            )
+        )
     return rows + _convergence_row("offcentre", data, proto)
 
 
