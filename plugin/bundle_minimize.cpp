@@ -335,7 +335,7 @@ class Lbfgs : protected Pointers {
 
   double omega = 0.0;    // the slope stiffness of the tilted preconditioner
   std::vector<double> next_layer();
-  std::vector<double> tilt_weights();    // and omega
+  std::vector<double> tilt_weights(double &slope);
   void build_preconditioner(const std::vector<double> &weight, double B, double shift);
   bool refresh_preconditioner(double B, double shift);
   int refreshes = 0;
@@ -688,13 +688,13 @@ std::vector<double> Lbfgs::next_layer()
   return {};
 }
 
-// The tilted preconditioner's per-filament weights at x, and its slope stiffness (the same
+// The tilted preconditioner's per-filament weights at x, and its slope stiffness into `slope` (the same
 // quantities as lmpbundle/minimize/precondition.py, on any number of ranks):
 // C_f = (1 + t_f^2)^(-3/2), t_f the rms slope of filament f's segments (the bending stiffness of
 // a segment tilted by t_f, relative to a straight one), and omega = the mean over filaments of
 // (eps / 4) sum over f's neighbours j of <(Delta . t)^2> / l0^2, <> over f's segments,
 // Delta = x_f - x_j at the segment's lower layer, t its slope
-std::vector<double> Lbfgs::tilt_weights()
+std::vector<double> Lbfgs::tilt_weights(double &slope)
 {
   const int nf = blocks.nfil, nl = blocks.count();
   const double l0 = fix->spacing();
@@ -725,7 +725,7 @@ std::vector<double> Lbfgs::tilt_weights()
       weight[f] = std::pow(1.0 + all[3 * f] / all[3 * f + 2], -1.5);
       w += all[3 * f + 1] / all[3 * f + 2];
     }
-  omega = nf > 0 ? 0.25 * fix->cohesion() * w / nf / (l0 * l0) : 0.0;
+  slope = nf > 0 ? 0.25 * fix->cohesion() * w / nf / (l0 * l0) : 0.0;
   return weight;
 }
 
@@ -746,12 +746,10 @@ void Lbfgs::build_preconditioner(const std::vector<double> &weight, double B, do
 // taken anew needed more evaluations: 975 against 676 on the 7-fold case of docs/benchmarks.md)
 bool Lbfgs::refresh_preconditioner(double B, double shift)
 {
-  const double built = omega;
-  const std::vector<double> weight = tilt_weights();
-  if (std::fabs(omega - built) <= kRefreshChange * std::max(built, shift)) {
-    omega = built;
-    return false;
-  }
+  double fresh = 0.0;
+  const std::vector<double> weight = tilt_weights(fresh);
+  if (std::fabs(fresh - omega) <= kRefreshChange * std::max(omega, shift)) return false;
+  omega = fresh;
   build_preconditioner(weight, B, shift);
   ++refreshes;
   stored = 0;
@@ -790,7 +788,7 @@ void Lbfgs::run()
     if (!(shift > 0.0))
       error->all(FLERR, "bundle/minimize: preconditioner shift = {} (allowed: > 0; set shift, or eps > 0)", shift);
     map->positions(x.data());
-    build_preconditioner(set.tilted ? tilt_weights() : std::vector<double>(blocks.nfil, 1.0), B, shift);
+    build_preconditioner(set.tilted ? tilt_weights(omega) : std::vector<double>(blocks.nfil, 1.0), B, shift);
   }
   const double omega_start = omega;
   const int m = set.memory;

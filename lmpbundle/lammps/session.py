@@ -155,13 +155,14 @@ def minimize_function(
     """Preconditioned L-BFGS on any ``fun(flat xy) -> (E, grad)`` (a session's or the numpy
     reference's) with ``minimizer``'s tolerances and caps, BLAS on one thread; P rebuilt with
     the slope stiffness of the current state when it has moved (``BundlePreconditioner.rebuilt``)."""
-    current = [preconditioner]
+    current = preconditioner
 
     def rebuild(x):
-        new = current[0].rebuilt(x.reshape(current[0].shape[:2] + (2,)))
+        nonlocal current
+        new = current.rebuilt(x.reshape(current.shape))
         if new is None:
             return None
-        current[0] = new
+        current = new
         return new.apply
 
     with threadpool_limits(1, user_api="blas"):

@@ -145,15 +145,12 @@ def offcentre_scan(data: dict) -> dict:
     tasks = sorted(data["tasks"].values(), key=lambda t: t["attrs"]["r_d"])
     gamma = max((t["gamma"] for t in tasks), key=len)
     out: dict = {"r_d": np.array([t["attrs"]["r_d"] for t in tasks]), "gamma": np.asarray(gamma, float)}
-    for key, field in (("kappa_c", "kappa_c_mean"), ("mean_tilt", "mean_tilt"), ("E_total", "E_total")):
-        v = np.full((len(gamma), len(tasks)), np.nan)
+    fields = {"kappa_c": "kappa_c_mean", "mean_tilt": "mean_tilt", "E_total": "E_total"}
+    for key, field in {**fields, "converged": "converged"}.items():
+        v = np.full((len(gamma), len(tasks)), False if key == "converged" else np.nan)
         for j, t in enumerate(tasks):
             v[: len(t[field]), j] = t[field]
         out[key] = v
-    ok = np.zeros((len(gamma), len(tasks)), bool)
-    for j, t in enumerate(tasks):
-        ok[: len(t["converged"]), j] = np.asarray(t["converged"], bool)
-    out["converged"] = ok
     return out
 
 
