@@ -18,7 +18,12 @@ import pytest
 
 from lmpbundle.analysis.observables import layer_twist_splay
 from lmpbundle.geometry.crosssection import hexagonal_disk
-from lmpbundle.reproduce.quantities import counter_twist_domains, fivefold_analysis
+from lmpbundle.reproduce.quantities import (
+    counter_twist_domains,
+    fivefold_analysis,
+    offcentre_scan,
+    starts_by_rd,
+)
 from lmpbundle.reproduce.report import reproduce
 from lmpbundle.reproduce.run import read_compact
 
@@ -107,16 +112,23 @@ def test_counter_twist_domains_of_the_analytic_pattern(angle):
 @pytest.mark.slow
 def test_offcentre_defect_bends_the_centreline_and_a_central_one_does_not(reduced):
     root, _ = reduced
-    tasks = {t["attrs"]["r_d"]: t for t in _data(root, "offcentre")["tasks"].values()}
-    assert sorted(tasks) == [0.0, 1.0, 2.0, 3.0]
-    assert all(t["converged"].all() and list(t["gamma"]) == [1580.0, 5000.0] for t in tasks.values())
-    R = tasks[0.0]["attrs"]["R"]
+    data = _data(root, "offcentre")
+    groups = starts_by_rd(data)
+    assert list(groups) == [0.0, 1.0, 2.0, 3.0]
+    assert all(sorted(t["attrs"]["amplitude"] for t in starts) == [0.5, 1.0] for starts in groups.values())
+    tasks = list(data["tasks"].values())
+    assert all(t["converged"].all() and list(t["gamma"]) == [1580.0, 5000.0] for t in tasks)
+    scan = offcentre_scan(data)
+    for j, starts in enumerate(groups.values()):  # the scan holds the lower start at each gamma
+        np.testing.assert_array_equal(scan["E_total"][:, j], np.min([t["E_total"] for t in starts], axis=0))
+    R = tasks[0]["attrs"]["R"]
     for step in (0, 1):
-        kappa = {r: float(t["kappa_c_mean"][step]) * R for r, t in tasks.items()}
+        kappa = dict(zip(scan["r_d"], scan["kappa_c"][step] * R))
         assert kappa[0.0] < 1e-2  # the 5-fold symmetric cross-section twists about a straight axis
         assert kappa[1.0] > 10 * kappa[0.0] and kappa[1.0] > 0.05  # an off-axis defect bends it
-    c = tasks[0.0]["centreline_last"]
-    assert np.abs(c - c.mean(axis=0)).max() < 0.05  # (in Delta0)
+    for t in groups[0.0]:
+        c = t["centreline_last"]
+        assert np.abs(c - c.mean(axis=0)).max() < 0.05  # (in Delta0)
 
 
 @pytest.mark.slow

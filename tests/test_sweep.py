@@ -24,7 +24,7 @@ from lmpbundle.minimize.settings import Minimizer
 from lmpbundle.workflow.config import load_config, parse_config
 from lmpbundle.workflow.protocols import richardson
 from lmpbundle.workflow.storage import read_results
-from lmpbundle.workflow.sweep import execute
+from lmpbundle.workflow.sweep import check_existing, execute
 
 TINY = """
 name = "tiny"
@@ -393,7 +393,7 @@ etol = 1e-10
 
 def test_seed_amplitude_default_and_rigid_only_keys():
     base = "[bundle]\nR = 4.0\nlength_ratio = 1.0\n[protocol]\n"
-    assert parse_config(tomllib.loads(base)).protocol.amplitude == SEED_AMPLITUDE == 1.0
+    assert parse_config(tomllib.loads(base)).protocol.amplitudes == (SEED_AMPLITUDE,) == (1.0,)
     with pytest.raises(InputError, match="protocol.pattern"):
         parse_config(tomllib.loads(base + 'pattern = "counter-twist"\n'))
     with pytest.raises(InputError, match="protocol.restarts"):
@@ -402,6 +402,31 @@ def test_seed_amplitude_default_and_rigid_only_keys():
         InputError, match=r"protocol.counter_amplitude = 3.0 is invalid: allowed 0 <= dtheta <= 2"
     ):
         parse_config(tomllib.loads(base + 'kind = "rigid"\ncounter_amplitude = 3.0\n'))
+
+
+def test_several_seed_amplitudes_are_several_starts_of_each_branch(tmp_path):
+    base = "[bundle]\nR = 4.0\nlength_ratio = 1.0\nr_d = [0.0, 1.0]\n[protocol]\n"
+    cfg = parse_config(tomllib.loads(base + "amplitude = [1.0, 0.5]\n"))
+    assert [(t.name, t.r_d, t.amplitude) for t in cfg.tasks()] == [
+        ("rd0-A1-n0", 0.0, 1.0),
+        ("rd0-A0.5-n0", 0.0, 0.5),
+        ("rd1-A1-n0", 1.0, 1.0),
+        ("rd1-A0.5-n0", 1.0, 0.5),
+    ]
+    with pytest.raises(InputError, match=r"protocol.amplitude .*allowed a list of distinct values"):
+        parse_config(tomllib.loads(base + "amplitude = [1.0, 1.0]\n"))
+    with pytest.raises(InputError, match=r"protocol.amplitude = 3.0 is invalid: allowed 0 <= A <= 2"):
+        parse_config(tomllib.loads(base + "amplitude = [1.0, 3.0]\n"))
+    # a run directory written when the amplitude was one number resumes with the same configuration
+    one = parse_config(tomllib.loads(base + "amplitude = 0.5\n"))
+    old = one.resolved()
+    old["protocol"]["amplitude"] = 0.5
+    for t in old["tasks"]:
+        del t["amplitude"]
+    (tmp_path / "config.resolved.json").write_text(json.dumps(old))
+    assert check_existing(tmp_path, one)
+    with pytest.raises(InputError, match=r"protocol.amplitude \(\[0.5\] in the run, \[1.0, 0.5\] here\)"):
+        check_existing(tmp_path, cfg)
 
 
 def test_metastable_steps_are_flagged_from_the_records():

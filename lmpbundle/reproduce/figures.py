@@ -27,10 +27,12 @@ from .quantities import (
     RIGID_MAPS_AT,
     RIGID_SECTIONS_AT,
     fivefold_analysis,
+    lowest_start,
     offcentre_scan,
     rigid_scan,
     rigid_task,
     sevenfold_branches,
+    starts_by_rd,
     tilt_frame,
 )
 
@@ -476,9 +478,9 @@ def offcentre_curvature(data: dict, out_dir: Path) -> list[Path]:
 
 
 def offcentre_centrelines(data: dict, out_dir: Path) -> list[Path]:
-    """The centreline (x_c, y_c) against z for each r_d at the last gamma: a bent or helical
-    centreline."""
-    tasks = sorted(data["tasks"].values(), key=lambda t: t["attrs"]["r_d"])
+    """The centreline (x_c, y_c) against z for each r_d at the last gamma (the lowest start):
+    a bent or helical centreline."""
+    tasks = [t for t in map(lowest_start, starts_by_rd(data).values()) if t is not None]
     fig = Figure(figsize=(6.4, 5.0), layout="constrained")
     ax_x, ax_y = fig.subplots(2, 1, sharex=True)
     for k, t in enumerate(tasks):
@@ -497,7 +499,7 @@ def offcentre_centrelines(data: dict, out_dir: Path) -> list[Path]:
 
 
 def offcentre(data: dict, out_dir: Path) -> list[Path]:
-    tasks = sorted(data["tasks"].values(), key=lambda t: t["attrs"]["r_d"])
+    tasks = [t for t in (lowest_start(s, 0) for s in starts_by_rd(data).values()) if t is not None]
     pick = [tasks[0], tasks[len(tasks) // 2], tasks[-1]] if len(tasks) >= 3 else tasks
     return (
         offcentre_curvature(data, out_dir)

@@ -137,20 +137,48 @@ def counter_twist_domains(task: dict) -> dict:
 PAPER_SEVENFOLD_THRESHOLD = {"finite": 2000.0, "infinite": 1500.0}  # gamma where <delta theta> sharpens
 
 
+def starts_by_rd(data: dict) -> dict[float, list[dict]]:
+    """The tasks of an off-centre run grouped by r_d (sorted): the starts (seed amplitudes) of
+    each defect position."""
+    groups: dict[float, list[dict]] = {}
+    for t in data["tasks"].values():
+        groups.setdefault(float(t["attrs"]["r_d"]), []).append(t)
+    return dict(sorted(groups.items()))
+
+
+def lowest_start(starts: list[dict], step: int | None = None) -> dict | None:
+    """The start with the lowest E_total at ``step`` (default: the last step any start reached)
+    among the starts that reached it; None if none did."""
+    if step is None:
+        step = max(len(t["E_total"]) for t in starts) - 1
+    reached = [t for t in starts if len(t["E_total"]) > step]
+    return min(reached, key=lambda t: t["E_total"][step], default=None)
+
+
 def offcentre_scan(data: dict) -> dict:
-    """The minima of an off-centre run against r_d (sorted) and gamma (in the protocol's order):
-    ``r_d`` (n_r,), ``gamma`` (n_g,), and (n_g, n_r) arrays ``kappa_c`` (mean centreline
-    curvature, 1 / Delta0), ``mean_tilt`` (rad), ``E_total`` and ``converged``; NaN (False) where
-    a task of an unfinished run has no minimum at that gamma yet."""
-    tasks = sorted(data["tasks"].values(), key=lambda t: t["attrs"]["r_d"])
-    gamma = max((t["gamma"] for t in tasks), key=len)
-    out: dict = {"r_d": np.array([t["attrs"]["r_d"] for t in tasks]), "gamma": np.asarray(gamma, float)}
+    """The minima of an off-centre run against r_d (sorted) and gamma (in the protocol's order),
+    at each (gamma, r_d) the lowest of the starts (:func:`lowest_start`): ``r_d`` (n_r,),
+    ``gamma`` (n_g,), and (n_g, n_r) arrays ``kappa_c`` (mean centreline curvature, 1 / Delta0),
+    ``mean_tilt`` (rad), ``E_total``, ``converged``, ``amplitude`` (the seed amplitude A of the
+    lowest start) and ``spread`` (highest minus lowest E_total of the starts, 0 with one); NaN
+    (False) where no start of an unfinished run has a minimum at that gamma yet."""
+    groups = starts_by_rd(data)
+    gamma = max((t["gamma"] for starts in groups.values() for t in starts), key=len)
+    shape = (len(gamma), len(groups))
     fields = {"kappa_c": "kappa_c_mean", "mean_tilt": "mean_tilt", "E_total": "E_total"}
-    for key, field in {**fields, "converged": "converged"}.items():
-        v = np.full((len(gamma), len(tasks)), False if key == "converged" else np.nan)
-        for j, t in enumerate(tasks):
-            v[: len(t[field]), j] = t[field]
-        out[key] = v
+    out: dict = {"r_d": np.array(list(groups)), "gamma": np.asarray(gamma, float)}
+    out |= {k: np.full(shape, np.nan) for k in [*fields, "amplitude", "spread"]}
+    out["converged"] = np.full(shape, False)
+    for j, starts in enumerate(groups.values()):
+        for k in range(len(gamma)):
+            best = lowest_start(starts, k)
+            if best is None:
+                continue
+            for key, name in {**fields, "converged": "converged"}.items():
+                out[key][k, j] = best[name][k]
+            out["amplitude"][k, j] = best["attrs"]["amplitude"]
+            highest = max(t["E_total"][k] for t in starts if len(t["E_total"]) > k)
+            out["spread"][k, j] = highest - best["E_total"][k]
     return out
 
 

@@ -330,12 +330,15 @@ def _scan_text(data: dict, key: str, label: str) -> str:
             f"gamma {gam['start']:g} -> {gam['stop']:g} in {gam['steps']} {gam.get('spacing', 'log')} steps"
         )
     fixed = {"length_ratio": f"L/R = {t['length_ratio']:g}, ", "r_d": ""}
+    starts = sorted({x["attrs"]["amplitude"] for x in tasks}, reverse=True)
+    amplitudes = ", ".join(f"{a:g}" for a in starts)
+    amplitudes += " (one start each, the lowest kept)" if len(starts) > 1 else ""
     return (
         _size_text(data, t)
         + "".join(v for k, v in fixed.items() if k != key)
         + f"l0 = {t['l0']:g}, {label} = "
         + ", ".join(f"{v:g}" for v in sorted({x["attrs"][key] for x in tasks}))
-        + f"; {path}, seed n = 0, rim seed tilt A = {t['amplitude']:g}{_done_text(data)}"
+        + f"; {path}, seed n = 0, rim seed tilt A = {amplitudes}{_done_text(data)}"
     )
 
 
@@ -402,7 +405,29 @@ def offcentre_claims(data: dict) -> list[Claim]:
                 ),
             )
         )
+    if np.nanmax(scan["spread"], initial=0.0) > 0:
+        rows.append(_starts_row(scan, proto))
     return rows + _convergence_row("offcentre", data, proto)
+
+
+def _starts_row(scan: dict, proto: str) -> Claim:
+    """Which seed amplitude gave the lowest minimum at each (gamma, r_d), and where the starts
+    found distinct minima (E_total further apart than RTOL_ENERGY relative)."""
+    parts = []
+    for g, amp, spread, energy in zip(scan["gamma"], scan["amplitude"], scan["spread"], scan["E_total"]):
+        won = ", ".join(f"{r:g}: A = {a:g}" for r, a in zip(scan["r_d"], amp) if np.isfinite(a))
+        distinct = spread > RTOL_ENERGY * np.abs(energy)
+        apart = ", ".join(f"{r:g} ({d:.3g})" for r, d in zip(scan["r_d"][distinct], spread[distinct]))
+        parts.append(f"gamma = {g:g}: the lowest at r_d = {won}; distinct minima at r_d = {apart or 'none'}")
+    return Claim(
+        "offcentre",
+        "(check) several starts per r_d, the lowest kept",
+        "; ".join(parts),
+        proto,
+        "reported",
+        "distinct minima: the starts' E_total differ by more than 1e-7 relative (the difference in "
+        "brackets); one start per r_d would make kappa_c(r_d) depend on the minimiser's path",
+    )
 
 
 def sevenfold_claims(data: dict) -> list[Claim]:

@@ -302,7 +302,7 @@ class RigidBackend(Backend):
                 cohesion,
                 cfg.minimizer,
                 p.restarts,  # 3.
-                p.amplitude,
+                task.amplitude,
                 p.counter_amplitude,
                 seed=task.seed,
             )

@@ -7,8 +7,10 @@ whose tasks would not fit in memory (:mod:`lmpbundle.workflow.resources`), and l
 the construction refuses at some R (built here once per R; the run reuses them).
 
 Scans: ``bundle.R``, ``bundle.length_ratio``, ``bundle.l0`` and ``bundle.r_d`` take a number
-or a list; the run is the Cartesian product of the lists (the *branches*) times the seed modes.
-Each (branch, seed) is one *task*: one continuation path in gamma (or one rigid minimisation).
+or a list; the run is the Cartesian product of the lists (the *branches*) times the seed modes
+``protocol.seeds`` times the seed amplitudes ``protocol.amplitude`` (a number or a list: several
+starts of each branch). Each (branch, amplitude, seed) is one *task*: one continuation path in
+gamma (or one rigid minimisation).
 
 ``[cluster]`` says where the tasks run (:mod:`lmpbundle.workflow.cluster`); it is not part of the
 configuration a resumed run must match, as ``resources.parallel_runs`` is not.
@@ -84,14 +86,15 @@ class GammaPath:
 
 @dataclass(frozen=True)
 class ProtocolSpec:
-    """Protocol kind, twist seed modes n, the seed's rim tilt slope ``amplitude`` A (the seed
+    """Protocol kind, twist seed modes n, the seed's rim tilt slopes ``amplitudes`` A (the seed
     is t_phi(r, z) = A (r / R) cos(n pi z / L), :mod:`lmpbundle.geometry.bundle`; the default and why:
-    docs/model.md, "Twist seeds"), the gamma path, and for the rigid protocol the start pattern,
-    the counter-twist slope dtheta and the number of extra random starts."""
+    docs/model.md, "Twist seeds"; one task per A and n: several A are several starts of the same
+    branch, of which the analyses keep the lowest), the gamma path, and for the rigid protocol the
+    start pattern, the counter-twist slope dtheta and the number of extra random starts."""
 
     kind: str = "sweep"
     seeds: tuple[int, ...] = (0,)
-    amplitude: float = SEED_AMPLITUDE
+    amplitudes: tuple[float, ...] = (SEED_AMPLITUDE,)
     gamma: GammaPath = GammaPath((25000.0,))
     pattern: str = "twist"  # rigid only: "twist" or "counter-twist"
     counter_amplitude: float = 0.0  # rigid counter-twist: dtheta (slope units)
@@ -126,7 +129,8 @@ class ClusterSpec:
 
 @dataclass(frozen=True)
 class Task:
-    """One continuation path (sweep) or one rigid minimisation: a branch and a seed mode."""
+    """One continuation path (sweep) or one rigid minimisation: a branch, a seed mode n and its
+    rim tilt slope A."""
 
     name: str
     R: float
@@ -134,6 +138,7 @@ class Task:
     l0: float
     r_d: float
     seed: int
+    amplitude: float
 
 
 @dataclass(frozen=True)
@@ -148,15 +153,17 @@ class RunConfig:
     source_text: str = field(default="", compare=False)
 
     def tasks(self) -> list[Task]:
-        """Tasks in a fixed order; names show the scanned parameters and the seed."""
-        b = self.bundle
+        """Tasks in a fixed order; names show the scanned parameters (the seed amplitude ``A``
+        when there are several) and the seed mode ``n``."""
+        b, p = self.bundle, self.protocol
         scanned = [k for k in ("R", "length_ratio", "l0", "r_d") if len(getattr(b, k)) > 1]
         short = {"R": "R", "length_ratio": "LR", "l0": "l0", "r_d": "rd"}
         out = []
-        for R, lr, l0, rd, n in itertools.product(b.R, b.length_ratio, b.l0, b.r_d, self.protocol.seeds):
+        for R, lr, l0, rd, A, n in itertools.product(b.R, b.length_ratio, b.l0, b.r_d, p.amplitudes, p.seeds):
             vals = {"R": R, "length_ratio": lr, "l0": l0, "r_d": rd}
-            name = "-".join([f"{short[k]}{vals[k]:g}" for k in scanned] + [f"n{n}"])
-            out.append(Task(name, R, lr, l0, rd, n))
+            parts = [f"{short[k]}{vals[k]:g}" for k in scanned]
+            parts += [f"A{A:g}"] * (len(p.amplitudes) > 1) + [f"n{n}"]
+            out.append(Task("-".join(parts), R, lr, l0, rd, n, A))
         return out
 
     def resolved(self) -> dict:
@@ -168,7 +175,7 @@ class RunConfig:
             "protocol": {
                 "kind": self.protocol.kind,
                 "seeds": list(self.protocol.seeds),
-                "amplitude": self.protocol.amplitude,
+                "amplitude": list(self.protocol.amplitudes),
                 "pattern": self.protocol.pattern,
                 "counter_amplitude": self.protocol.counter_amplitude,
                 "restarts": self.protocol.restarts,
@@ -353,10 +360,10 @@ def parse_config(data: dict, default_name: str = "run", source_text: str = "") -
         _integer("protocol.seeds", n, f"integers {n_lo} <= n <= {n_hi}", lambda x: n_lo <= x <= n_hi)
         for n in seeds
     )
-    amplitude = _number(
+    amplitudes = _numbers(
         "protocol.amplitude",
         p.get("amplitude", SEED_AMPLITUDE),
-        f"{a_lo:g} <= A <= {a_hi:g} (tilt slope at the rim)",
+        f"{a_lo:g} <= A <= {a_hi:g} (tilt slope at the rim; a list: one start each)",
         lambda x: a_lo <= x <= a_hi,
     )
     if kind == "rigid":
@@ -384,7 +391,7 @@ def parse_config(data: dict, default_name: str = "run", source_text: str = "") -
         require(
             key not in p or kind == "rigid", f"protocol.{key}", p.get(key), "absent for the sweep protocol"
         )
-    protocol = ProtocolSpec(kind, seeds, amplitude, gamma, pattern, counter, restarts)
+    protocol = ProtocolSpec(kind, seeds, amplitudes, gamma, pattern, counter, restarts)
 
     minimizer = Minimizer(**_check_keys("minimizer", data.get("minimizer", {})))  # validates itself
 
@@ -412,7 +419,7 @@ def parse_config(data: dict, default_name: str = "run", source_text: str = "") -
             resources.ranks_per_run,
             "1 for the rigid protocol (scipy over straight lines on an in-process LAMMPS)",
         )
-    _require_fits(bundle, len(seeds), resources.parallel_runs)
+    _require_fits(bundle, len(seeds) * len(amplitudes), resources.parallel_runs)
     if isinstance(defects, tuple):
         for R in bundle.R:  # the construction's own checks (overlapping wedges, sites too close)
             try:

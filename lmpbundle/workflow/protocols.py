@@ -45,9 +45,9 @@ def initial_bundle(config: RunConfig, task: Task) -> Bundle:
     if p.kind == "rigid" and p.pattern == "counter-twist":
         a = bundle.xy[:, 0]
         return bundle.with_xy(
-            lines_to_xy(a, counter_twist_slopes(a, task.R, p.amplitude, p.counter_amplitude), bundle)
+            lines_to_xy(a, counter_twist_slopes(a, task.R, task.amplitude, p.counter_amplitude), bundle)
         )
-    bundle = apply_seed(bundle, task.R, task.seed, p.amplitude)
+    bundle = apply_seed(bundle, task.R, task.seed, task.amplitude)
     if p.kind == "rigid":
         a, b = fit_lines(bundle)
         bundle = bundle.with_xy(lines_to_xy(a, b, bundle))

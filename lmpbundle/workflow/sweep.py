@@ -157,6 +157,10 @@ def _comparable(resolved: dict) -> dict:
     # runs made before these keys existed: the values they ran with
     for key, default in (("pattern", "twist"), ("counter_amplitude", 0.0), ("restarts", 0)):
         d["protocol"].setdefault(key, default)
+    if not isinstance(d["protocol"]["amplitude"], list):  # one amplitude, a number before lists
+        d["protocol"]["amplitude"] = [d["protocol"]["amplitude"]]
+    for t in d["tasks"]:
+        t.setdefault("amplitude", d["protocol"]["amplitude"][0])
     d["minimizer"].setdefault("memory", 8)
     return d
 
@@ -216,7 +220,7 @@ def _task_attrs(config: RunConfig, task: Task, bundle) -> dict:
         "l0": task.l0,
         "r_d": task.r_d,
         "seed": task.seed,
-        "amplitude": config.protocol.amplitude,
+        "amplitude": task.amplitude,
         "eps": config.model.eps,
         "bending": config.model.bending,
         "protocol": config.protocol.kind,
