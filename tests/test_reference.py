@@ -30,6 +30,34 @@ def test_dilated_lattice_cohesion_by_hand():
 
 
 @pytest.mark.fast
+def test_continuum_moduli_of_the_implemented_energy_make_Y_R2_over_K_half_of_gamma():
+    """Uniform strains of a straight bundle give the Lame constants of the implemented cohesion
+    (eps/4 per ordered contact), lambda = mu = sqrt(3) eps / (4 l0); a uniformly bent filament gives
+    the bending rigidity B; so Y R^2 / K = gamma / 2 (docs/model.md, "The factor 2")."""
+    eps, l0, B, R, s = 1.3, 0.2, 0.7, 4.0, 1e-5
+    b = extrude(hexagonal_disk(R), R, 2, l0)
+    site_area = np.sqrt(3) / 2  # Delta0^2 per site of the triangular lattice
+
+    def density(strain):  # cohesive energy per volume of the bulk (three pairs per site)
+        e = reference.cohesion(b.xy @ (np.eye(2) + strain).T, b.pairs, l0, eps)[0]
+        return 3 * e / (b.n_layers * len(b.pairs)) / (site_area * l0)
+
+    lam_plus_mu = density(s * np.eye(2)) / (2 * s**2)  # (1/2)(lambda u_kk^2 + 2 mu u_ij u_ij)
+    mu = density(s * np.array([[0.0, 1.0], [1.0, 0.0]])) / (2 * s**2)
+    lam = lam_plus_mu - mu
+    assert lam == pytest.approx(np.sqrt(3) * eps / (4 * l0), rel=1e-4)
+    assert mu == pytest.approx(np.sqrt(3) * eps / (4 * l0), rel=1e-4)
+    # one filament bent to curvature kappa: E_bend = (B / 2) kappa^2 per length
+    kappa, z = 1e-3, b.z
+    xy = np.stack([0.5 * kappa * z**2, np.zeros_like(z)], axis=-1)[None]
+    rigidity = 2 * reference.bending(xy, l0, B)[0] / (kappa**2 * (len(z) - 2) * l0)
+    assert rigidity == pytest.approx(B, rel=1e-4)
+    Y = 4 * mu * (lam + mu) / (lam + 2 * mu)
+    K = rigidity / site_area  # Frank constant: bending rigidity per area
+    assert Y * R**2 / K == pytest.approx(0.5 * Model(B=B, eps=eps, l0=l0).gamma(R), rel=1e-4)
+
+
+@pytest.mark.fast
 def test_rigid_motion_invariance():
     b = wrinkled_bundle("7", R=3)
     m = Model(B=0.8, eps=1.2)

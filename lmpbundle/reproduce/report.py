@@ -146,7 +146,7 @@ def fivefold_claims(data: dict) -> list[Claim]:
                 f"theta0 differs from the paper's by {rel[0]:.1%} ({pulls[0]:+.1f} sigma), "
                 f"zeta by {rel[1]:.1%} ({pulls[1]:+.1f} sigma); verdict: both within 10 %. "
                 "zeta is in units of gamma, and the cohesion as implemented has Y R^2 / K = gamma / 2 "
-                "(docs/model.md, 'Open point (factor 2)'): "
+                "(docs/model.md, 'The factor 2'): "
                 f"zeta / 2 = {fit['zeta'] / 2:.3g} in the continuum's units"
             )
         else:
