@@ -10,7 +10,8 @@
 PYTHON ?= python3
 VENV   ?= .venv
 BIN     = $(VENV)/bin
-PYTEST  = cd tests && ../$(BIN)/python -m pytest -q -p no:cacheprovider
+# --durations: the slowest tests are listed after every run (the default run is kept near 15 min)
+PYTEST  = cd tests && ../$(BIN)/python -m pytest -q -p no:cacheprovider --durations=20
 # pip installs a copy of the package (and builds the plugin), so the install is redone when
 # one of its sources changes, and only then
 SOURCES := pyproject.toml CMakeLists.txt $(wildcard plugin/*) \
