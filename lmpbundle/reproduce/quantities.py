@@ -14,6 +14,9 @@ from ..theory.continuum import gamma_c as continuum_gamma_c
 PAPER_N0_TILT = {"theta0_deg": 22.1, "zeta": 32.0 / 3.0, "gamma_c": 0.0}  # eq. GammaEstFit, n = 0
 RIGID_EXPONENTS = {"mean_tilt": -1.0 / 3.0, "mean_dtheta": -7.0 / 3.0}  # predicted L/R power laws
 RTOL_ENERGY = 1e-7  # equal energies (relative) when ranking branches: minima found with etol <= 1e-10
+# two starts found distinct minima when their E_total differ by more than this (relative): ten
+# times the scatter of converged minimisations of one state
+RTOL_DISTINCT = 1e-6
 
 
 def by_seed(data: dict) -> dict[int, dict]:

@@ -37,6 +37,7 @@ from .quantities import (
     RIGID_EXPONENTS,
     RIGID_FIT_MIN_LR,
     RIGID_MAPS_AT,
+    RTOL_DISTINCT,
     RTOL_ENERGY,
     by_seed,
     counter_twist_domains,
@@ -412,11 +413,11 @@ def offcentre_claims(data: dict) -> list[Claim]:
 
 def _starts_row(scan: dict, proto: str) -> Claim:
     """Which seed amplitude gave the lowest minimum at each (gamma, r_d), and where the starts
-    found distinct minima (E_total further apart than RTOL_ENERGY relative)."""
+    found distinct minima (E_total further apart than RTOL_DISTINCT relative)."""
     parts = []
     for g, amp, spread, energy in zip(scan["gamma"], scan["amplitude"], scan["spread"], scan["E_total"]):
         won = ", ".join(f"{r:g}: A = {a:g}" for r, a in zip(scan["r_d"], amp) if np.isfinite(a))
-        distinct = spread > RTOL_ENERGY * np.abs(energy)
+        distinct = spread > RTOL_DISTINCT * np.abs(energy)
         apart = ", ".join(f"{r:g} ({d:.3g})" for r, d in zip(scan["r_d"][distinct], spread[distinct]))
         parts.append(f"gamma = {g:g}: the lowest at r_d = {won}; distinct minima at r_d = {apart or 'none'}")
     return Claim(
@@ -425,8 +426,8 @@ def _starts_row(scan: dict, proto: str) -> Claim:
         "; ".join(parts),
         proto,
         "reported",
-        "distinct minima: the starts' E_total differ by more than 1e-7 relative (the difference in "
-        "brackets); one start per r_d would make kappa_c(r_d) depend on the minimiser's path",
+        f"distinct minima: the starts' E_total differ by more than {RTOL_DISTINCT:g} relative (the "
+        "difference in brackets); one start per r_d would make kappa_c(r_d) depend on the minimiser's path",
     )
 
 
