@@ -70,6 +70,26 @@ double segments(const double *X, const double *Y, const double *own, int m0, int
   return largest + poison;
 }
 
+// Largest squared in-plane run of segments [b kRunBlock, (b + 1) kRunBlock) of one filament
+// (nseg segments) for each block b meeting the present segments [m0, m1); infinity for a block
+// holding a segment not on this rank (its run is NaN), and for the blocks outside [m0, m1).
+void block_runs(const double *EX, const double *EY, int nseg, int m0, int m1, int block, int nblock, double *out)
+{
+  for (int b = 0; b < nblock; ++b) {
+    const int lo = b * block, hi = std::min(nseg, lo + block);
+    if (lo < m0 || hi > m1) {
+      out[b] = INFINITY;
+      continue;
+    }
+    double r = 0.0;
+    for (int m = lo; m < hi; ++m) {
+      const double v = EX[m] * EX[m] + EY[m] * EY[m];
+      r = std::isnan(v) ? INFINITY : std::max(r, v);
+    }
+    out[b] = r;
+  }
+}
+
 }    // namespace
 
 FixBundleContact::FixBundleContact(LAMMPS *lmp, int narg, char **arg) :
@@ -114,6 +134,8 @@ FixBundleContact::FixBundleContact(LAMMPS *lmp, int narg, char **arg) :
   tau_local.assign(nfil, 0.0);
   tau.assign(nfil, 0.0);
   tau_hyp.assign(nfil, 1.0);
+  nblock = std::max(1, (nlayer - 1 + kRunBlock - 1) / kRunBlock);
+  block_run2.assign((size_t) nfil * nblock, INFINITY);
   const size_t nv = (size_t) nfil * nlayer;
   for (auto *table : {&X, &Y, &EX, &EY, &EINV}) table->assign(nv, NAN);
   for (auto *table : {&OWN, &FX, &FY}) table->assign(nv, 0.0);
@@ -298,7 +320,7 @@ struct Stream {
 template <int K>
 // compiled for AVX-512, AVX2 and the baseline, chosen at load time (same results: no FMA contraction)
 LMPBUNDLE_SIMD_CLONES
-double contact_stream(const Stream &sm, int n0, int n1, int c, double l0, double tj, double sj,
+double contact_stream(const Stream &sm, int n0, int n1, int c, double l0, double tj, double sj, double reach2,
                       double eps, double delta0, double &offset, int &nflag, int &nowned)
 {
   const double *__restrict xi = sm.xi, *__restrict yi = sm.yi, *__restrict own = sm.own;
@@ -340,7 +362,7 @@ double contact_stream(const Stream &sm, int n0, int n1, int c, double l0, double
     const bool cu = (nu & (r2u + zu * zu >= best)) | ((!nu) & ((reach_u <= 0.0) | (r2u >= reach_u * reach_u)));
     const bool cd = (nd & (r2d + zd * zd >= best)) | ((!nd) & ((reach_d <= 0.0) | (r2d >= reach_d * reach_d)));
     const bool owned = own[n] != 0.0;
-    const bool take = owned & cu & cd;
+    const bool take = owned & cu & cd & (best <= reach2);
     fl[n] = own[n] - (take ? 1.0 : 0.0);    // 1 for owned contacts left to window_contact
     const double stretch = dist - delta0;
     en[n] = take ? 0.25 * eps * stretch * stretch : 0.0;
@@ -437,7 +459,10 @@ void FixBundleContact::gather()
   // run per unit height of its owned segments (over all ranks below)
   for (int i = 0; i < nfil; ++i) {
     tau_local[i] = 0.0;
-    if (plo[i] >= phi[i]) continue;
+    if (plo[i] >= phi[i]) {
+      std::fill_n(&block_run2[(size_t) i * nblock], nblock, INFINITY);
+      continue;
+    }
     const size_t base = (size_t) i * nlayer;
     // a rank's present layers of one filament are a short stretch of its table rows, which the
     // hardware prefetcher only finds after a few misses: start the next filament's rows early
@@ -453,9 +478,21 @@ void FixBundleContact::gather()
       for (int m = lo[i]; m < std::min(hi[i], nlayer - 1); ++m)
         if (OWN[base + m] != 0.0 && std::isnan(EINV[base + m])) missing(i, m + 1, base + m + 1);
     tau_local[i] = sqrt(run2) / l0;
+    block_runs(&EX[base], &EY[base], nlayer - 1, plo[i], std::min(phi[i], nlayer) - 1, kRunBlock, nblock,
+               &block_run2[(size_t) i * nblock]);
   }
   MPI_Allreduce(tau_local.data(), tau.data(), nfil, MPI_DOUBLE, MPI_MAX, world);
   for (int j = 0; j < nfil; ++j) tau_hyp[j] = sqrt(1.0 + tau[j] * tau[j]);
+}
+
+double FixBundleContact::local_run2(int j, int m0, int m1) const
+{
+  m0 = std::max(0, m0);
+  m1 = std::min(nlayer - 2, m1);
+  const double *runs = &block_run2[(size_t) j * nblock];
+  double run2 = 0.0;
+  for (int b = m0 / kRunBlock; b <= m1 / kRunBlock; ++b) run2 = std::max(run2, runs[b]);
+  return run2;
 }
 
 // The closest point of filament j to vertex (i, n) by the general window search; adds the
@@ -465,6 +502,11 @@ double FixBundleContact::window_contact(int i, int n, int j, double &e, double &
   const tagint ta = (tagint) i * nlayer + n, base = (tagint) j * nlayer;
   const double xa = X[ta], ya = Y[ta];
   const double tj = tau[j], sj = tau_hyp[j];
+  // the local tau of j within the reach of vertex n (see compute_contacts), used while the
+  // closest point found is within the reach
+  const int h = reach_layers();
+  const double run2 = local_run2(j, n - h, n + h - 1), reach2 = run2 < INFINITY ? h * l0 * h * l0 : -1.0;
+  const double tl = run2 < INFINITY ? std::min(sqrt(run2) / l0, tj) : tj, sl = sqrt(1.0 + tl * tl);
   double best = INFINITY, dist = INFINITY, bt = 0.0, bdx = 0.0, bdy = 0.0;
   tagint bs = -1;
   // segments m in [n-k, n+k-1]: start with k = 1 and widen each side until it is certified.
@@ -501,14 +543,15 @@ double FixBundleContact::window_contact(int i, int n, int j, double &e, double &
     }
     const double zeta = k * l0;
     dist = sqrt(best);
-    const double reach = dist * sj - tj * zeta;
+    const bool near = best <= reach2;
+    const double t = near ? tl : tj, reach = dist * (near ? sl : sj) - t * zeta;
     for (int side = 0; side < 2; ++side) {
       if (side ? up : down) continue;
       const tagint edge = base + (side ? n + k : n - k);
       const double ex_ = xa - X[edge], ey_ = ya - Y[edge];
       const double r2 = ex_ * ex_ + ey_ * ey_;
-      const bool certified = tj * tj * r2 <= zeta * zeta ? r2 + zeta * zeta >= best
-                                                         : (reach <= 0.0 || r2 >= reach * reach);
+      const bool certified = t * t * r2 <= zeta * zeta ? r2 + zeta * zeta >= best
+                                                       : (reach <= 0.0 || r2 >= reach * reach);
       if (certified) (side ? up : down) = true;
     }
     if (k == 2 && !(up && down)) widened += 1.0;
@@ -536,6 +579,7 @@ void FixBundleContact::compute_contacts()
   // 64 evaluations); the rest by window_contact
   double e = 0.0, tested = 0.0, widened = 0.0, searched = 0.0;
   const bool probe = (++evaluations % 64) == 0;
+  const double reach = reach_layers() * l0;
   for (int i = 0; i < nfil; ++i) {
     if (lo[i] >= hi[i]) continue;
     const size_t bi = (size_t) i * nlayer;
@@ -561,13 +605,28 @@ void FixBundleContact::compute_contacts()
         const Stream sm{&X[bi], &Y[bi], &OWN[bi], &X[bj], &Y[bj], &EX[bj], &EY[bj], &EINV[bj],
                         &FX[bi], &FY[bi], &FX[bj], &FY[bj], &gx[kScratchPad], &gy[kScratchPad], &so[kScratchPad],
                         &st[kScratchPad], &flagged[kScratchPad], &en[kScratchPad]};
-        const double tj = tau[j], sj = tau_hyp[j];
-        if (K == 1)
-          e += contact_stream<1>(sm, n0, n1, c, l0, tj, sj, eps, delta0, offset, nflag, owned);
-        else if (K == 2)
-          e += contact_stream<2>(sm, n0, n1, c, l0, tj, sj, eps, delta0, offset, nflag, owned);
-        else
-          e += contact_stream<3>(sm, n0, n1, c, l0, tj, sj, eps, delta0, offset, nflag, owned);
+        // in chunks of layers, each certified with the local tau of j: the largest slope of
+        // j's segments within kReachLayers layers of the chunk (every point of j farther in
+        // height is at least kReachLayers l0 away, no closer than a contact the chunk takes)
+        for (int a = n0; a < n1; a += kStreamChunk) {
+          const int b = std::min(n1, a + kStreamChunk);
+          const double run2 = local_run2(j, a - reach_layers(), b + reach_layers() - 2);
+          const bool local = run2 < INFINITY;
+          const double tj = local ? std::min(sqrt(run2) / l0, tau[j]) : tau[j];
+          const double sj = local ? sqrt(1.0 + tj * tj) : tau_hyp[j];
+          const double reach2 = local ? reach * reach : INFINITY;
+          double off = 0.0;
+          int nf = 0, ow = 0;
+          if (K == 1)
+            e += contact_stream<1>(sm, a, b, c, l0, tj, sj, reach2, eps, delta0, off, nf, ow);
+          else if (K == 2)
+            e += contact_stream<2>(sm, a, b, c, l0, tj, sj, reach2, eps, delta0, off, nf, ow);
+          else
+            e += contact_stream<3>(sm, a, b, c, l0, tj, sj, reach2, eps, delta0, off, nf, ow);
+          offset += off;
+          nflag += nf;
+          owned += ow;
+        }
         tested += 2.0 * K * (owned - nflag);
         counted = owned - nflag;
         if (nflag) search(n0, n1, true);

@@ -20,6 +20,7 @@
 
 #include "fix.h"
 
+#include <cmath>
 #include <vector>
 
 namespace LAMMPS_NS {
@@ -56,6 +57,10 @@ class FixBundleContact : public Fix {
   void tally_virial();
   double window_contact(int i, int n, int j, double &e, double &tested, double &widened);
   void missing(int filament, int layer, tagint needed_by);
+  // the largest squared in-plane run of j's segments [m0, m1] (clipped to the filament) from the
+  // blocks, infinity if one of them is not on this rank; the reach of the local tau in layers
+  double local_run2(int j, int m0, int m1) const;
+  int reach_layers() const { return (int) std::ceil(kReach * delta0 / l0); }
 
   double eps, delta0, l0;
   bool zero_fz;                            // zero the z forces (fixed layers)
@@ -66,6 +71,13 @@ class FixBundleContact : public Fix {
   bigint evaluations;                      // compute_contacts calls (for the periodic K probe)
   std::vector<double> tau_local, tau;      // largest tilt slope of each filament
   std::vector<double> tau_hyp;             // (1 + tau^2)^(1/2)
+  // largest squared in-plane run of each filament's segments in blocks of kRunBlock segments
+  // (nfil x nblock; infinity where a segment is not on this rank): the local tau of the stream
+  static constexpr int kRunBlock = 16;
+  static constexpr int kStreamChunk = 32;    // layers per stream call
+  static constexpr double kReach = 2.0;      // local tau: heights within kReach delta0 of a vertex
+  int nblock;
+  std::vector<double> block_run2;
   // vertex tables indexed by atom ID - 1 (filament-major, N_f N_v entries; only this rank's
   // local and ghost vertices are filled each evaluation, the others are NaN): position, the
   // in-plane segment to the next vertex and 1/|segment|^2 (3D), 1 if owned, cohesion force

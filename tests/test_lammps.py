@@ -78,6 +78,41 @@ def test_adapted_windows_stay_exact(tmp_path, A, wrinkle, most_searched):
     assert searched < most_searched  # at moderate tilt most contacts stay in the stream
 
 
+def test_local_tau_keeps_the_far_layers_in_the_stream_and_stays_exact(tmp_path):
+    # every layer above the middle shifted by 2 Delta0 across a kink 2.5 layers wide: a slope of
+    # 1.9 there, 0.3 or less elsewhere. Each stream chunk certifies its contacts with the largest
+    # slope of j within 2 Delta0 in height (points farther in height are farther away than the
+    # contact), not the filament's largest, so the layers away from the kink stay in the stream
+    # (with the filament's largest slope 91 % of the contacts went to the general search)
+    b = wrinkled_bundle("5", R=3, length_ratio=8, seed_n=1, A=0.3, wrinkle=0.05)
+    shift = 2.0 * 0.5 * (1 + np.tanh((b.z - 0.5 * b.length) / 0.5))
+    b = b.with_xy(b.xy + np.stack([shift, 0 * shift], axis=-1)[None])
+    slope = np.linalg.norm(np.diff(b.xy, axis=1), axis=-1) / b.l0
+    assert slope.max() > 1.8 and np.median(slope) < 0.2
+    m = Model.from_gamma(100, 3, l0=b.l0)
+    ref = reference.energy(b.xy, b.pairs, m, exhaustive=True)
+    data, topo = write_bundle(b, tmp_path / "bundle.data")
+    deck = render_deck(
+        data_file=data.name,
+        topology_file=topo.name,
+        model=m,
+        comm_cutoff=communication_cutoff(b),
+        mode="energy",
+        forces_file="forces.dump",
+        title="local tau",
+    )
+    deck = deck.replace("run             0\n", "run             70\n", 1)
+    deck += 'print "WINDOWS $(f_coh[3]:%.6f)"\n'
+    (tmp_path / "energy.in").write_text(deck)
+    log = run_deck(tmp_path / "energy.in", tmp_path)
+    searched = float(re.search(r"^WINDOWS (\S+)", log, re.M).group(1))
+    ids, f = read_forces(tmp_path / "forces.dump")
+    f = f[np.argsort(ids)].reshape(b.n_filaments, b.n_layers, 3)
+    assert parse_result(log)["E_coh"] == pytest.approx(ref.E_coh, rel=1e-10)
+    assert np.abs(f[..., :2] + ref.gradient).max() < 1e-8 * np.abs(ref.gradient).max()
+    assert searched < 0.7, searched
+
+
 def test_one_and_two_ranks_agree(tmp_path):
     b = wrinkled_bundle("7", R=3, length_ratio=10, seed_n=3, A=0.3, wrinkle=0.1)
     m = Model.from_gamma(100, 3, l0=b.l0)
