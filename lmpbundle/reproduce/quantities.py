@@ -88,6 +88,7 @@ def rigid_scan(data: dict) -> dict:
 
 
 RIGID_FIT_MIN_LR = 1.0  # the power laws are predicted for long bundles: fitted from L/R = 1 up
+RIGID_TILTED_DEG = 1.0  # the power laws describe the tilted state: minima below this mean tilt are left out
 RIGID_MAPS_AT = (7.0, 1.2)  # (R, L/R) of the paper's double-twist and splay maps
 RIGID_SECTIONS_AT = (5.0, (1.0, 2.0))  # (R, L/R values) of its counter-twist cross-sections
 

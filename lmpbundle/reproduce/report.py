@@ -37,6 +37,7 @@ from .quantities import (
     RIGID_EXPONENTS,
     RIGID_FIT_MIN_LR,
     RIGID_MAPS_AT,
+    RIGID_TILTED_DEG,
     RTOL_DISTINCT,
     RTOL_ENERGY,
     by_seed,
@@ -263,11 +264,21 @@ def rigid_claims(data: dict) -> list[Claim]:
             f"{data['attrs']['size']}: R = {R:g} ({n_f} filaments), L/R = {', '.join(f'{v:g}' for v in x)}, "
             f"{how}; counter-twist and random starts, kicked{_done_text(data)}"
         )
-        fit = x >= RIGID_FIT_MIN_LR
+        untilted = np.degrees(ys["mean_tilt"]) < RIGID_TILTED_DEG
+        fit = (x >= RIGID_FIT_MIN_LR) & ~untilted
+        left_out = (
+            f"; left out, untilted (< {RIGID_TILTED_DEG:g} deg: another state): L/R = "
+            + ", ".join(f"{v:g}" for v in x[untilted])
+            if untilted.any()
+            else ""
+        )
         for key, label in (("mean_tilt", "<theta>"), ("mean_dtheta", "<delta theta>")):
             try:
                 law = fit_power_law(x[fit], np.degrees(ys[key][fit]))
-                ours = f"exponent {law.exponent:.3f} +- {law.exponent_err:.2g} (L/R >= {RIGID_FIT_MIN_LR:g})"
+                ours = (
+                    f"exponent {law.exponent:.3f} +- {law.exponent_err:.2g} (L/R >= {RIGID_FIT_MIN_LR:g}"
+                    f"{left_out})"
+                )
                 agree = abs(law.exponent - RIGID_EXPONENTS[key]) <= max(3 * law.exponent_err, 0.1)
             except InputError as exc:
                 ours, agree = f"no fit ({exc})", False
