@@ -175,7 +175,13 @@ def _datasets(path):
 
 
 @pytest.mark.parametrize(
-    "style, inputs", [("lbfgs", "job_*.json"), ("cg", "deck_*.in"), ("bundle/lbfgs", "deck_*.in")]
+    "style, inputs",
+    [
+        ("lbfgs", "job_*.json"),
+        # the same deck path as bundle/lbfgs, with a LAMMPS min_style and its hftn polish (slow)
+        pytest.param("cg", "deck_*.in", marks=pytest.mark.slow),
+        ("bundle/lbfgs", "deck_*.in"),
+    ],
 )
 def test_sigkill_then_resume_is_bitwise_identical(tmp_path, style, inputs):
     cfg_path = tmp_path / "resume.toml"
