@@ -46,12 +46,11 @@ def test_windowed_search_is_exact_at_strong_tilt(tmp_path, A, wrinkle):
     assert np.abs(out["forces"][..., :2] + ref.gradient).max() < 1e-8 * np.abs(ref.gradient).max()
 
 
-@pytest.mark.parametrize("A, wrinkle, most_searched", [(0.5, 0.1, 0.1), (1.0, 0.1, 1.0), (1.5, 0.2, 1.0)])
-def test_adapted_windows_stay_exact(tmp_path, A, wrinkle, most_searched):
-    # after 70 evaluations at fixed positions in one run every pair's window has adapted
-    # (half-width K up to 3, centre c off the layer, one probe of a smaller K at the 64th); the
-    # stream and the general search must still find the segments of the exhaustive reference
-    b = wrinkled_bundle("5", R=3, length_ratio=8, seed_n=1, A=A, wrinkle=wrinkle)
+def _exact_after_adapting(b, tmp_path):
+    """Run 70 evaluations at fixed positions (every pair's window adapts: half-width K up to 3,
+    centre c off the layer, one probe of a smaller K at the 64th), assert that the 71st equals
+    the exhaustive reference (every segment of every neighbour), and return the plugin's
+    segments tested per contact and fraction of contacts left to the general search."""
     m = Model.from_gamma(100, 3, l0=b.l0)
     ref = reference.energy(b.xy, b.pairs, m, exhaustive=True)
     data, topo = write_bundle(b, tmp_path / "bundle.data")
@@ -74,6 +73,15 @@ def test_adapted_windows_stay_exact(tmp_path, A, wrinkle, most_searched):
     assert parse_result(log)["E_coh"] == pytest.approx(ref.E_coh, rel=1e-10)
     assert np.abs(f[..., :2] + ref.gradient).max() < 1e-8 * np.abs(ref.gradient).max()
     print("segments tested per contact", tested, "fraction left to the general search", searched)
+    return tested, searched
+
+
+@pytest.mark.parametrize("A, wrinkle, most_searched", [(0.5, 0.1, 0.1), (1.0, 0.1, 1.0), (1.5, 0.2, 1.0)])
+def test_adapted_windows_stay_exact(tmp_path, A, wrinkle, most_searched):
+    # after the windows adapted, the stream and the general search must still find the
+    # segments of the exhaustive reference
+    b = wrinkled_bundle("5", R=3, length_ratio=8, seed_n=1, A=A, wrinkle=wrinkle)
+    tested, searched = _exact_after_adapting(b, tmp_path)
     assert tested > 2.5  # wider windows were used
     assert searched < most_searched  # at moderate tilt most contacts stay in the stream
 
@@ -89,27 +97,7 @@ def test_local_tau_keeps_the_far_layers_in_the_stream_and_stays_exact(tmp_path):
     b = b.with_xy(b.xy + np.stack([shift, 0 * shift], axis=-1)[None])
     slope = np.linalg.norm(np.diff(b.xy, axis=1), axis=-1) / b.l0
     assert slope.max() > 1.8 and np.median(slope) < 0.2
-    m = Model.from_gamma(100, 3, l0=b.l0)
-    ref = reference.energy(b.xy, b.pairs, m, exhaustive=True)
-    data, topo = write_bundle(b, tmp_path / "bundle.data")
-    deck = render_deck(
-        data_file=data.name,
-        topology_file=topo.name,
-        model=m,
-        comm_cutoff=communication_cutoff(b),
-        mode="energy",
-        forces_file="forces.dump",
-        title="local tau",
-    )
-    deck = deck.replace("run             0\n", "run             70\n", 1)
-    deck += 'print "WINDOWS $(f_coh[3]:%.6f)"\n'
-    (tmp_path / "energy.in").write_text(deck)
-    log = run_deck(tmp_path / "energy.in", tmp_path)
-    searched = float(re.search(r"^WINDOWS (\S+)", log, re.M).group(1))
-    ids, f = read_forces(tmp_path / "forces.dump")
-    f = f[np.argsort(ids)].reshape(b.n_filaments, b.n_layers, 3)
-    assert parse_result(log)["E_coh"] == pytest.approx(ref.E_coh, rel=1e-10)
-    assert np.abs(f[..., :2] + ref.gradient).max() < 1e-8 * np.abs(ref.gradient).max()
+    _, searched = _exact_after_adapting(b, tmp_path)
     assert searched < 0.7, searched
 
 
