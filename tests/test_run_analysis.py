@@ -161,66 +161,6 @@ def test_analyze_run_is_complete_and_resumes_where_it_stopped(sweep_run, tmp_pat
     assert analyze_run(sweep_run, quiet=True).analysed_steps == 0
 
 
-def test_plot_run_draws_every_figure(sweep_run, rigid_run, tmp_path):
-    for run, expected in (
-        (
-            sweep_run,
-            ["energy_tilt_vs_gamma", "tilt_fit", "tilt_profile", "maps_n0", "bundle3d_n1", "surface_n1"],
-        ),
-        (rigid_run, ["tilt_vs_length_ratio", "tilt_profile", "maps_LR1-n0", "surface_LR3-n0"]),
-    ):
-        proc = subprocess.run(
-            [
-                sys.executable,
-                "-c",
-                "from lmpbundle.cli import main; main()",
-                "plot",
-                str(run),
-                "--surfaces",
-                "--trim",
-                "0.1",
-            ],
-            capture_output=True,
-            text=True,
-        )
-        assert proc.returncode == 0, proc.stderr
-        for stem in expected:
-            for suffix in (".png", ".pdf"):
-                assert (run / "figures" / f"{stem}{suffix}").stat().st_size > 1000
-    chosen = subprocess.run(
-        [
-            sys.executable,
-            "-c",
-            "from lmpbundle.cli import main; main()",
-            "plot",
-            str(sweep_run),
-            "--heights",
-            "0.5,2.5",
-            "--colour",
-            "keff",
-            "--out",
-            str(tmp_path / "f"),
-        ],
-        capture_output=True,
-        text=True,
-    )
-    assert chosen.returncode == 0, chosen.stderr
-    assert (tmp_path / "f" / "maps_n0.png").stat().st_size > 1000
-    for args, words in (
-        (["--trim", "0.7"], ["--trim", "0.5"]),
-        (["--heights", "1,99"], ["--heights", "L = 5"]),
-    ):
-        bad = subprocess.run(
-            [sys.executable, "-c", "from lmpbundle.cli import main; main()", "plot", str(sweep_run), *args],
-            capture_output=True,
-            text=True,
-        )
-        assert bad.returncode == 2 and all(w in bad.stderr for w in words), bad.stderr
-
-
-# ---- plot: read-only, surfaces on request, what the figures say --------------------------------
-
-
 def _cli_plot(run, *args):
     return subprocess.run(
         [sys.executable, "-c", "from lmpbundle.cli import main; main()", "plot", str(run), *args],
@@ -229,8 +169,13 @@ def _cli_plot(run, *args):
     )
 
 
-def test_plot_leaves_results_h5_alone_and_draws_surfaces_only_when_asked(sweep_run, tmp_path):
+def _sha_and_mtime(path):
     import hashlib
+
+    return hashlib.sha256(path.read_bytes()).hexdigest(), path.stat().st_mtime_ns
+
+
+def test_plot_draws_every_figure_read_only_with_surfaces_on_request(sweep_run, rigid_run, tmp_path):
     import shutil
 
     run = tmp_path / "run"
@@ -238,7 +183,7 @@ def test_plot_leaves_results_h5_alone_and_draws_surfaces_only_when_asked(sweep_r
     with h5py.File(run / "results.h5", "a") as f:  # a run nobody analysed
         f.pop("analysis", None)
     h5 = run / "results.h5"
-    before = (hashlib.sha256(h5.read_bytes()).hexdigest(), h5.stat().st_mtime_ns)
+    before = _sha_and_mtime(h5)
     proc = _cli_plot(run)
     assert proc.returncode == 0, proc.stderr
     figures = {p.name for p in (run / "figures").iterdir()}
@@ -250,13 +195,39 @@ def test_plot_leaves_results_h5_alone_and_draws_surfaces_only_when_asked(sweep_r
         "bundle3d_n0.pdf",
     } <= figures
     assert not any(n.startswith("surface_") for n in figures) and not (run / "analysis").exists()
-    assert (hashlib.sha256(h5.read_bytes()).hexdigest(), h5.stat().st_mtime_ns) == before
-    proc = _cli_plot(run, "--surfaces", "--out", str(tmp_path / "f"))
-    assert proc.returncode == 0, proc.stderr
+    assert _sha_and_mtime(h5) == before
+    for plotted, expected in (
+        (
+            run,
+            [
+                "energy_tilt_vs_gamma",
+                "tilt_fit",
+                "tilt_profile",
+                "maps_n0",
+                "bundle3d_n1",
+                "surface_n0",
+                "surface_n1",
+            ],
+        ),
+        (rigid_run, ["tilt_vs_length_ratio", "tilt_profile", "maps_LR1-n0", "surface_LR3-n0"]),
+    ):
+        proc = _cli_plot(plotted, "--surfaces", "--trim", "0.1", "--out", str(tmp_path / plotted.name))
+        assert proc.returncode == 0, proc.stderr
+        for stem in expected:
+            for suffix in (".png", ".pdf"):
+                assert (tmp_path / plotted.name / f"{stem}{suffix}").stat().st_size > 1000
     for name in ("n0", "n1"):
-        assert (tmp_path / "f" / f"surface_{name}.png").stat().st_size > 10_000
-    assert (hashlib.sha256(h5.read_bytes()).hexdigest(), h5.stat().st_mtime_ns) == before
-    assert not (run / "analysis").exists()
+        assert (tmp_path / run.name / f"surface_{name}.png").stat().st_size > 10_000
+    assert _sha_and_mtime(h5) == before and not (run / "analysis").exists()
+    chosen = _cli_plot(run, "--heights", "0.5,2.5", "--colour", "keff", "--out", str(tmp_path / "f"))
+    assert chosen.returncode == 0, chosen.stderr
+    assert (tmp_path / "f" / "maps_n0.png").stat().st_size > 1000
+    for args, words in (
+        (["--trim", "0.7"], ["--trim", "0.5"]),
+        (["--heights", "1,99"], ["--heights", "L = 5"]),
+    ):
+        bad = _cli_plot(run, *args)
+        assert bad.returncode == 2 and all(w in bad.stderr for w in words), bad.stderr
 
 
 def test_importing_the_figure_modules_selects_no_backend():
