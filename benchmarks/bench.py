@@ -20,6 +20,10 @@ Everything a report compares is measured in one call, so the ratios hold on a no
   and scipy L-BFGS-B, each on the plugin and on the reference; the target is the
   lowest final energy of all methods, reached when within ``rel_energy`` of it. Evaluations to
   the target for LAMMPS are iterations-to-target x (evaluations / iterations) of that run.
+* A bent state: the plugin at the same bundle with every layer above the middle shifted by
+  2 Delta0 across a kink a few layers wide (slope ~2 there, the seed's elsewhere), as the
+  off-centre minima bend; its cost against the seed's in the same run, and the fraction of
+  contacts its certificate leaves to the general search (``f_coh[3]``).
 * Scaling: plugin ms per evaluation against vertex count, fitted exponent.
 """
 
@@ -78,6 +82,13 @@ class Case:
         )
 
 
+def kinked(b: Bundle, shift: float = 2.0, width: float = 0.5) -> Bundle:
+    """``b`` with every layer above the middle shifted by ``shift`` (Delta0) along x, across a
+    tanh kink of ``width`` (Delta0) at mid-height: the largest slope is ``shift / (2 width)``."""
+    u = 0.5 * shift * (1 + np.tanh((b.z - 0.5 * b.length) / width))
+    return b.with_xy(b.xy + np.stack([u, np.zeros_like(u)], axis=-1)[None])
+
+
 def contacts(b: Bundle) -> int:
     """Vertex-neighbour contacts: each vertex with each neighbour filament (both directions)."""
     return 2 * len(b.pairs) * b.n_layers
@@ -123,10 +134,13 @@ def plugin_eval(b: Bundle, m: Model, workdir: Path, np_ranks: int = 1, steps: in
         mode="energy",
         title="benchmark: force evaluation",
     )
-    (workdir / "bench.in").write_text(deck + f"thermo {steps}\nrun {steps}\n")
+    windows = 'print "WINDOWS $(f_coh[1]:%.6f) $(f_coh[3]:%.6f)"\n'  # after the last evaluation
+    (workdir / "bench.in").write_text(deck + f"thermo {steps}\nrun {steps}\n" + windows)
     cmd = lammps_command(np_ranks) + ["-in", "bench.in", "-log", "bench.log", "-screen", "none", "-nocite"]
     _, rss = _run_measured(cmd, workdir, lammps_environment())
-    out = {"ms_per_eval": _loop_ms((workdir / "bench.log").read_text(), steps)}
+    log = (workdir / "bench.log").read_text()
+    tested, searched = map(float, re.search(r"^WINDOWS (\S+) (\S+)", log, re.M).groups())
+    out = {"ms_per_eval": _loop_ms(log, steps), "segments_per_contact": tested, "searched_fraction": searched}
     if np_ranks == 1:
         out["peak_memory_MB"] = rss
     return out
@@ -198,24 +212,27 @@ def child_eval(engine: str, b: Bundle, m: Model, workdir: Path, steps: int) -> d
 
 
 def best_plugin_evals(
-    b: Bundle, m: Model, workdir: Path, steps: int, repeats: int, ranks=(1, 2)
-) -> dict[int, dict]:
-    """The plugin's ms per evaluation on each rank count, best of ``repeats`` runs taken in turn
-    (1, 2, 1, 2, ...): on a machine whose speed drifts the minimum is the code's cost, the
-    slower runs also measure the neighbours. Every run's time is kept (``ms_per_eval_runs``), the
-    peak memory is the largest of the runs."""
-    runs: dict[int, list] = {k: [] for k in ranks}
+    arms: dict[str, tuple[Bundle, int]], m: Model, workdir: Path, steps: int, repeats: int
+) -> dict:
+    """The plugin's ms per evaluation of each arm (name: bundle and rank count), best of
+    ``repeats`` runs taken in turn (arm 1, arm 2, ..., arm 1, ...): on a machine whose speed
+    drifts the minimum is the code's cost, the slower runs also measure the neighbours. Every
+    run's time is kept (``ms_per_eval_runs``), the peak memory of 1-rank arms is the largest of
+    the runs; the window statistics are those after the last run's last evaluation."""
+    runs: dict[str, list] = {k: [] for k in arms}
     for _ in range(repeats):
-        for k in ranks:
-            runs[k].append(plugin_eval(b, m, workdir / f"plugin_np{k}", k, steps))
+        for name, (b, ranks) in arms.items():
+            runs[name].append(plugin_eval(b, m, workdir / f"plugin_{name}", ranks, steps))
     out = {}
-    for k, rs in runs.items():
-        out[k] = {
+    for name, rs in runs.items():
+        out[name] = {
             "ms_per_eval": min(r["ms_per_eval"] for r in rs),
             "ms_per_eval_runs": [r["ms_per_eval"] for r in rs],
+            "segments_per_contact": rs[-1]["segments_per_contact"],
+            "searched_fraction": rs[-1]["searched_fraction"],
         }
-        if k == 1:
-            out[k]["peak_memory_MB"] = max(r["peak_memory_MB"] for r in rs)
+        if arms[name][1] == 1:
+            out[name]["peak_memory_MB"] = max(r["peak_memory_MB"] for r in rs)
     return out
 
 
@@ -224,8 +241,10 @@ def force_benchmark(size: str, workdir: Path, steps: int = 100, repeats: int = 5
     case = Case(R=SIZES[size])
     b, m = case.build()
     nc = contacts(b)
-    best = best_plugin_evals(b, m, workdir, steps, repeats)
-    lam, lam2 = best[1], best[2]
+    bent = kinked(b)
+    best = best_plugin_evals({"np1": (b, 1), "np2": (b, 2), "kinked": (bent, 1)}, m, workdir, steps, repeats)
+    lam, lam2, kink = best["np1"], best["np2"], best["kinked"]
+    kink["largest_slope"] = float((np.linalg.norm(np.diff(bent.xy, axis=1), axis=-1) / b.l0).max())
     ext = child_eval("external", b, m, workdir / "external", max(steps // 10, 5))
     ref = child_eval("reference", b, m, workdir / "reference", 5)
     engines = {"lammps": lam, "external": ext, "reference": ref}
@@ -242,7 +261,9 @@ def force_benchmark(size: str, workdir: Path, steps: int = 100, repeats: int = 5
         "repeats": repeats,
         "engines": engines,
         "mpi": {"1": lam["ms_per_eval"], "2": lam2["ms_per_eval"]},
+        "kinked": kink,
         "ratios": {
+            "kinked/seed": kink["ms_per_eval"] / lam["ms_per_eval"],
             "reference/lammps": ref["ms_per_eval"] / lam["ms_per_eval"],
             "external/lammps": ext["ms_per_eval"] / lam["ms_per_eval"],
             "mpi_speedup_2": lam["ms_per_eval"] / lam2["ms_per_eval"],
@@ -257,7 +278,7 @@ def scaling(workdir: Path, radii=(3.0, 4.0, 5.0, 7.0, 10.0), steps: int = 100, r
     points = []
     for R in radii:
         b, m = Case(R=R).build()
-        ms = best_plugin_evals(b, m, workdir / f"scaling_R{R:g}", steps, repeats, ranks=(1,))[1][
+        ms = best_plugin_evals({"np1": (b, 1)}, m, workdir / f"scaling_R{R:g}", steps, repeats)["np1"][
             "ms_per_eval"
         ]
         points.append(
@@ -530,8 +551,8 @@ def time_to_minimum(
         # minimum (the cost of a contact search depends on the tilt), measured in this run
         one = bundle_runs[0]
         at_min = best_plugin_evals(
-            b.with_xy(one.pop("xy")), m, workdir / "plugin_at_minimum", steps=50, repeats=3, ranks=(1,)
-        )[1]["ms_per_eval"]
+            {"at_minimum": (b.with_xy(one.pop("xy")), 1)}, m, workdir, steps=50, repeats=3
+        )["at_minimum"]["ms_per_eval"]
         summary: dict = {
             "style": "bundle/lbfgs",
             "ms_per_eval": one["ms_per_eval"],
@@ -684,6 +705,16 @@ def markdown(result: dict) -> str:
         + ", ".join(f"{v:.2f}" for v in e["lammps"].get("ms_per_eval_runs", []))
         + " ms).",
     ]
+    if "kinked" in result:
+        k, seed = result["kinked"], e["lammps"]
+        lines += [
+            "",
+            f"Bent state (every layer above the middle shifted by 2 Delta0 across a kink, largest slope "
+            f"{k['largest_slope']:.2f}): {k['ms_per_eval']:.2f} ms per evaluation, 1 rank, "
+            f"{r['kinked/seed']:.2f}x the seed's; contacts left to the general search "
+            f"{k['searched_fraction']:.1%} (seed: {seed['searched_fraction']:.1%}), segments tested "
+            f"per contact {k['segments_per_contact']:.2f} (seed: {seed['segments_per_contact']:.2f}).",
+        ]
     if "analysis" in result:
         a = result["analysis"]
         lines += [

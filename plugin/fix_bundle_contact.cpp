@@ -70,24 +70,29 @@ double segments(const double *X, const double *Y, const double *own, int m0, int
   return largest + poison;
 }
 
-// Largest squared in-plane run of segments [b kRunBlock, (b + 1) kRunBlock) of one filament
-// (nseg segments) for each block b meeting the present segments [m0, m1); infinity for a block
-// holding a segment not on this rank (its run is NaN), and for the blocks outside [m0, m1).
-void block_runs(const double *EX, const double *EY, int nseg, int m0, int m1, int block, int nblock, double *out)
+// Per vertex n in [n0, n1) of one filament (nseg segments): the largest squared in-plane run of
+// its segments [n - h, n + h - 1] clipped to the filament, infinity if one of them is not among
+// the present segments [m0, m1) (or has an absent end: its run is NaN). A sliding maximum over
+// windows of 2h segments in three passes (van Herk / Gil-Werman: maxima within blocks of 2h
+// from the left and from the right); `scratch` holds the runs and the two passes.
+void local_runs(const double *EX, const double *EY, int nseg, int m0, int m1, int n0, int n1, int h,
+                std::vector<double> &scratch, double *out)
 {
-  for (int b = 0; b < nblock; ++b) {
-    const int lo = b * block, hi = std::min(nseg, lo + block);
-    if (lo < m0 || hi > m1) {
-      out[b] = INFINITY;
-      continue;
+  const int w = 2 * h, first = n0 - h, len = n1 - n0 + w - 1;
+  scratch.resize(3 * (size_t) len);
+  double *v = scratch.data(), *left = v + len, *right = left + len;
+  for (int k = 0; k < len; ++k) {
+    const int m = first + k;
+    double r = 0.0;    // beyond the filament's ends: no segment
+    if (m >= 0 && m < nseg) {
+      r = m >= m0 && m < m1 ? EX[m] * EX[m] + EY[m] * EY[m] : INFINITY;
+      r = std::isnan(r) ? INFINITY : r;
     }
-    double r = 0.0;
-    for (int m = lo; m < hi; ++m) {
-      const double v = EX[m] * EX[m] + EY[m] * EY[m];
-      r = std::isnan(v) ? INFINITY : std::max(r, v);
-    }
-    out[b] = r;
+    v[k] = r;
   }
+  for (int k = 0; k < len; ++k) left[k] = k % w == 0 ? v[k] : std::max(left[k - 1], v[k]);
+  for (int k = len - 1; k >= 0; --k) right[k] = k % w == w - 1 || k == len - 1 ? v[k] : std::max(right[k + 1], v[k]);
+  for (int n = n0; n < n1; ++n) out[n] = std::max(right[n - n0], left[n - n0 + w - 1]);
 }
 
 }    // namespace
@@ -134,15 +139,14 @@ FixBundleContact::FixBundleContact(LAMMPS *lmp, int narg, char **arg) :
   tau_local.assign(nfil, 0.0);
   tau.assign(nfil, 0.0);
   tau_hyp.assign(nfil, 1.0);
-  nblock = std::max(1, (nlayer - 1 + kRunBlock - 1) / kRunBlock);
-  block_run2.assign((size_t) nfil * nblock, INFINITY);
   const size_t nv = (size_t) nfil * nlayer;
-  for (auto *table : {&X, &Y, &EX, &EY, &EINV}) table->assign(nv, NAN);
+  for (auto *table : {&X, &Y, &EX, &EY, &EINV, &TL, &SL, &R2}) table->assign(nv, NAN);
   for (auto *table : {&OWN, &FX, &FY}) table->assign(nv, 0.0);
   for (auto *table : {&gx, &gy, &so, &st, &flagged, &en}) table->assign(nlayer + 2 * kScratchPad, 0.0);
   for (auto *range : {&lo, &hi, &plo, &phi}) range->assign(nfil, 0);
-  centre.assign(nbr_list.size(), 0);
-  halfwidth.assign(nbr_list.size(), 1);
+  nchunk = (nlayer + kWindowChunk - 1) / kWindowChunk;
+  centre.assign(nbr_list.size() * nchunk, 0);
+  halfwidth.assign(nbr_list.size() * nchunk, 1);
   for (int k = 0; k < 3; ++k) stats_local[k] = stats_all[k] = 0.0;
 }
 
@@ -301,9 +305,9 @@ void FixBundleContact::missing(int filament, int layer, tagint needed_by)
 namespace {
 
 // One ordered pair i -> j over layers [n0, n1): the distance from vertex (i, n) to the 2K
-// segments q - K .. q + K - 1 of j around vertex q = n + c (c, K: the pair's window centre and
-// half-width), certified as in window_contact at the edge vertices q + K (height zu above the
-// vertex) and q - K (zd below). Branch-free, so that the compiler vectorises it; per-lane results
+// segments q - K .. q + K - 1 of j around vertex q = n + c (c, K: the window centre and
+// half-width of the pair's chunk), certified as in window_contact, with j's local tau at layer
+// n, at the edge vertices q + K (height zu above the vertex) and q - K (zd below). Branch-free, so that the compiler vectorises it; per-lane results
 // go to scratch rows. Certified owned contacts add their energy and their force on (i, n); the
 // force on j's closest segment (offset `so` from q, parameter `st`, force g) is added after
 // the loop. Owned contacts that the window does not certify (or that touch a missing vertex) are
@@ -313,6 +317,7 @@ namespace {
 struct Stream {
   const double *xi, *yi, *own;                      // vertex (i, n)
   const double *xj, *yj, *ex, *ey, *einv;           // filament j
+  const double *tl, *sl, *r2;                       // j's local tau, (1 + tau^2)^(1/2), reach^2 at layer n
   double *fxi, *fyi, *fxj, *fyj;
   double *gx, *gy, *so, *st, *flagged, *en;         // scratch rows, one entry per layer
 };
@@ -320,10 +325,11 @@ struct Stream {
 template <int K>
 // compiled for AVX-512, AVX2 and the baseline, chosen at load time (same results: no FMA contraction)
 LMPBUNDLE_SIMD_CLONES
-double contact_stream(const Stream &sm, int n0, int n1, int c, double l0, double tj, double sj, double reach2,
-                      double eps, double delta0, double &offset, int &nflag, int &nowned)
+double contact_stream(const Stream &sm, int n0, int n1, int c, double l0, double eps, double delta0, double &offset,
+                      int &nflag, int &nowned)
 {
   const double *__restrict xi = sm.xi, *__restrict yi = sm.yi, *__restrict own = sm.own;
+  const double *__restrict tl = sm.tl, *__restrict sl = sm.sl, *__restrict r2 = sm.r2;
   const double *__restrict xj = sm.xj + c, *__restrict yj = sm.yj + c;
   const double *__restrict ex = sm.ex + c, *__restrict ey = sm.ey + c, *__restrict einv = sm.einv + c;
   double *__restrict fxi = sm.fxi, *__restrict fyi = sm.fyi;
@@ -356,13 +362,13 @@ double contact_stream(const Stream &sm, int n0, int n1, int c, double l0, double
     // certificates at the edge vertices q + K and q - K
     const double px = xi[n] - xj[n + K], py = yi[n] - yj[n + K], r2u = px * px + py * py;
     const double mx = xi[n] - xj[n - K], my = yi[n] - yj[n - K], r2d = mx * mx + my * my;
-    const double reach_u = dist * sj - tj * zu, reach_d = dist * sj - tj * zd;
+    const double tj = tl[n], reach_u = dist * sl[n] - tj * zu, reach_d = dist * sl[n] - tj * zd;
     // (bitwise logic, no short-circuit control flow, so that the loop vectorises)
     const bool nu = tj * tj * r2u <= zu * zu, nd = tj * tj * r2d <= zd * zd;
     const bool cu = (nu & (r2u + zu * zu >= best)) | ((!nu) & ((reach_u <= 0.0) | (r2u >= reach_u * reach_u)));
     const bool cd = (nd & (r2d + zd * zd >= best)) | ((!nd) & ((reach_d <= 0.0) | (r2d >= reach_d * reach_d)));
     const bool owned = own[n] != 0.0;
-    const bool take = owned & cu & cd & (best <= reach2);
+    const bool take = owned & cu & cd & (best <= r2[n]);
     fl[n] = own[n] - (take ? 1.0 : 0.0);    // 1 for owned contacts left to window_contact
     const double stretch = dist - delta0;
     en[n] = take ? 0.25 * eps * stretch * stretch : 0.0;
@@ -425,7 +431,7 @@ void FixBundleContact::gather()
   // vertices absent on this rank are NaN, not owned
   if (neighbor->ncalls != built_at || nall != (int) touched.size() || nlocal != built_nlocal) {
     for (tagint t : touched) {
-      X[t] = Y[t] = EX[t] = EY[t] = EINV[t] = NAN;
+      X[t] = Y[t] = EX[t] = EY[t] = EINV[t] = TL[t] = SL[t] = R2[t] = NAN;
       OWN[t] = 0.0;
     }
     touched.resize(nall);
@@ -459,10 +465,7 @@ void FixBundleContact::gather()
   // run per unit height of its owned segments (over all ranks below)
   for (int i = 0; i < nfil; ++i) {
     tau_local[i] = 0.0;
-    if (plo[i] >= phi[i]) {
-      std::fill_n(&block_run2[(size_t) i * nblock], nblock, INFINITY);
-      continue;
-    }
+    if (plo[i] >= phi[i]) continue;
     const size_t base = (size_t) i * nlayer;
     // a rank's present layers of one filament are a short stretch of its table rows, which the
     // hardware prefetcher only finds after a few misses: start the next filament's rows early
@@ -478,21 +481,25 @@ void FixBundleContact::gather()
       for (int m = lo[i]; m < std::min(hi[i], nlayer - 1); ++m)
         if (OWN[base + m] != 0.0 && std::isnan(EINV[base + m])) missing(i, m + 1, base + m + 1);
     tau_local[i] = sqrt(run2) / l0;
-    block_runs(&EX[base], &EY[base], nlayer - 1, plo[i], std::min(phi[i], nlayer) - 1, kRunBlock, nblock,
-               &block_run2[(size_t) i * nblock]);
+    local_runs(&EX[base], &EY[base], nlayer - 1, plo[i], std::min(phi[i], nlayer) - 1, plo[i], phi[i],
+               reach_layers(), runs_scratch, &R2[base]);
   }
   MPI_Allreduce(tau_local.data(), tau.data(), nfil, MPI_DOUBLE, MPI_MAX, world);
   for (int j = 0; j < nfil; ++j) tau_hyp[j] = sqrt(1.0 + tau[j] * tau[j]);
-}
-
-double FixBundleContact::local_run2(int j, int m0, int m1) const
-{
-  m0 = std::max(0, m0);
-  m1 = std::min(nlayer - 2, m1);
-  const double *runs = &block_run2[(size_t) j * nblock];
-  double run2 = 0.0;
-  for (int b = m0 / kRunBlock; b <= m1 / kRunBlock; ++b) run2 = std::max(run2, runs[b]);
-  return run2;
+  // the local tau of each present vertex (the certificates of compute_contacts), bounded by
+  // tau_j; where a segment within the reach is not on this rank, tau_j and an unbounded reach
+  const double reach = reach_layers() * l0, reach2 = reach * reach;
+  for (int j = 0; j < nfil; ++j) {
+    const size_t base = (size_t) j * nlayer;
+    for (int n = plo[j]; n < phi[j]; ++n) {
+      const double run2 = R2[base + n];
+      const bool local = run2 < INFINITY;
+      const double t = local ? std::min(sqrt(run2) / l0, tau[j]) : tau[j];
+      TL[base + n] = t;
+      SL[base + n] = local ? sqrt(1.0 + t * t) : tau_hyp[j];
+      R2[base + n] = local ? reach2 : INFINITY;
+    }
+  }
 }
 
 // The closest point of filament j to vertex (i, n) by the general window search; adds the
@@ -502,11 +509,9 @@ double FixBundleContact::window_contact(int i, int n, int j, double &e, double &
   const tagint ta = (tagint) i * nlayer + n, base = (tagint) j * nlayer;
   const double xa = X[ta], ya = Y[ta];
   const double tj = tau[j], sj = tau_hyp[j];
-  // the local tau of j within the reach of vertex n (see compute_contacts), used while the
-  // closest point found is within the reach
-  const int h = reach_layers();
-  const double run2 = local_run2(j, n - h, n + h - 1), reach2 = run2 < INFINITY ? h * l0 * h * l0 : -1.0;
-  const double tl = run2 < INFINITY ? std::min(sqrt(run2) / l0, tj) : tj, sl = sqrt(1.0 + tl * tl);
+  // the local tau of j at layer n (see gather), used while the closest point found is within
+  // the reach
+  const double tl = TL[base + n], sl = SL[base + n], reach2 = R2[base + n];
   double best = INFINITY, dist = INFINITY, bt = 0.0, bdx = 0.0, bdy = 0.0;
   tagint bs = -1;
   // segments m in [n-k, n+k-1]: start with k = 1 and widen each side until it is certified.
@@ -573,76 +578,64 @@ void FixBundleContact::compute_contacts()
 {
   gather();
 
-  // every ordered neighbour pair (i, j): the owned layers of i in one vectorised stream with a
-  // window of half-width K centred c layers away, both from the last evaluation (K grows when
-  // more than 1/16 of the pair's contacts were left uncertified, and is probed one smaller every
-  // 64 evaluations); the rest by window_contact
+  // every ordered neighbour pair (i, j), in chunks of kWindowChunk layers: the owned layers of i
+  // in the chunk in one vectorised stream with a window of half-width K centred c layers away,
+  // both the chunk's from the last evaluation (K grows when more than 1/16 of the chunk's
+  // contacts were left uncertified, and is probed one smaller every 64 evaluations), so that a
+  // bend or kink widens the windows where it is, not along the whole filament; the rest by
+  // window_contact
   double e = 0.0, tested = 0.0, widened = 0.0, searched = 0.0;
   const bool probe = (++evaluations % 64) == 0;
-  const double reach = reach_layers() * l0;
   for (int i = 0; i < nfil; ++i) {
     if (lo[i] >= hi[i]) continue;
     const size_t bi = (size_t) i * nlayer;
     for (int q = nbr_start[i]; q < nbr_start[i + 1]; ++q) {
       const int j = nbr_list[q];
       const size_t bj = (size_t) j * nlayer;
-      const int K = probe && halfwidth[q] > 1 ? halfwidth[q] - 1 : halfwidth[q];
-      const int cmax = K - 1;    // |c| < K: the edge vertices strictly above and below the vertex
-      const int c = std::max(-cmax, std::min(cmax, (int) centre[q]));
-      const int n0 = std::max(lo[i], K - c), n1 = std::min(hi[i], nlayer - K - c);
-      double offset = 0.0, rest = 0.0;
-      int nflag = 0, counted = 0, owned = 0;
-      // the general search for the owned layers of [from, to) that need it
-      auto search = [&](int from, int to, bool flagged_only = false) {
-        for (int n = from; n < to; ++n) {
-          if (OWN[bi + n] == 0.0 || (flagged_only && flagged[kScratchPad + n] == 0.0)) continue;
-          rest += window_contact(i, n, j, e, tested, widened);
-          ++counted;
-          searched += 1.0;
-        }
-      };
-      if (n0 < n1) {
-        const Stream sm{&X[bi], &Y[bi], &OWN[bi], &X[bj], &Y[bj], &EX[bj], &EY[bj], &EINV[bj],
-                        &FX[bi], &FY[bi], &FX[bj], &FY[bj], &gx[kScratchPad], &gy[kScratchPad], &so[kScratchPad],
-                        &st[kScratchPad], &flagged[kScratchPad], &en[kScratchPad]};
-        // in chunks of layers, each certified with the local tau of j: the largest slope of
-        // j's segments within kReachLayers layers of the chunk (every point of j farther in
-        // height is at least kReachLayers l0 away, no closer than a contact the chunk takes)
-        for (int a = n0; a < n1; a += kStreamChunk) {
-          const int b = std::min(n1, a + kStreamChunk);
-          const double run2 = local_run2(j, a - reach_layers(), b + reach_layers() - 2);
-          const bool local = run2 < INFINITY;
-          const double tj = local ? std::min(sqrt(run2) / l0, tau[j]) : tau[j];
-          const double sj = local ? sqrt(1.0 + tj * tj) : tau_hyp[j];
-          const double reach2 = local ? reach * reach : INFINITY;
-          double off = 0.0;
-          int nf = 0, ow = 0;
+      const Stream sm{&X[bi], &Y[bi], &OWN[bi], &X[bj], &Y[bj], &EX[bj], &EY[bj], &EINV[bj], &TL[bj], &SL[bj],
+                      &R2[bj], &FX[bi], &FY[bi], &FX[bj], &FY[bj], &gx[kScratchPad], &gy[kScratchPad],
+                      &so[kScratchPad], &st[kScratchPad], &flagged[kScratchPad], &en[kScratchPad]};
+      for (int g = lo[i] / kWindowChunk; g * kWindowChunk < hi[i]; ++g) {
+        const size_t w = (size_t) q * nchunk + g;
+        const int a = std::max(lo[i], g * kWindowChunk), b = std::min(hi[i], (g + 1) * kWindowChunk);
+        const int K = probe && halfwidth[w] > 1 ? halfwidth[w] - 1 : halfwidth[w];
+        const int cmax = K - 1;    // |c| < K: the edge vertices strictly above and below the vertex
+        const int c = std::max(-cmax, std::min(cmax, (int) centre[w]));
+        const int n0 = std::max(a, K - c), n1 = std::min(b, nlayer - K - c);
+        double offset = 0.0, rest = 0.0;
+        int nflag = 0, counted = 0, owned = 0;
+        // the general search for the owned layers of [from, to) that need it
+        auto search = [&](int from, int to, bool flagged_only = false) {
+          for (int n = from; n < to; ++n) {
+            if (OWN[bi + n] == 0.0 || (flagged_only && flagged[kScratchPad + n] == 0.0)) continue;
+            rest += window_contact(i, n, j, e, tested, widened);
+            ++counted;
+            searched += 1.0;
+          }
+        };
+        if (n0 < n1) {
+          // each contact certified with the local tau of j at its layer (see gather)
           if (K == 1)
-            e += contact_stream<1>(sm, a, b, c, l0, tj, sj, reach2, eps, delta0, off, nf, ow);
+            e += contact_stream<1>(sm, n0, n1, c, l0, eps, delta0, offset, nflag, owned);
           else if (K == 2)
-            e += contact_stream<2>(sm, a, b, c, l0, tj, sj, reach2, eps, delta0, off, nf, ow);
+            e += contact_stream<2>(sm, n0, n1, c, l0, eps, delta0, offset, nflag, owned);
           else
-            e += contact_stream<3>(sm, a, b, c, l0, tj, sj, reach2, eps, delta0, off, nf, ow);
-          offset += off;
-          nflag += nf;
-          owned += ow;
+            e += contact_stream<3>(sm, n0, n1, c, l0, eps, delta0, offset, nflag, owned);
+          tested += 2.0 * K * (owned - nflag);
+          counted = owned - nflag;
+          if (nflag) search(n0, n1, true);
+          // owned layers outside the stream (the ends of the filament)
+          search(a, n0);
+          search(n1, b);
+        } else {
+          search(a, b);
         }
-        tested += 2.0 * K * (owned - nflag);
-        counted = owned - nflag;
-        if (nflag) search(n0, n1, true);
+        if (counted) {
+          const double mean = (offset + rest) / counted;
+          centre[w] = (signed char) std::max(-2.0, std::min(2.0, std::round(mean)));
+        }
+        halfwidth[w] = (signed char) (16 * nflag > owned ? std::min(K + 1, 3) : K);
       }
-      // owned layers outside the stream (the ends of the filament)
-      if (n0 < n1) {
-        search(lo[i], n0);
-        search(n1, hi[i]);
-      } else {
-        search(lo[i], hi[i]);
-      }
-      if (counted) {
-        const double mean = (offset + rest) / counted;
-        centre[q] = (signed char) std::max(-2.0, std::min(2.0, std::round(mean)));
-      }
-      halfwidth[q] = (signed char) (16 * nflag > owned ? std::min(K + 1, 3) : K);
     }
   }
   if (vflag_global) tally_virial();
@@ -719,6 +712,6 @@ void FixBundleContact::unpack_reverse_comm(int n, int *list, double *buf)
 double FixBundleContact::memory_usage()
 {
   return (double) touched.size() * sizeof(tagint) +
-      (double) (nbr_list.size() + nbr_start.size() + 4.0 * nfil) * sizeof(int) + (double) centre.size() +
-      (3.0 * nfil + 8.0 * X.size() + 9.0 * nlayer) * sizeof(double);
+      (double) (nbr_list.size() + nbr_start.size() + 4.0 * nfil) * sizeof(int) + 2.0 * centre.size() +
+      (3.0 * nfil + 11.0 * X.size() + 9.0 * nlayer + runs_scratch.size()) * sizeof(double);
 }

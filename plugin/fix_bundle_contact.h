@@ -11,10 +11,11 @@
    Virial: the global virial of these forces is tallied (fix_modify virial, default yes), so
    compute pressure includes it; no per-atom virial. Reference: docs/plugin.md.
 
-   Search: per ordered neighbour pair, the owned layers of i run as one vectorised stream over
-   the 2K segments of j around layer n + c, certified at both window edges (docs/model.md
-   section 3); K and c adapt per pair from the previous evaluation. Contacts the stream leaves
-   uncertified, and the filament ends, get the general outward window search (window_contact). */
+   Search: per ordered neighbour pair and chunk of layers, the owned layers of i run as one
+   vectorised stream over the 2K segments of j around layer n + c, certified at both window
+   edges with j's local slope (docs/model.md section 3); K and c adapt per pair and chunk from
+   the previous evaluation. Contacts the stream leaves uncertified, and the filament ends, get
+   the general outward window search (window_contact). */
 #ifndef LMPBUNDLE_FIX_BUNDLE_CONTACT_H
 #define LMPBUNDLE_FIX_BUNDLE_CONTACT_H
 
@@ -57,31 +58,31 @@ class FixBundleContact : public Fix {
   void tally_virial();
   double window_contact(int i, int n, int j, double &e, double &tested, double &widened);
   void missing(int filament, int layer, tagint needed_by);
-  // the largest squared in-plane run of j's segments [m0, m1] (clipped to the filament) from the
-  // blocks, infinity if one of them is not on this rank; the reach of the local tau in layers
-  double local_run2(int j, int m0, int m1) const;
+  // the reach of the local tau in layers
   int reach_layers() const { return (int) std::ceil(kReach * delta0 / l0); }
 
   double eps, delta0, l0;
   bool zero_fz;                            // zero the z forces (fixed layers)
   int nfil, nlayer;
   std::vector<int> nbr_start, nbr_list;    // CSR adjacency over filaments (0-based)
-  std::vector<signed char> centre;         // window centre offset c per ordered pair (last evaluation)
-  std::vector<signed char> halfwidth;      // window half-width K in 1..3 per ordered pair
+  // the stream's window per ordered pair q and chunk g of kWindowChunk layers (entry q nchunk + g):
+  // centre offset c and half-width K in 1..3, from the last evaluation
+  static constexpr int kWindowChunk = 32;
+  int nchunk;
+  std::vector<signed char> centre, halfwidth;
   bigint evaluations;                      // compute_contacts calls (for the periodic K probe)
   std::vector<double> tau_local, tau;      // largest tilt slope of each filament
   std::vector<double> tau_hyp;             // (1 + tau^2)^(1/2)
-  // largest squared in-plane run of each filament's segments in blocks of kRunBlock segments
-  // (nfil x nblock; infinity where a segment is not on this rank): the local tau of the stream
-  static constexpr int kRunBlock = 16;
-  static constexpr int kStreamChunk = 32;    // layers per stream call
   static constexpr double kReach = 2.0;      // local tau: heights within kReach delta0 of a vertex
-  int nblock;
-  std::vector<double> block_run2;
   // vertex tables indexed by atom ID - 1 (filament-major, N_f N_v entries; only this rank's
   // local and ghost vertices are filled each evaluation, the others are NaN): position, the
   // in-plane segment to the next vertex and 1/|segment|^2 (3D), 1 if owned, cohesion force
   std::vector<double> X, Y, EX, EY, EINV, OWN, FX, FY;
+  // per present vertex (i, n): the local tau of i, the largest slope of its segments within
+  // reach_layers() of layer n (at most tau_i), (1 + that^2)^(1/2), and the squared reach within
+  // which it holds (infinity, with tau_i, where one of those segments is not on this rank)
+  std::vector<double> TL, SL, R2;
+  std::vector<double> runs_scratch;        // local_runs' passes over one filament
   std::vector<int> lo, hi, plo, phi;       // owned [lo, hi) and present [plo, phi) layers per filament
   // per-layer scratch of one ordered pair, with kScratchPad entries before layer 0 and after the
   // last layer (the stream's force scatter reads up to 2K layers beyond its range, K <= 3)

@@ -111,6 +111,11 @@ def test_bench_script_json_has_every_engine(tmp_path):
     runs = out["engines"]["lammps"]["ms_per_eval_runs"]  # the plugin row is the best of its runs
     assert len(runs) == out["repeats"] >= 3 and out["engines"]["lammps"]["ms_per_eval"] == min(runs)
     assert out["vertices"] == out["N_f"] * out["N_v"] == 76 * 201
+    seed, bent = out["engines"]["lammps"], out["kinked"]  # the kink: slope 2 at mid-height
+    assert 1.8 < bent["largest_slope"] < 2.1 and out["ratios"]["kinked/seed"] == pytest.approx(
+        bent["ms_per_eval"] / seed["ms_per_eval"]
+    )
+    assert bent["searched_fraction"] > seed["searched_fraction"] and bent["segments_per_contact"] >= 2
     assert "| numpy reference alone |" in (tmp_path / "t.md").read_text()
 
 

@@ -86,19 +86,28 @@ def test_adapted_windows_stay_exact(tmp_path, A, wrinkle, most_searched):
     assert searched < most_searched  # at moderate tilt most contacts stay in the stream
 
 
-def test_local_tau_keeps_the_far_layers_in_the_stream_and_stays_exact(tmp_path):
+def test_a_kink_widens_the_windows_and_searches_only_near_it_and_stays_exact(tmp_path):
     # every layer above the middle shifted by 2 Delta0 across a kink 2.5 layers wide: a slope of
-    # 1.9 there, 0.3 or less elsewhere. Each stream chunk certifies its contacts with the largest
-    # slope of j within 2 Delta0 in height (points farther in height are farther away than the
-    # contact), not the filament's largest, so the layers away from the kink stay in the stream
-    # (with the filament's largest slope 91 % of the contacts went to the general search)
-    b = wrinkled_bundle("5", R=3, length_ratio=8, seed_n=1, A=0.3, wrinkle=0.05)
+    # 1.9 there, 0.3 or less elsewhere. Each contact is certified with the largest slope of j
+    # within h = 2 Delta0 / l0 layers in height (points farther in height are farther away than
+    # the contact), and the stream's windows adapt per chunk of 32 layers: only the contacts
+    # within reach of the kink may need the general search, and only the kink's chunks wide
+    # windows (with the filament's largest slope and the pair's windows the plugin left 27 % of
+    # these contacts to the general search, more than are near the kink, and tested 5.7
+    # segments per contact; now 8 % and 3.6)
+    b = wrinkled_bundle("5", R=3, length_ratio=16, seed_n=1, A=0.3, wrinkle=0.05)
     shift = 2.0 * 0.5 * (1 + np.tanh((b.z - 0.5 * b.length) / 0.5))
     b = b.with_xy(b.xy + np.stack([shift, 0 * shift], axis=-1)[None])
     slope = np.linalg.norm(np.diff(b.xy, axis=1), axis=-1) / b.l0
     assert slope.max() > 1.8 and np.median(slope) < 0.2
-    _, searched = _exact_after_adapting(b, tmp_path)
-    assert searched < 0.7, searched
+    h = int(np.ceil(2.0 / b.l0))
+    steep = np.flatnonzero(slope.max(axis=0) > 0.5)  # the kink's segments
+    near = np.zeros(b.n_layers, bool)
+    for m in steep:
+        near[max(0, m - h - 3) : m + h + 4] = True  # within reach of them (window edges 3 further)
+    tested, searched = _exact_after_adapting(b, tmp_path)
+    assert searched <= near.mean(), (searched, near.mean())
+    assert tested < 4.5, tested
 
 
 def test_one_and_two_ranks_agree(tmp_path):
