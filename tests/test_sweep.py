@@ -360,18 +360,23 @@ def test_every_example_config_is_valid():
 
 
 @pytest.mark.parametrize(
-    "length_ratio, below, tilt_deg",
-    [(1.0, 0.95, 10.0), pytest.param(12.0, 0.98, 5.0, marks=pytest.mark.slow)],
+    "R, length_ratio, below, tilt_deg",
+    [
+        (3.0, 1.0, 0.95, 10.0),
+        pytest.param(3.0, 12.0, 0.98, 5.0, marks=pytest.mark.slow),
+        pytest.param(5.0, 12.0, 0.9999, 10.0, marks=pytest.mark.slow),
+    ],
 )
-def test_rigid_sevenfold_breaks_the_symmetry_and_is_a_minimum(tmp_path, length_ratio, below, tilt_deg):
+def test_rigid_sevenfold_breaks_the_symmetry_and_is_a_minimum(tmp_path, R, length_ratio, below, tilt_deg):
     """The untilted 7-fold bundle is a stationary point by symmetry; the starts and the kicks
     must find the tilted state below it (R = 3, L/R = 1; and L/R = 12, where the counter-twist
-    start makes neighbours cross), and no kick goes lower."""
+    start makes neighbours cross; at R = 5 the untilted state is a local minimum there and only
+    the uniform-tilt start finds the tilted one, 2.7e-4 lower), and no kick goes lower."""
     text = f"""
 name = "rigid7"
 [bundle]
 defects = "7"
-R = 3.0
+R = {R}
 length_ratio = {length_ratio}
 [protocol]
 kind = "rigid"
@@ -393,7 +398,7 @@ etol = 1e-10
     assert t["E_coh"][0] < below * min(straight.E_coh, relaxed_straight.E_coh)
     assert np.degrees(mean_tilt(xy, 0.2)) > tilt_deg, np.degrees(mean_tilt(xy, 0.2))
     rec = json.loads((tmp_path / "run" / "tasks" / "n0" / "step_0000.json").read_text())
-    assert len(rec["checks"]["start_energies"]) == 3 and len(rec["checks"]["kicks"]) >= 2
+    assert len(rec["checks"]["start_energies"]) == 4 and len(rec["checks"]["kicks"]) >= 2
     assert min(rec["checks"]["kicks"]) >= t["E_coh"][0] - 1e-6 * t["E_coh"][0]
 
 

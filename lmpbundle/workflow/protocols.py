@@ -176,26 +176,30 @@ def minimize_rigid_checked(
 ) -> tuple[RigidResult, dict]:
     """The lowest of several rigid minimisations, checked to be a minimum, not a saddle.
 
-    Starts: ``bundle``, ``restarts`` counter-twist patterns (:func:`counter_twist_slopes`)
-    with a random direction, mean tilt uniform in [0, 2 theta_m] and counter-twist in
-    [0, 2 dtheta] (numpy generator seeded with ``seed``: reproducible), and the straight bundle
-    kicked (random slopes of rms ``kick``): in a long bundle a counter-twist start makes
-    neighbours cross (rigid lines that crossed stay crossed, at several times the straight
-    bundle's energy), the kicked straight bundle does not, and the untilted stationary point is
-    unstable, so the straight start finds the tilted state there. The lowest minimum is
+    Starts: ``bundle``, a uniform tilt theta_m (every line parallel: the counter-twist pattern
+    with dtheta = 0), ``restarts`` counter-twist patterns (:func:`counter_twist_slopes`) with a
+    random direction, mean tilt uniform in [0, 2 theta_m] and counter-twist in [0, 2 dtheta]
+    (numpy generator seeded with ``seed``: reproducible), and the straight bundle kicked (random
+    slopes of rms ``kick``). In a long bundle a counter-twist start makes neighbours cross
+    (rigid lines that crossed stay crossed, at several times the straight bundle's energy); the
+    parallel lines of the uniform tilt cannot cross, and reach the tilted state where the
+    untilted one is a local minimum too (R = 5, L/R = 12: 12.5 degrees, where the kicked
+    straight bundle relaxed untilted, 2.7e-4 higher in energy). The lowest minimum is
     then kicked (random slopes of rms ``kick``) and minimised again, up to ``checks`` times: if
     that lands lower (by more than ``rtol`` relative: a distinct state, not the scatter of
     imperfectly converged minimisations), the kicks start again; the lowest state found is kept.
     Returns the result and a record of the starts and checks (JSON-serialisable)."""
     rng = np.random.default_rng(seed)
-    starts = [bundle]
-    a0 = bundle.xy[:, 0]
+    sites, _ = fit_lines(bundle)  # the lines' mid-height points: the cross-section of the start
+    starts = [
+        bundle,
+        bundle.with_xy(lines_to_xy(sites, counter_twist_slopes(sites, R, theta_m, 0.0), bundle)),
+    ]
     for _ in range(restarts):
         slopes = counter_twist_slopes(
-            a0, R, rng.uniform(0, 2 * theta_m), rng.uniform(0, 2 * dtheta), rng.uniform(0, 2 * np.pi)
+            sites, R, rng.uniform(0, 2 * theta_m), rng.uniform(0, 2 * dtheta), rng.uniform(0, 2 * np.pi)
         )
-        starts.append(bundle.with_xy(lines_to_xy(a0, slopes, bundle)))
-    sites, _ = fit_lines(bundle)
+        starts.append(bundle.with_xy(lines_to_xy(sites, slopes, bundle)))
     starts.append(bundle.with_xy(lines_to_xy(sites, kick * rng.standard_normal(sites.shape), bundle)))
     results = [minimize_rigid(b, energy_gradient, minimizer) for b in starts]
     best = min(results, key=lambda r: r.E_coh)
