@@ -370,8 +370,8 @@ def test_every_example_config_is_valid():
 def test_rigid_sevenfold_breaks_the_symmetry_and_is_a_minimum(tmp_path, R, length_ratio, below, tilt_deg):
     """The untilted 7-fold bundle is a stationary point by symmetry; the starts and the kicks
     must find the tilted state below it (R = 3, L/R = 1; and L/R = 12, where the counter-twist
-    start makes neighbours cross; at R = 5 the untilted state is a local minimum there and only
-    the uniform-tilt start finds the tilted one, 2.7e-4 lower), and no kick goes lower."""
+    start makes neighbours cross; at R = 5 the untilted state is a local minimum there, the
+    tilted one 2.7e-4 lower), and no kick goes lower."""
     text = f"""
 name = "rigid7"
 [bundle]

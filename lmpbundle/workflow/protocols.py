@@ -183,8 +183,8 @@ def minimize_rigid_checked(
     slopes of rms ``kick``). In a long bundle a counter-twist start makes neighbours cross
     (rigid lines that crossed stay crossed, at several times the straight bundle's energy); the
     parallel lines of the uniform tilt cannot cross, and reach the tilted state where the
-    untilted one is a local minimum too (R = 5, L/R = 12: 12.5 degrees, where the kicked
-    straight bundle relaxed untilted, 2.7e-4 higher in energy). The lowest minimum is
+    untilted one is a local minimum too (R = 5, L/R = 12: 12.5 degrees; the kicked straight
+    bundle stays untilted, 2.7e-4 higher in energy). The lowest minimum is
     then kicked (random slopes of rms ``kick``) and minimised again, up to ``checks`` times: if
     that lands lower (by more than ``rtol`` relative: a distinct state, not the scatter of
     imperfectly converged minimisations), the kicks start again; the lowest state found is kept.
