@@ -18,11 +18,12 @@ from lmpbundle.analysis.run import analyze_run
 from lmpbundle.energy import reference
 from lmpbundle.energy.model import Model, metastable_previous
 from lmpbundle.errors import InputError
-from lmpbundle.geometry.bundle import SEED_AMPLITUDE, mean_tilt
+from lmpbundle.geometry.bundle import SEED_AMPLITUDE, closest_approach, extrude, mean_tilt
+from lmpbundle.geometry.crosssection import disclination
 from lmpbundle.lammps.datafiles import read_bundle
 from lmpbundle.minimize.settings import Minimizer
 from lmpbundle.workflow.config import load_config, parse_config
-from lmpbundle.workflow.protocols import richardson
+from lmpbundle.workflow.protocols import OVERLAP, richardson
 from lmpbundle.workflow.storage import read_results
 from lmpbundle.workflow.sweep import check_existing, execute
 
@@ -398,8 +399,21 @@ etol = 1e-10
     assert t["E_coh"][0] < below * min(straight.E_coh, relaxed_straight.E_coh)
     assert np.degrees(mean_tilt(xy, 0.2)) > tilt_deg, np.degrees(mean_tilt(xy, 0.2))
     rec = json.loads((tmp_path / "run" / "tasks" / "n0" / "step_0000.json").read_text())
-    assert len(rec["checks"]["start_energies"]) == 4 and len(rec["checks"]["kicks"]) >= 2
+    assert len(rec["checks"]["start_energies"]) == len(rec["checks"]["start_closest"]) == 4
+    assert len(rec["checks"]["kicks"]) >= 2
+    assert rec["checks"]["closest_approach"] == pytest.approx(closest_approach(xy), rel=1e-6)
+    assert closest_approach(xy) >= OVERLAP  # no filaments through each other
     assert min(rec["checks"]["kicks"]) >= t["E_coh"][0] - 1e-6 * t["E_coh"][0]
+
+
+def test_closest_approach_is_the_lattice_spacing_until_two_filaments_meet():
+    b = extrude(disclination(3.0, "7"), 3.0, 2.0, 0.2)
+    layer = b.xy[:, 0]
+    spacing = np.linalg.norm(layer[:, None] - layer[None], axis=-1)[np.triu_indices(len(layer), 1)].min()
+    assert closest_approach(b.xy) == pytest.approx(spacing) and 0.8 < spacing < 1.2
+    xy = b.xy.copy()
+    xy[0, 7] = xy[1, 7] + [0.03, 0.0]  # filament 0 passes through filament 1 at layer 7
+    assert closest_approach(xy) == pytest.approx(0.03)
 
 
 def test_seed_amplitude_default_and_rigid_only_keys():

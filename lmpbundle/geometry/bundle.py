@@ -194,6 +194,15 @@ def apply_seed(bundle: Bundle, R: float, n: int, A: float = SEED_AMPLITUDE) -> B
     return replace(seeded, info=info)
 
 
+def closest_approach(xy: np.ndarray) -> float:
+    """The smallest in-plane distance between two filaments in the same layer, over every layer
+    of ``xy`` (N_f, N_v, 2), in Delta0. About the lattice spacing in a bundle; far less where two
+    filaments pass through each other, which the cohesion (between neighbours only) allows."""
+    from scipy.spatial import cKDTree
+
+    return float(min(cKDTree(layer).query(layer, k=2)[0][:, 1].min() for layer in np.moveaxis(xy, 1, 0)))
+
+
 def mean_tilt(xy: np.ndarray, l0: float) -> float:
     """<theta>: mean over all segments of the angle between the segment's unit tangent and z
     (positions ``xy`` (N_f, N_v, 2) on layers of spacing ``l0``); radians."""

@@ -16,14 +16,14 @@ tilt depend on l0 at first order; scan l0 (a list in ``bundle.l0``) and extrapol
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.optimize import minimize
 
 from ..energy.model import bending_from_gamma
 from ..energy.reference import cohesion
-from ..geometry.bundle import Bundle, apply_seed, extrude
+from ..geometry.bundle import Bundle, apply_seed, closest_approach, extrude
 from ..geometry.crosssection import CrossSection, disclination, multi_disclination
 from ..minimize.settings import Minimizer
 from .config import RunConfig, Task
@@ -161,6 +161,9 @@ def minimize_rigid(bundle: Bundle, energy_gradient, minimizer: Minimizer) -> Rig
     )
 
 
+OVERLAP = 0.5  # Delta0: two filaments closer than this in one layer pass through each other
+
+
 def minimize_rigid_checked(
     bundle: Bundle,
     R: float,
@@ -173,6 +176,7 @@ def minimize_rigid_checked(
     checks: int = 2,
     kick: float = 0.02,
     rtol: float = 1e-6,
+    overlap: float = OVERLAP,
 ) -> tuple[RigidResult, dict]:
     """The lowest of several rigid minimisations, checked to be a minimum, not a saddle.
 
@@ -188,7 +192,12 @@ def minimize_rigid_checked(
     then kicked (random slopes of rms ``kick``) and minimised again, up to ``checks`` times: if
     that lands lower (by more than ``rtol`` relative: a distinct state, not the scatter of
     imperfectly converged minimisations), the kicks start again; the lowest state found is kept.
-    Returns the result and a record of the starts and checks (JSON-serialisable)."""
+    A state in which two filaments come closer than ``overlap`` (Delta0, in one layer:
+    :func:`closest_approach`) has lines passing through each other, which the neighbour-only
+    cohesion does not forbid (R = 7, L/R = 8: 9 % below every other state, two lines 0.03 apart);
+    it is never kept while another start gives a state without overlap, and if none does, the
+    result is flagged not converged. Returns the result and a record of the starts and checks
+    (JSON-serialisable)."""
     rng = np.random.default_rng(seed)
     sites, _ = fit_lines(bundle)  # the lines' mid-height points: the cross-section of the start
     starts = [
@@ -202,21 +211,31 @@ def minimize_rigid_checked(
         starts.append(bundle.with_xy(lines_to_xy(sites, slopes, bundle)))
     starts.append(bundle.with_xy(lines_to_xy(sites, kick * rng.standard_normal(sites.shape), bundle)))
     results = [minimize_rigid(b, energy_gradient, minimizer) for b in starts]
-    best = min(results, key=lambda r: r.E_coh)
+    closest = [closest_approach(r.xy) for r in results]
+    apart = [r for r, c in zip(results, closest) if c >= overlap]
+    best = min(apart or results, key=lambda r: r.E_coh)
     energies = [r.E_coh for r in results]
     kicks: list[float] = []
-    record: dict = {"start_energies": energies, "kicks": kicks, "rng_seed": seed}
+    record: dict = {"start_energies": energies, "start_closest": closest, "kicks": kicks, "rng_seed": seed}
     tries = 0
     while tries < checks:
         a, b = fit_lines(bundle.with_xy(best.xy))
         kicked = bundle.with_xy(lines_to_xy(a, b + kick * rng.standard_normal(b.shape), bundle))
         again = minimize_rigid(kicked, energy_gradient, minimizer)
         kicks.append(again.E_coh)
-        significant = again.E_coh < best.E_coh - rtol * abs(best.E_coh)
-        if again.E_coh < best.E_coh:
+        lower = again.E_coh < best.E_coh and (closest_approach(again.xy) >= overlap or not apart)
+        significant = lower and again.E_coh < best.E_coh - rtol * abs(best.E_coh)
+        if lower:
             best = again
         tries = 0 if significant else tries + 1
     record["saddle_escapes"] = sum(1 for e in kicks if e < min(energies) - rtol * abs(e))
+    record["closest_approach"] = gap = closest_approach(best.xy)
+    if gap < overlap:
+        best = replace(
+            best,
+            converged=False,
+            stop_criterion=f"filaments overlap in every start: {gap:.3g} Delta0 apart (< {overlap:g})",
+        )
     return best, record
 
 
