@@ -262,7 +262,8 @@ def rigid_claims(data: dict) -> list[Claim]:
         n_f = next(t["attrs"]["n_filaments"] for t in tasks if t["attrs"]["R"] == R)
         proto = (
             f"{data['attrs']['size']}: R = {R:g} ({n_f} filaments), L/R = {', '.join(f'{v:g}' for v in x)}, "
-            f"{how}; counter-twist and random starts, kicked{_done_text(data)}"
+            f"{how}; counter-twist, uniform-tilt and random starts, kicked, no overlapping lines"
+            f"{_done_text(data)}"
         )
         untilted = np.degrees(ys["mean_tilt"]) < RIGID_TILTED_DEG
         fit = (x >= RIGID_FIT_MIN_LR) & ~untilted
