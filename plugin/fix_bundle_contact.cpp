@@ -307,8 +307,8 @@ namespace {
 // One ordered pair i -> j over layers [n0, n1): the distance from vertex (i, n) to the 2K
 // segments q - K .. q + K - 1 of j around vertex q = n + c (c, K: the window centre and
 // half-width of the pair's chunk), certified as in window_contact, with j's local tau at layer
-// n, at the edge vertices q + K (height zu above the vertex) and q - K (zd below). Branch-free, so that the compiler vectorises it; per-lane results
-// go to scratch rows. Certified owned contacts add their energy and their force on (i, n); the
+// n, at the edge vertices q + K (height zu above the vertex) and q - K (zd below). Branch-free,
+// so that the compiler vectorises it; per-lane results go to scratch rows. Certified owned contacts add their energy and their force on (i, n); the
 // force on j's closest segment (offset `so` from q, parameter `st`, force g) is added after
 // the loop. Owned contacts that the window does not certify (or that touch a missing vertex) are
 // marked in `flagged` and left to window_contact. Returns the energy; `offset` sums the closest
@@ -487,7 +487,8 @@ void FixBundleContact::gather()
   MPI_Allreduce(tau_local.data(), tau.data(), nfil, MPI_DOUBLE, MPI_MAX, world);
   for (int j = 0; j < nfil; ++j) tau_hyp[j] = sqrt(1.0 + tau[j] * tau[j]);
   // the local tau of each present vertex (the certificates of compute_contacts), bounded by
-  // tau_j; where a segment within the reach is not on this rank, tau_j and an unbounded reach
+  // tau_j; where a segment within the reach is not on this rank, tau_j and an unbounded reach.
+  // R2 holds local_runs' sliding maxima until here, then the squared reach
   const double reach = reach_layers() * l0, reach2 = reach * reach;
   for (int j = 0; j < nfil; ++j) {
     const size_t base = (size_t) j * nlayer;
@@ -496,7 +497,7 @@ void FixBundleContact::gather()
       const bool local = run2 < INFINITY;
       const double t = local ? std::min(sqrt(run2) / l0, tau[j]) : tau[j];
       TL[base + n] = t;
-      SL[base + n] = local ? sqrt(1.0 + t * t) : tau_hyp[j];
+      SL[base + n] = sqrt(1.0 + t * t);
       R2[base + n] = local ? reach2 : INFINITY;
     }
   }
