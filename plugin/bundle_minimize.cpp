@@ -305,6 +305,7 @@ class Lbfgs : protected Pointers {
     int memory;
     bool precondition, tilted;    // P^-1 of the straight or tilted bundle, or none
     double shift;    // <= 0: the default
+    double maxrun;    // stop when a segment runs farther in-plane over one layer (Delta0); <= 0: never
   };
 
   Lbfgs(LAMMPS *lmp, FixBundleContact *fix, const Settings &s) : Pointers(lmp), fix(fix), set(s) {}
@@ -822,7 +823,12 @@ void Lbfgs::run()
   bigint it = 0;
   double Eprev = E, alpha = 0.0;
   bool atoms_at_x = true;
-  if (fn[0] <= set.ftol) stop = "force tolerance";
+  // the fix's largest run is that of the last evaluation: the start here, the accepted step below
+  const auto too_far = [&] { return set.maxrun > 0.0 && fix->largest_run() > set.maxrun; };
+  if (too_far())
+    stop = "max run";
+  else if (fn[0] <= set.ftol)
+    stop = "force tolerance";
   const int every = output->thermo_every;
   while (stop.empty()) {
     if (it >= set.maxiter) { stop = "max iterations"; break; }
@@ -860,7 +866,9 @@ void Lbfgs::run()
       if (comm->me == 0 && logfile) fflush(logfile);
       if (comm->me == 0 && screen) fflush(screen);
     }
-    if (fn[0] <= set.ftol)
+    if (too_far())
+      stop = "max run";
+    else if (fn[0] <= set.ftol)
       stop = "force tolerance";
     else if (!backtracked && !rebuilt && std::fabs(E - Eprev) <= set.etol * 0.5 * (std::fabs(E) + std::fabs(Eprev) + kEpsEnergy))
       stop = "energy tolerance";
@@ -905,7 +913,7 @@ void BundleMinimize::command(int narg, char **arg)
 {
   if (narg < 4)
     error->all(FLERR, "Illegal bundle/minimize command: bundle/minimize etol ftol maxiter maxeval "
-               "[memory M] [precondition tilted|straight|none] [shift S]");
+               "[memory M] [precondition tilted|straight|none] [shift S] [maxrun R]");
   if (domain->box_exist == 0) error->all(FLERR, "bundle/minimize command before simulation box is defined");
   Lbfgs::Settings s;
   s.etol = utils::numeric(FLERR, arg[0], false, lmp);
@@ -916,6 +924,7 @@ void BundleMinimize::command(int narg, char **arg)
   s.precondition = true;
   s.tilted = true;
   s.shift = 0.0;
+  s.maxrun = 0.0;
   if (!(s.etol >= 0.0 && s.etol < 1.0)) error->all(FLERR, "bundle/minimize: etol = {} (allowed: 0 <= etol < 1)", s.etol);
   if (!(s.ftol >= 0.0)) error->all(FLERR, "bundle/minimize: ftol = {} (allowed: ftol >= 0)", s.ftol);
   if (s.maxiter < 0) error->all(FLERR, "bundle/minimize: maxiter = {} (allowed: >= 0)", s.maxiter);
@@ -936,8 +945,11 @@ void BundleMinimize::command(int narg, char **arg)
     } else if (key == "shift") {
       s.shift = utils::numeric(FLERR, arg[iarg + 1], false, lmp);
       if (!(s.shift > 0.0)) error->all(FLERR, "bundle/minimize: shift = {} (allowed: > 0)", s.shift);
+    } else if (key == "maxrun") {
+      s.maxrun = utils::numeric(FLERR, arg[iarg + 1], false, lmp);
+      if (!(s.maxrun > 0.0)) error->all(FLERR, "bundle/minimize: maxrun = {} (allowed: > 0, in Delta0)", s.maxrun);
     } else {
-      error->all(FLERR, "bundle/minimize: unknown keyword {} (allowed: memory, precondition, shift)", key);
+      error->all(FLERR, "bundle/minimize: unknown keyword {} (allowed: memory, precondition, shift, maxrun)", key);
     }
   }
   auto fixes = modify->get_fix_by_style("^bundle/contact$");

@@ -125,7 +125,7 @@ FixBundleContact::FixBundleContact(LAMMPS *lmp, int narg, char **arg) :
 
   scalar_flag = 1;
   vector_flag = 1;
-  size_vector = 3;
+  size_vector = 4;
   global_freq = 1;
   extscalar = 1;
   extvector = 0;
@@ -684,11 +684,20 @@ double FixBundleContact::compute_vector(int index)
 {
   compute_scalar();
   // 0: mean segments tested per contact, 1: contacts whose scalar search went past 2 layers,
-  // 2: fraction of the contacts left to the scalar search (uncertified by the stream, filament ends)
+  // 2: fraction of the contacts left to the scalar search (uncertified by the stream, filament ends),
+  // 3: the largest in-plane run of a segment over one layer (Delta0; bundle/minimize's maxrun)
   const double contacts = (double) nbr_list.size() * nlayer;
   if (index == 0) return contacts > 0 ? stats_all[0] / contacts : 0.0;
   if (index == 1) return stats_all[1];
-  return contacts > 0 ? stats_all[2] / contacts : 0.0;
+  if (index == 2) return contacts > 0 ? stats_all[2] / contacts : 0.0;
+  return largest_run();
+}
+
+double FixBundleContact::largest_run() const
+{
+  // tau_j is filament j's largest run per unit height, the same on every rank (gather)
+  const double t = tau.empty() ? 0.0 : *std::max_element(tau.begin(), tau.end());
+  return t * l0;
 }
 
 int FixBundleContact::pack_reverse_comm(int n, int first, double *buf)

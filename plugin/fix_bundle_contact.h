@@ -49,6 +49,8 @@ class FixBundleContact : public Fix {
   double spacing() const { return l0; }
   const std::vector<int> &neighbour_start() const { return nbr_start; }    // CSR over filaments
   const std::vector<int> &neighbour_list() const { return nbr_list; }
+  // the largest in-plane run of any segment over one layer (Delta0) at the last evaluation
+  double largest_run() const;
 
  private:
   void read_topology(const char *path);

@@ -8,7 +8,7 @@ import pytest
 
 from lmpbundle.energy import reference
 from lmpbundle.energy.model import Model, bending_from_gamma
-from lmpbundle.geometry.bundle import apply_seed, extrude
+from lmpbundle.geometry.bundle import apply_seed, extrude, largest_run
 from lmpbundle.geometry.crosssection import disclination
 from lmpbundle.lammps.datafiles import read_bundle
 from lmpbundle.lammps.session import LammpsSession
@@ -70,6 +70,33 @@ def test_the_tilted_preconditioner_follows_a_bundle_that_twists_up(tmp_path):
     assert rec.E_total == pytest.approx(ref.E_total, rel=1e-8)  # the minima of paths here spread 7e-9
 
 
+def test_max_run_stops_both_l_bfgs_and_flags_a_lammps_style(tmp_path):
+    # from a weakly twisted seed the bundle twists up: its largest in-plane run per layer grows
+    # from 0.012 past a limit of 0.05 Delta0 (the minimum has 0.08): both L-BFGS implementations
+    # stop there on "max run", a LAMMPS style runs on and its step is flagged
+    b, m = _seeded("5", 3.0, n=0, gamma=300.0, A=0.05)
+    limit = 0.05
+    assert largest_run(b.xy) < limit
+    with LammpsSession(b, m, tmp_path / "s") as s:  # the fix's run is numpy's
+        s.energy_gradient(b.xy.ravel())
+        assert s.lmp.extract_fix("coh", 0, 1, 3) == pytest.approx(largest_run(b.xy), rel=1e-12)
+    free = lammps_minimize(b, m, tmp_path / "free", Minimizer("bundle/lbfgs", max_run=10.0))
+    assert free.converged and free.max_run > 1.5 * limit
+    runs = {}
+    for style in ("lbfgs", "bundle/lbfgs"):
+        rec = lammps_minimize(b, m, tmp_path / style.replace("/", "-"), Minimizer(style, max_run=limit))
+        xy = read_bundle(tmp_path / style.replace("/", "-") / "minimum.data").xy
+        assert rec.stop_criterion == "max run" and not rec.converged
+        assert rec.max_run == pytest.approx(largest_run(xy), rel=1e-9) and limit < rec.max_run < free.max_run
+        assert rec.E_total > free.E_total
+        runs[style] = rec
+    # the same algorithm stops at the same iteration (+-1 for the last bits of the force sums)
+    assert abs(runs["lbfgs"].iterations - runs["bundle/lbfgs"].iterations) <= 1
+    cg = lammps_minimize(b, m, tmp_path / "cg", Minimizer("cg", max_run=limit))
+    assert cg.stop_criterion in ("energy tolerance", "force tolerance") and not cg.converged
+    assert cg.max_run > limit
+
+
 def _minimize_in_session(session, tmp_path, args):
     log = tmp_path / "bm.log"
     session.command(f"log {log}")
@@ -108,6 +135,7 @@ def test_stop_criteria_caps_and_the_preconditioner(tmp_path):
         ("1e-10 1e-8 100 100 memory -3", "memory = -3"),
         ("1e-10 1e-8 100 100 precondition diagonal", "precondition = diagonal"),
         ("1e-10 1e-8 100 100 shift 0", "shift = 0"),
+        ("1e-10 1e-8 100 100 maxrun -1", "maxrun = -1"),
         ("1.5 1e-8 100 100", "etol = 1.5"),
         ("1e-10 1e-8 100", "Illegal bundle/minimize command"),
     ],

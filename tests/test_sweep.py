@@ -124,6 +124,12 @@ def test_tiny_sweep_end_to_end(tmp_path, style):
     more_text = TINY.replace("[minimizer]", f'[minimizer]\nstyle = "{style}"\nmemory = 16')
     with pytest.raises(InputError, match=r"minimizer.memory \(8 in the run, 16 here\)"):
         execute(_config(tmp_path, more_text, "memory16.toml"), out, quiet=True)
+    # a run written before minimizer.max_run existed had no limit: resuming it with one is
+    # refused by name
+    del resolved["minimizer"]["max_run"]
+    (out / "config.resolved.json").write_text(json.dumps(resolved))
+    with pytest.raises(InputError, match=r"minimizer.max_run \(None in the run, 1.0 here\)"):
+        execute(cfg, out, quiet=True)
 
 
 def test_lbfgs_minima_are_at_or_below_the_decks_cg(tmp_path):
@@ -277,6 +283,8 @@ def test_lbfgs_runs_on_one_rank_without_polish():
         ({"maxiter": 2.5}, "minimizer.maxiter"),
         ({"memory": 0}, "minimizer.memory"),
         ({"memory": 101}, "minimizer.memory"),
+        ({"max_run": 0.0}, "minimizer.max_run"),
+        ({"max_run": "far"}, "minimizer.max_run"),
         ({"style": "bfgs"}, "minimizer.style"),
         ({"style": "cg", "polish": "cg2"}, "minimizer.polish"),
     ],

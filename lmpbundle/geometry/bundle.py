@@ -194,6 +194,17 @@ def apply_seed(bundle: Bundle, R: float, n: int, A: float = SEED_AMPLITUDE) -> B
     return replace(seeded, info=info)
 
 
+def largest_run(xy: np.ndarray) -> float:
+    """The largest in-plane length |x_{i,n+1} - x_{i,n}| of any segment of ``xy`` (N_f, N_v, 2):
+    how far a filament runs sideways over one layer, in Delta0 (0 for fewer than two layers).
+    Where it exceeds about one spacing, the layers no longer resolve the filament against its
+    neighbours (the minimisers' ``max_run``, docs/model.md)."""
+    xy = np.asarray(xy, float)
+    if xy.shape[1] < 2:
+        return 0.0
+    return float(np.sqrt((np.diff(xy, axis=1) ** 2).sum(-1).max()))
+
+
 def closest_approach(xy: np.ndarray) -> float:
     """The smallest in-plane distance between two filaments in the same layer, over every layer
     of ``xy`` (N_f, N_v, 2), in Delta0. About the lattice spacing in a bundle; far less where two

@@ -61,6 +61,7 @@ def _minimizer_vars(minimizer: Minimizer) -> dict:
         maxiter=int(minimizer.maxiter),
         maxeval=int(minimizer.maxeval),
         memory=int(minimizer.memory),
+        max_run=minimizer.max_run,
     )
 
 

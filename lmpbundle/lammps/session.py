@@ -29,7 +29,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from ..energy.model import Model
-from ..geometry.bundle import Bundle
+from ..geometry.bundle import Bundle, largest_run
 from ..minimize import lbfgs
 from ..minimize.precondition import REBUILD_EVERY, BundlePreconditioner
 from ..minimize.record import RESULT_EXPRESSIONS, StepFiles, StepRecord, result_print, step_header
@@ -153,9 +153,13 @@ def minimize_function(
     fun, start: np.ndarray, minimizer: Minimizer, preconditioner: BundlePreconditioner, callback=None
 ) -> lbfgs.LbfgsResult:
     """Preconditioned L-BFGS on any ``fun(flat xy) -> (E, grad)`` (a session's or the numpy
-    reference's) with ``minimizer``'s tolerances and caps, BLAS on one thread; P rebuilt with
-    the slope stiffness of the current state when it has moved (``BundlePreconditioner.rebuilt``)."""
+    reference's) with ``minimizer``'s tolerances, caps and ``max_run``, BLAS on one thread; P
+    rebuilt with the slope stiffness of the current state when it has moved
+    (``BundlePreconditioner.rebuilt``)."""
     current = preconditioner
+
+    def out_of_range(x):
+        return "max run" if largest_run(x.reshape(preconditioner.shape)) > minimizer.max_run else None
 
     def rebuild(x):
         nonlocal current
@@ -178,6 +182,7 @@ def minimize_function(
             callback=callback,
             rebuild=rebuild,
             rebuild_every=REBUILD_EVERY,
+            out_of_range=out_of_range,
         )
 
 

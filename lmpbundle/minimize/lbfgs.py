@@ -13,7 +13,9 @@ Stop criteria, as LAMMPS names them: ``energy tolerance`` (|E_k - E_{k-1}| <= et
 iterations``, ``max force evaluations`` (tested between iterations: the last line search may
 go a few evaluations past the cap); and ``linesearch failed``: no strong-Wolfe step along the
 L-BFGS direction nor, after clearing the memory, along -P^-1 grad E, and no sufficient decrease
-on halving the step along the latter 30 times. The first two count as converged; the energy
+on halving the step along the latter 30 times; ``max run`` (minimize_function's
+``out_of_range``: a segment runs farther in-plane over one layer than ``minimizer.max_run``).
+The first two count as converged; the energy
 test is not applied after a backtracking step (a short step at a kink of E_coh, not a sign of a
 minimum) nor on the iteration that rebuilt P (the next step, with the pairs cleared, is a short
 one).
@@ -84,11 +86,14 @@ def minimize(
     callback: Callable | None = None,
     rebuild: Callable | None = None,
     rebuild_every: int = 25,
+    out_of_range: Callable | None = None,
 ) -> LbfgsResult:
     """Minimise ``fun(x) -> (E, grad)`` from ``x0`` (flat); ``precondition(g)`` applies P^-1
     (symmetric positive definite). ``callback(iteration, E, evaluations)`` after every iteration;
     ``rebuild(x)`` every ``rebuild_every`` iterations: a new ``precondition`` (the stored pairs
-    are then cleared) or None (keep)."""
+    are then cleared) or None (keep). ``out_of_range(x)``: a stop criterion's name if the state
+    ``x`` is outside the model's range (tested at the start and after every iteration, before
+    the tolerances), else None."""
     f = _Counted(fun)
     x = np.array(x0, dtype=float).ravel()
     E, g = f(x)
@@ -96,7 +101,9 @@ def minimize(
     n = x.size
     S, Y, rho = np.zeros((memory, n)), np.zeros((memory, n)), np.zeros(memory)
     stored, newest, it = 0, -1, 0
-    stop = "force tolerance" if np.linalg.norm(g) <= ftol else None
+    stop = out_of_range(x) if out_of_range is not None else None
+    if stop is None and np.linalg.norm(g) <= ftol:
+        stop = "force tolerance"
     while stop is None:
         if it >= maxiter:
             stop = "max iterations"
@@ -134,6 +141,8 @@ def minimize(
             precondition, stored = rebuilt, 0
         if callback is not None:
             callback(it, E, f.count)
+        if out_of_range is not None and (stop := out_of_range(x)) is not None:
+            break
         if np.linalg.norm(g) <= ftol:
             stop = "force tolerance"
         elif (

@@ -24,7 +24,8 @@ On disk a record is one of two formats, both read by :meth:`StepRecord.read`:
   line (:func:`result_print`).
 
 Stop criteria are LAMMPS's names; a minimisation is ``converged`` when it stopped on one of
-:data:`CONVERGED_CRITERIA`.
+:data:`CONVERGED_CRITERIA` and its minimum is within ``minimizer.max_run`` (the driver's test,
+:meth:`StepRecord.resolved`, for every style).
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..errors import LammpsError
+from ..geometry.bundle import largest_run
 
 CONVERGED_CRITERIA = ("energy tolerance", "force tolerance")
 
@@ -74,6 +76,7 @@ class StepRecord:
     B: float | None = _field("float", "energy Delta0", STEP, default=None)
     eps: float | None = _field("float", "energy / Delta0^2", DRIVER, default=None)
     mean_tilt: float | None = _field("float", "rad", DRIVER, default=None)
+    max_run: float | None = _field("float", "Delta0", DRIVER, default=None)
     extra: dict = field(default_factory=dict, compare=False)  # back-end extras, JSON only
 
     # ---- construction -------------------------------------------------------------------
@@ -122,6 +125,12 @@ class StepRecord:
         if files.record.exists():
             return cls.from_dict(json.loads(files.record.read_text()))
         return cls.from_log(files.log.read_text(), files.index, where=str(files.log))
+
+    def resolved(self, xy, max_run: float) -> StepRecord:
+        """The record with ``max_run`` of the minimum ``xy`` (N_f, N_v, 2) and, if that exceeds
+        the limit ``max_run`` (a LAMMPS style does not stop there), ``converged`` false."""
+        run = largest_run(xy)
+        return self.with_(max_run=run, converged=bool(self.converged and run <= max_run))
 
     def with_(self, **changes) -> StepRecord:
         return dataclasses.replace(self, **changes)

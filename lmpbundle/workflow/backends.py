@@ -141,8 +141,9 @@ def minimize(
     rec, xy = minimizer_backend(minimizer).minimize_one(
         bundle, model, workdir, data, topo, minimizer, np_ranks, output_data, dump_file
     )
-    write_bundle(bundle.with_xy(xy), workdir / output_data, title=title)
-    return rec
+    minimum = bundle.with_xy(xy)
+    write_bundle(minimum, workdir / output_data, title=title)
+    return rec.resolved(minimum.xy, minimizer.max_run)
 
 
 class _Continuation(Backend):

@@ -162,6 +162,7 @@ def _comparable(resolved: dict) -> dict:
     for t in d["tasks"]:
         t.setdefault("amplitude", d["protocol"]["amplitude"][0])
     d["minimizer"].setdefault("memory", 8)
+    d["minimizer"].setdefault("max_run", None)  # no limit
     return d
 
 
@@ -324,6 +325,7 @@ def _ingest(run: RunDirectory, state: TaskState, log: logging.Logger) -> int:
                 shape = tuple(int(v) for v in next(ln for ln in fh if not ln.startswith("#")).split())
         xy = pos[:, :2].reshape(shape[0], shape[1], 2)
         rec = rec.with_(eps=cfg.model.eps, mean_tilt=mean_tilt(xy, state.task.l0))
+        rec = rec.resolved(xy, cfg.minimizer.max_run)
         storage.append_step(run.results, state.task.name, k, rec, xy)
         topo = StepFiles(state.directory, k).topology
         if not topo.exists():
