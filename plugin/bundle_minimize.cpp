@@ -305,7 +305,8 @@ class Lbfgs : protected Pointers {
     int memory;
     bool precondition, tilted;    // P^-1 of the straight or tilted bundle, or none
     double shift;    // <= 0: the default
-    double maxrun;    // stop when a segment runs farther in-plane over one layer (Delta0); <= 0: never
+    double maxrun;    // a segment's largest in-plane run over one layer (Delta0) allowed; <= 0: any
+    bigint patience;    // stop when maxrun is exceeded at this many checks in a row
   };
 
   Lbfgs(LAMMPS *lmp, FixBundleContact *fix, const Settings &s) : Pointers(lmp), fix(fix), set(s) {}
@@ -823,8 +824,14 @@ void Lbfgs::run()
   bigint it = 0;
   double Eprev = E, alpha = 0.0;
   bool atoms_at_x = true;
-  // the fix's largest run is that of the last evaluation: the start here, the accepted step below
-  const auto too_far = [&] { return set.maxrun > 0.0 && fix->largest_run() > set.maxrun; };
+  // the fix's largest run is that of the last evaluation: the start here, the accepted step below;
+  // a run beyond maxrun stops the minimisation only once it has lasted `patience` checks (the
+  // first steps from a strained start may cross it on their way)
+  bigint beyond = 0;
+  const auto too_far = [&] {
+    beyond = set.maxrun > 0.0 && fix->largest_run() > set.maxrun ? beyond + 1 : 0;
+    return beyond >= set.patience && beyond > 0;
+  };
   if (too_far())
     stop = "max run";
   else if (fn[0] <= set.ftol)
@@ -913,7 +920,7 @@ void BundleMinimize::command(int narg, char **arg)
 {
   if (narg < 4)
     error->all(FLERR, "Illegal bundle/minimize command: bundle/minimize etol ftol maxiter maxeval "
-               "[memory M] [precondition tilted|straight|none] [shift S] [maxrun R]");
+               "[memory M] [precondition tilted|straight|none] [shift S] [maxrun R] [patience N]");
   if (domain->box_exist == 0) error->all(FLERR, "bundle/minimize command before simulation box is defined");
   Lbfgs::Settings s;
   s.etol = utils::numeric(FLERR, arg[0], false, lmp);
@@ -925,6 +932,7 @@ void BundleMinimize::command(int narg, char **arg)
   s.tilted = true;
   s.shift = 0.0;
   s.maxrun = 0.0;
+  s.patience = 1;
   if (!(s.etol >= 0.0 && s.etol < 1.0)) error->all(FLERR, "bundle/minimize: etol = {} (allowed: 0 <= etol < 1)", s.etol);
   if (!(s.ftol >= 0.0)) error->all(FLERR, "bundle/minimize: ftol = {} (allowed: ftol >= 0)", s.ftol);
   if (s.maxiter < 0) error->all(FLERR, "bundle/minimize: maxiter = {} (allowed: >= 0)", s.maxiter);
@@ -948,8 +956,12 @@ void BundleMinimize::command(int narg, char **arg)
     } else if (key == "maxrun") {
       s.maxrun = utils::numeric(FLERR, arg[iarg + 1], false, lmp);
       if (!(s.maxrun > 0.0)) error->all(FLERR, "bundle/minimize: maxrun = {} (allowed: > 0, in Delta0)", s.maxrun);
+    } else if (key == "patience") {
+      s.patience = utils::bnumeric(FLERR, arg[iarg + 1], false, lmp);
+      if (s.patience < 1) error->all(FLERR, "bundle/minimize: patience = {} (allowed: an integer >= 1)", s.patience);
     } else {
-      error->all(FLERR, "bundle/minimize: unknown keyword {} (allowed: memory, precondition, shift, maxrun)", key);
+      error->all(FLERR, "bundle/minimize: unknown keyword {} (allowed: memory, precondition, shift, maxrun, "
+                 "patience)", key);
     }
   }
   auto fixes = modify->get_fix_by_style("^bundle/contact$");

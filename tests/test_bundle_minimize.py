@@ -72,8 +72,9 @@ def test_the_tilted_preconditioner_follows_a_bundle_that_twists_up(tmp_path):
 
 def test_max_run_stops_both_l_bfgs_and_flags_a_lammps_style(tmp_path):
     # from a weakly twisted seed the bundle twists up: its largest in-plane run per layer grows
-    # from 0.012 past a limit of 0.05 Delta0 (the minimum has 0.08): both L-BFGS implementations
-    # stop there on "max run", a LAMMPS style runs on and its step is flagged
+    # from 0.012 past a limit of 0.05 Delta0 (the minimum has 0.08). Both L-BFGS implementations
+    # stop on "max run" after 5 iterations beyond it (patience 5); with a patience longer than
+    # the minimisation and with a LAMMPS style they reach the minimum, and the step is flagged
     b, m = _seeded("5", 3.0, n=0, gamma=300.0, A=0.05)
     limit = 0.05
     assert largest_run(b.xy) < limit
@@ -82,16 +83,22 @@ def test_max_run_stops_both_l_bfgs_and_flags_a_lammps_style(tmp_path):
         assert s.lmp.extract_fix("coh", 0, 1, 3) == pytest.approx(largest_run(b.xy), rel=1e-12)
     free = lammps_minimize(b, m, tmp_path / "free", Minimizer("bundle/lbfgs", max_run=10.0))
     assert free.converged and free.max_run > 1.5 * limit
-    runs = {}
+    stopped = {}
     for style in ("lbfgs", "bundle/lbfgs"):
-        rec = lammps_minimize(b, m, tmp_path / style.replace("/", "-"), Minimizer(style, max_run=limit))
-        xy = read_bundle(tmp_path / style.replace("/", "-") / "minimum.data").xy
+        d = tmp_path / style.replace("/", "-")
+        rec = lammps_minimize(b, m, d, Minimizer(style, max_run=limit, max_run_patience=5))
+        xy = read_bundle(d / "minimum.data").xy
         assert rec.stop_criterion == "max run" and not rec.converged
         assert rec.max_run == pytest.approx(largest_run(xy), rel=1e-9) and limit < rec.max_run < free.max_run
         assert rec.E_total > free.E_total
-        runs[style] = rec
+        stopped[style] = rec
+        patient = lammps_minimize(
+            b, m, d / "patient", Minimizer(style, max_run=limit, max_run_patience=10**6)
+        )
+        assert patient.stop_criterion in ("energy tolerance", "force tolerance") and not patient.converged
+        assert patient.E_total == pytest.approx(free.E_total, rel=1e-8)
     # the same algorithm stops at the same iteration (+-1 for the last bits of the force sums)
-    assert abs(runs["lbfgs"].iterations - runs["bundle/lbfgs"].iterations) <= 1
+    assert abs(stopped["lbfgs"].iterations - stopped["bundle/lbfgs"].iterations) <= 1
     cg = lammps_minimize(b, m, tmp_path / "cg", Minimizer("cg", max_run=limit))
     assert cg.stop_criterion in ("energy tolerance", "force tolerance") and not cg.converged
     assert cg.max_run > limit
@@ -136,6 +143,7 @@ def test_stop_criteria_caps_and_the_preconditioner(tmp_path):
         ("1e-10 1e-8 100 100 precondition diagonal", "precondition = diagonal"),
         ("1e-10 1e-8 100 100 shift 0", "shift = 0"),
         ("1e-10 1e-8 100 100 maxrun -1", "maxrun = -1"),
+        ("1e-10 1e-8 100 100 maxrun 1 patience 0", "patience = 0"),
         ("1.5 1e-8 100 100", "etol = 1.5"),
         ("1e-10 1e-8 100", "Illegal bundle/minimize command"),
     ],

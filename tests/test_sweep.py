@@ -285,6 +285,7 @@ def test_lbfgs_runs_on_one_rank_without_polish():
         ({"memory": 101}, "minimizer.memory"),
         ({"max_run": 0.0}, "minimizer.max_run"),
         ({"max_run": "far"}, "minimizer.max_run"),
+        ({"max_run_patience": 0}, "minimizer.max_run_patience"),
         ({"style": "bfgs"}, "minimizer.style"),
         ({"style": "cg", "polish": "cg2"}, "minimizer.polish"),
     ],

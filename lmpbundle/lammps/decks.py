@@ -62,6 +62,7 @@ def _minimizer_vars(minimizer: Minimizer) -> dict:
         maxeval=int(minimizer.maxeval),
         memory=int(minimizer.memory),
         max_run=minimizer.max_run,
+        max_run_patience=int(minimizer.max_run_patience),
     )
 
 

@@ -158,8 +158,8 @@ def minimize_function(
     (``BundlePreconditioner.rebuilt``)."""
     current = preconditioner
 
-    def out_of_range(x):
-        return "max run" if largest_run(x.reshape(preconditioner.shape)) > minimizer.max_run else None
+    def run_of(x):
+        return largest_run(x.reshape(preconditioner.shape))
 
     def rebuild(x):
         nonlocal current
@@ -182,7 +182,9 @@ def minimize_function(
             callback=callback,
             rebuild=rebuild,
             rebuild_every=REBUILD_EVERY,
-            out_of_range=out_of_range,
+            run_of=run_of,
+            max_run=minimizer.max_run,
+            patience=minimizer.max_run_patience,
         )
 
 

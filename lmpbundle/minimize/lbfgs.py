@@ -14,7 +14,8 @@ iterations``, ``max force evaluations`` (tested between iterations: the last lin
 go a few evaluations past the cap); and ``linesearch failed``: no strong-Wolfe step along the
 L-BFGS direction nor, after clearing the memory, along -P^-1 grad E, and no sufficient decrease
 on halving the step along the latter 30 times; ``max run`` (minimize_function's
-``out_of_range``: a segment runs farther in-plane over one layer than ``minimizer.max_run``).
+``run_of``: a segment has run farther in-plane over one layer than ``max_run`` at ``patience``
+checks in a row).
 The first two count as converged; the energy
 test is not applied after a backtracking step (a short step at a kink of E_coh, not a sign of a
 minimum) nor on the iteration that rebuilt P (the next step, with the pairs cleared, is a short
@@ -86,14 +87,16 @@ def minimize(
     callback: Callable | None = None,
     rebuild: Callable | None = None,
     rebuild_every: int = 25,
-    out_of_range: Callable | None = None,
+    run_of: Callable | None = None,
+    max_run: float = np.inf,
+    patience: int = 1,
 ) -> LbfgsResult:
     """Minimise ``fun(x) -> (E, grad)`` from ``x0`` (flat); ``precondition(g)`` applies P^-1
     (symmetric positive definite). ``callback(iteration, E, evaluations)`` after every iteration;
     ``rebuild(x)`` every ``rebuild_every`` iterations: a new ``precondition`` (the stored pairs
-    are then cleared) or None (keep). ``out_of_range(x)``: a stop criterion's name if the state
-    ``x`` is outside the model's range (tested at the start and after every iteration, before
-    the tolerances), else None."""
+    are then cleared) or None (keep). ``run_of(x)``: the state's largest in-plane run of a
+    segment, checked against ``max_run`` at the start and after every iteration (before the
+    tolerances); ``patience`` checks beyond it in a row stop the minimisation (``max run``)."""
     f = _Counted(fun)
     x = np.array(x0, dtype=float).ravel()
     E, g = f(x)
@@ -101,7 +104,14 @@ def minimize(
     n = x.size
     S, Y, rho = np.zeros((memory, n)), np.zeros((memory, n)), np.zeros(memory)
     stored, newest, it = 0, -1, 0
-    stop = out_of_range(x) if out_of_range is not None else None
+    beyond = 0
+
+    def too_far(x) -> bool:
+        nonlocal beyond
+        beyond = beyond + 1 if run_of is not None and run_of(x) > max_run else 0
+        return beyond >= patience and beyond > 0
+
+    stop = "max run" if too_far(x) else None
     if stop is None and np.linalg.norm(g) <= ftol:
         stop = "force tolerance"
     while stop is None:
@@ -141,7 +151,8 @@ def minimize(
             precondition, stored = rebuilt, 0
         if callback is not None:
             callback(it, E, f.count)
-        if out_of_range is not None and (stop := out_of_range(x)) is not None:
+        if too_far(x):
+            stop = "max run"
             break
         if np.linalg.norm(g) <= ftol:
             stop = "force tolerance"

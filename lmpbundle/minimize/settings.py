@@ -36,9 +36,10 @@ class Minimizer:
     ``memory``: the (s, y) pairs the two L-BFGS styles keep (LAMMPS's styles have none).
 
     ``max_run`` (Delta0): the largest in-plane run of a segment over one layer that a minimum
-    may have (docs/model.md, "Resolution"). The two L-BFGS styles stop with ``max run`` when a
-    state exceeds it; after a LAMMPS style the step is flagged. Either way the step is not
-    converged.
+    may have (docs/model.md, "Resolution"); a minimum beyond it is not converged. The two
+    L-BFGS styles stop with ``max run`` once their state has exceeded it for
+    ``max_run_patience`` iterations in a row (the first steps from a strained start may cross
+    it on their way); a LAMMPS style runs on and its step is flagged.
 
     The values are checked (and numbers made float and int) on construction; the fields keep
     the keys of ``[minimizer]``."""
@@ -51,6 +52,7 @@ class Minimizer:
     polish: str | None = "auto"
     memory: int = 8
     max_run: float = 1.0
+    max_run_patience: int = 250
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731
@@ -77,6 +79,10 @@ class Minimizer:
         set_("maxeval", integer("minimizer.maxeval", self.maxeval, "integer >= 1", lambda x: x >= 1))
         set_("memory", integer("minimizer.memory", self.memory, "integer 1 .. 100", lambda x: 1 <= x <= 100))
         set_("max_run", number("minimizer.max_run", self.max_run, "max_run > 0 (Delta0)", lambda x: x > 0))
+        set_(
+            "max_run_patience",
+            integer("minimizer.max_run_patience", self.max_run_patience, "integer >= 1", lambda x: x >= 1),
+        )
 
     @property
     def in_process(self) -> bool:

@@ -454,12 +454,24 @@ def offcentre_curvature(data: dict, out_dir: Path) -> list[Path]:
     fig = Figure(figsize=(6.4, 4.0))
     ax = fig.subplots()
     ax2 = ax.twinx()
+    # minima beyond max_run are not resolved by the layers (docs/model.md): off the curves
+    kappa = np.where(scan["resolved"], scan["kappa_c"], np.nan)
     for k, g in enumerate(scan["gamma"]):
+        ax.plot(x, kappa[k] * R, "o-", color=f"C{k}", ms=5, label=rf"$\kappa_c R$, $\gamma$ = {tidy(g)}")
+        tilt = np.where(scan["resolved"][k], scan["mean_tilt"][k], np.nan)
+        ax2.plot(x, np.degrees(tilt), "s--", color=f"C{k}", alpha=0.5, ms=4, mfc="none")
+    beyond = np.isfinite(scan["kappa_c"]) & ~scan["resolved"]
+    if beyond.any():
         ax.plot(
-            x, scan["kappa_c"][k] * R, "o-", color=f"C{k}", ms=5, label=rf"$\kappa_c R$, $\gamma$ = {tidy(g)}"
+            np.broadcast_to(x, beyond.shape)[beyond],
+            scan["kappa_c"][beyond] * R,
+            "D",
+            color="grey",
+            mfc="none",
+            ms=7,
+            label="stopped beyond max_run (not resolved)",
         )
-        ax2.plot(x, np.degrees(scan["mean_tilt"][k]), "s--", color=f"C{k}", alpha=0.5, ms=4, mfc="none")
-    bad = np.isfinite(scan["kappa_c"]) & ~scan["converged"]
+    bad = np.isfinite(scan["kappa_c"]) & ~scan["converged"] & scan["resolved"]
     if bad.any():
         ax.plot(
             np.broadcast_to(x, bad.shape)[bad],
@@ -524,20 +536,36 @@ def _sevenfold_title(data: dict, what: str) -> str:
 
 
 def sevenfold_dtheta(data: dict, out_dir: Path) -> list[Path]:
-    """<delta theta>(gamma) per L/R, each length's threshold (steepest rise) marked, the
-    paper's 2,000 (finite bundles) and 1,500 (L -> infinity) dashed."""
+    """<delta theta>(gamma) per L/R, each length's threshold (steepest rise, on the resolved
+    steps) marked, the steps from the first beyond max_run grey, the paper's 2,000 (finite
+    bundles) and 1,500 (L -> infinity) dashed."""
     br = sevenfold_branches(data)
     fig = Figure(figsize=(6.4, 4.4))
     ax = fig.subplots()
+    beyond_label = "beyond max_run (not resolved)"
     for k, (lr, b) in enumerate(br["branches"].items()):
+        n = b["resolved"]
         (line,) = ax.plot(
-            b["gamma"],
-            np.degrees(b["mean_dtheta"]),
+            b["gamma"][:n],
+            np.degrees(b["mean_dtheta"][:n]),
             MARKERS[k % len(MARKERS)] + "-",
             ms=3.5,
             lw=0.8,
             label=f"L/R = {lr:g}",
         )
+        if n < len(b["gamma"]):
+            tail = slice(max(n - 1, 0), None)  # from the last resolved step on
+            ax.plot(
+                b["gamma"][tail],
+                np.degrees(b["mean_dtheta"][tail]),
+                MARKERS[k % len(MARKERS)] + ":",
+                color="grey",
+                ms=3.5,
+                lw=0.8,
+                mfc="none",
+                label=beyond_label,
+            )
+            beyond_label = None  # one legend entry
         if b["threshold"] is not None:
             ax.axvline(b["threshold"], color=line.get_color(), lw=0.8, ls=":")
     for key, style in (("finite", "k--"), ("infinite", "k-.")):

@@ -19,6 +19,21 @@ RTOL_ENERGY = 1e-7  # equal energies (relative) when ranking branches: minima fo
 RTOL_DISTINCT = 1e-6
 
 
+def resolved(data: dict, task: dict) -> np.ndarray:
+    """Per step of ``task``: its minimum within the run's ``max_run`` limit (docs/model.md,
+    "Resolution"); all True in compact data made before the limit was recorded."""
+    if "max_run" not in task:
+        return np.ones(len(task["gamma"]), bool)
+    return np.asarray(task["max_run"]) <= data["attrs"]["max_run_limit"]
+
+
+def resolved_steps(data: dict, task: dict) -> int:
+    """Steps from the first of a continuation path before its first unresolved minimum (the
+    steps after one continue from a state the layers do not resolve)."""
+    ok = resolved(data, task)
+    return len(ok) if ok.all() else int(np.argmin(ok))
+
+
 def by_seed(data: dict) -> dict[int, dict]:
     return {v["attrs"]["seed"]: v for v in data["tasks"].values()}
 
@@ -161,10 +176,12 @@ def lowest_start(starts: list[dict], step: int | None = None) -> dict | None:
 
 def offcentre_scan(data: dict) -> dict:
     """The minima of an off-centre run against r_d (sorted) and gamma (in the protocol's order),
-    at each (gamma, r_d) the lowest of the starts (:func:`lowest_start`): ``r_d`` (n_r,),
+    at each (gamma, r_d) the lowest of the starts (:func:`lowest_start`) whose minimum there is
+    resolved (of all starts where none is): ``r_d`` (n_r,),
     ``gamma`` (n_g,), and (n_g, n_r) arrays ``kappa_c`` (mean centreline curvature, 1 / Delta0),
-    ``mean_tilt`` (rad), ``E_total``, ``converged``, ``amplitude`` (the seed amplitude A of the
-    lowest start) and ``spread`` (highest minus lowest E_total of the starts, 0 with one); NaN
+    ``mean_tilt`` (rad), ``E_total``, ``converged``, ``resolved`` (:func:`resolved`),
+    ``amplitude`` (the seed amplitude A of the lowest start) and ``spread`` (highest minus
+    lowest E_total of the starts, 0 with one); NaN
     (False) where no start of an unfinished run has a minimum at that gamma yet."""
     groups = starts_by_rd(data)
     gamma = max((t["gamma"] for starts in groups.values() for t in starts), key=len)
@@ -173,13 +190,16 @@ def offcentre_scan(data: dict) -> dict:
     out: dict = {"r_d": np.array(list(groups)), "gamma": np.asarray(gamma, float)}
     out |= {k: np.full(shape, np.nan) for k in [*fields, "amplitude", "spread"]}
     out["converged"] = np.full(shape, False)
+    out["resolved"] = np.full(shape, False)
     for j, starts in enumerate(groups.values()):
         for k in range(len(gamma)):
-            best = lowest_start(starts, k)
+            within = [t for t in starts if len(t["gamma"]) > k and resolved(data, t)[k]]
+            best = lowest_start(within or starts, k)
             if best is None:
                 continue
             for key, name in {**fields, "converged": "converged"}.items():
                 out[key][k, j] = best[name][k]
+            out["resolved"][k, j] = resolved(data, best)[k]
             out["amplitude"][k, j] = best["attrs"]["amplitude"]
             highest = max(t["E_total"][k] for t in starts if len(t["E_total"]) > k)
             out["spread"][k, j] = highest - best["E_total"][k]
@@ -202,18 +222,21 @@ def sharpening_gamma(gamma: np.ndarray, dtheta: np.ndarray) -> float:
 
 def sevenfold_branches(data: dict) -> dict:
     """Per L/R (sorted) of a flexible 7-fold run: ``gamma``, ``mean_dtheta``, ``mean_tilt``
-    (rad), ``threshold`` (:func:`sharpening_gamma`), and ``threshold_infinite``: the thresholds
-    extrapolated linearly in R/L to L -> infinity (None with fewer than two lengths)."""
+    (rad), ``resolved`` (:func:`resolved_steps`), ``threshold`` (:func:`sharpening_gamma` on
+    the resolved steps), and ``threshold_infinite``: the thresholds extrapolated linearly in R/L
+    to L -> infinity (None with fewer than two lengths)."""
     tasks = sorted(data["tasks"].values(), key=lambda t: t["attrs"]["length_ratio"])
     out: dict = {"branches": {}}
     for t in tasks:
         lr = float(t["attrs"]["length_ratio"])
+        k = resolved_steps(data, t)
         out["branches"][lr] = {
             "gamma": np.asarray(t["gamma"]),
             "mean_dtheta": np.asarray(t["mean_dtheta"]),
             "mean_tilt": np.asarray(t["mean_tilt"]),
-            "threshold": sharpening_gamma(np.asarray(t["gamma"]), np.asarray(t["mean_dtheta"]))
-            if len(t["gamma"]) >= 2
+            "resolved": k,
+            "threshold": sharpening_gamma(np.asarray(t["gamma"][:k]), np.asarray(t["mean_dtheta"][:k]))
+            if k >= 2
             else None,
         }
     pts = [(1.0 / lr, b["threshold"]) for lr, b in out["branches"].items() if b["threshold"] is not None]

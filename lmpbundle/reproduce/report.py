@@ -45,6 +45,7 @@ from .quantities import (
     fivefold_analysis,
     interior_maximum,
     offcentre_scan,
+    resolved,
     rigid_scan,
     rigid_task,
     sevenfold_branches,
@@ -234,19 +235,8 @@ def fivefold_claims(data: dict) -> list[Claim]:
             "their B (a branch that leaves its n reversals for a lower branch)",
         )
     )
-    nonconv = {n: int((~t["converged"].astype(bool)).sum()) for n, t in seeds.items()}
-    if any(nonconv.values()):
-        rows.append(
-            Claim(
-                "fivefold",
-                "(check) every minimisation converged",
-                ", ".join(f"n = {n}: {c} not converged" for n, c in sorted(nonconv.items()) if c),
-                proto,
-                "differs",
-                "see the stop criteria in the compact data",
-            )
-        )
-    return rows
+    nonconv = {f"n = {n}": t for n, t in sorted(seeds.items())}
+    return rows + _convergence_row("fivefold", data, proto, nonconv)
 
 
 def rigid_claims(data: dict) -> list[Claim]:
@@ -355,18 +345,33 @@ def _scan_text(data: dict, key: str, label: str) -> str:
     )
 
 
-def _convergence_row(figure: str, data: dict, proto: str) -> list[Claim]:
-    bad = {name: int((~t["converged"].astype(bool)).sum()) for name, t in data["tasks"].items()}
-    if not any(bad.values()):
+def _convergence_row(figure: str, data: dict, proto: str, tasks: dict | None = None) -> list[Claim]:
+    """The minima that did not converge, per task (``tasks``: label -> task, default every task
+    by name), and how many of them lie beyond the run's ``max_run``."""
+    tasks = tasks if tasks is not None else dict(sorted(data["tasks"].items()))
+    bad = {}
+    for label, t in tasks.items():
+        n = int((~t["converged"].astype(bool)).sum())
+        far = int((~resolved(data, t)).sum())
+        if n:
+            bad[label] = f"{n} not converged" + (f" ({far} beyond max_run)" if far else "")
+    if not bad:
         return []
+    limit = data["attrs"].get("max_run_limit")
     return [
         Claim(
             figure,
             "(check) every minimisation converged",
-            ", ".join(f"{name}: {c} not converged" for name, c in sorted(bad.items()) if c),
+            ", ".join(f"{label}: {text}" for label, text in bad.items()),
             proto,
             "differs",
-            "see the stop criteria in the compact data",
+            "see the stop criteria in the compact data"
+            + (
+                f"; beyond max_run: a segment runs more than {limit:g} Delta0 in-plane over one layer, "
+                'which the layers do not resolve (docs/model.md, "Resolution")'
+                if limit is not None and any("beyond" in v for v in bad.values())
+                else ""
+            ),
         )
     ]
 
@@ -375,9 +380,24 @@ def offcentre_claims(data: dict) -> list[Claim]:
     scan = offcentre_scan(data)
     proto = _scan_text(data, "r_d", "r_d")
     R = next(iter(data["tasks"].values()))["attrs"]["R"]
-    r_d, gamma, kappa = scan["r_d"], scan["gamma"], scan["kappa_c"] * R
-    peak = interior_maximum(r_d, kappa[0])
-    values = ", ".join(f"r_d = {r:g}: {k:.3g}" for r, k in zip(r_d, kappa[0]))
+    r_d, gamma = scan["r_d"], scan["gamma"]
+    # minima beyond max_run are left out: the layers do not resolve them (docs/model.md)
+    kappa = np.where(scan["resolved"], scan["kappa_c"] * R, np.nan)
+    beyond = np.isfinite(scan["kappa_c"]) & ~scan["resolved"]
+    far = [
+        f"gamma = {g:g}: r_d = {', '.join(f'{r:g}' for r in r_d[beyond[k]])}"
+        for k, g in enumerate(gamma)
+        if beyond[k].any()
+    ]
+    left_out = (
+        "; left out, beyond max_run (a segment runs more than "
+        f"{data['attrs']['max_run_limit']:g} Delta0 over one layer): " + "; ".join(far)
+        if far
+        else ""
+    )
+    ok0 = np.isfinite(kappa[0])
+    peak = interior_maximum(r_d[ok0], kappa[0][ok0]) if ok0.sum() >= 3 else None
+    values = ", ".join(f"r_d = {r:g}: {k:.3g}" for r, k in zip(r_d[ok0], kappa[0][ok0]))
     rows = [
         Claim(
             "offcentre",
@@ -387,7 +407,7 @@ def offcentre_claims(data: dict) -> list[Claim]:
             + (f"largest at r_d = {peak:g}" if peak is not None else "largest at an end of the scan"),
             proto,
             "agrees" if peak is not None else "differs",
-            "non-monotone = the largest kappa_c strictly inside the r_d scan",
+            "non-monotone = the largest kappa_c strictly inside the r_d scan" + left_out,
         )
     ]
     # growth with gamma: off the axis (on it the centreline stays straight by symmetry), where
@@ -413,9 +433,8 @@ def offcentre_claims(data: dict) -> list[Claim]:
                 proto,
                 "agrees" if grows.all() else "differs",
                 "grows = larger at the higher gamma at every off-axis r_d"
-                + (
-                    "" if grows.all() else f" (not at r_d = {', '.join(f'{r:g}' for r in r_d[both][~grows])})"
-                ),
+                + ("" if grows.all() else f" (not at r_d = {', '.join(f'{r:g}' for r in r_d[both][~grows])})")
+                + left_out,
             )
         )
     if np.nanmax(scan["spread"], initial=0.0) > 0:
@@ -453,6 +472,14 @@ def sevenfold_claims(data: dict) -> list[Claim]:
         for t in data["tasks"].values()
         if len(t["gamma"]) < t["attrs"]["n_steps_planned"]
     )
+    cut = [
+        f"L/R = {lr:g}: gamma <= {b['gamma'][b['resolved'] - 1]:.4g}"
+        for lr, b in br["branches"].items()
+        if 0 < b["resolved"] < len(b["gamma"])
+    ]
+    if cut:
+        note = "read on the resolved steps (max_run), " + ", ".join(cut)
+        partial = f"{partial}; {note}" if partial else note
     rows = []
     if ths:
         longest = max(ths)

@@ -23,6 +23,8 @@ from ..analysis import observables as an
 from ..analysis.surface import equivalent_surface
 from ..energy.model import metastable_previous
 from ..errors import InputError, require
+from ..geometry.bundle import largest_run
+from ..minimize.settings import Minimizer
 from ..workflow.config import RunConfig, parse_config
 from ..workflow.storage import read_results
 
@@ -135,6 +137,8 @@ def _metastable(t: dict) -> list[int]:
 def compact_run(figure: str, size: str, run_dir: Path, out_file: Path) -> Path:
     """Reduce a finished run to the compact data of its figure (fields: docs/cli.md, "Compact data")."""
     res = read_results(run_dir, positions=True)
+    # the run's own limit; a run made before minimizer.max_run existed is judged by the default
+    limit = json.loads(res["attrs"]["config_resolved"])["minimizer"].get("max_run") or Minimizer().max_run
     groups = {}
     for name, t in res["tasks"].items():
         if len(t["gamma"]) == 0:  # a task of an unfinished campaign with no minimum yet
@@ -157,6 +161,8 @@ def compact_run(figure: str, size: str, run_dir: Path, out_file: Path) -> Path:
                 "stop_criterion",
             )
         }
+        g["max_run"] = np.array([largest_run(xy) for xy in pos])
+        g["converged"] = g["converged"].astype(bool) & (g["max_run"] <= limit)
         g["mean_dtheta"] = np.array([an.mean_dtheta(xy, l0) for xy in pos])
         g["reversals"] = np.array([an.twist_reversals(xy, l0) for xy in pos], np.int64)
         g["kappa_c_mean"] = np.array([an.centreline_curvature(xy, l0).mean() for xy in pos])
@@ -207,6 +213,7 @@ def compact_run(figure: str, size: str, run_dir: Path, out_file: Path) -> Path:
         "config_toml": res["attrs"]["config_toml"],
         "minima_planned": int(sum(int(t["attrs"]["n_steps_planned"]) for t in res["tasks"].values())),
         "minima_computed": int(sum(len(t["gamma"]) for t in res["tasks"].values())),
+        "max_run_limit": float(limit),
         "versions": json.dumps(res["attrs"]["versions"]),
         "lmpbundle": __version__,
     }

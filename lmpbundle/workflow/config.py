@@ -195,7 +195,17 @@ _SCHEMA = {
     "model": {"eps", "bending"},
     "protocol": {"kind", "seeds", "amplitude", "gamma", "pattern", "counter_amplitude", "restarts"},
     "protocol.gamma": {"start", "stop", "steps", "spacing", "direction", "values"},
-    "minimizer": {"style", "polish", "etol", "ftol", "maxiter", "maxeval", "memory", "max_run"},
+    "minimizer": {
+        "style",
+        "polish",
+        "etol",
+        "ftol",
+        "maxiter",
+        "maxeval",
+        "memory",
+        "max_run",
+        "max_run_patience",
+    },
     "resources": {"ranks_per_run", "parallel_runs"},
     "cluster": {
         "kind",

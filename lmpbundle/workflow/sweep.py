@@ -163,6 +163,7 @@ def _comparable(resolved: dict) -> dict:
         t.setdefault("amplitude", d["protocol"]["amplitude"][0])
     d["minimizer"].setdefault("memory", 8)
     d["minimizer"].setdefault("max_run", None)  # no limit
+    d["minimizer"].setdefault("max_run_patience", 250)  # (without a limit, no matter)
     return d
 
 
