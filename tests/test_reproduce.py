@@ -22,6 +22,7 @@ from lmpbundle.reproduce.quantities import (
     counter_twist_domains,
     fivefold_analysis,
     offcentre_scan,
+    resolved,
     starts_by_rd,
 )
 from lmpbundle.reproduce.report import reproduce
@@ -129,6 +130,42 @@ def test_offcentre_defect_bends_the_centreline_and_a_central_one_does_not(reduce
     for t in groups[0.0]:
         c = t["centreline_last"]
         assert np.abs(c - c.mean(axis=0)).max() < 0.05  # (in Delta0)
+
+
+def _start(r_d, A, E, run):
+    n = len(E)
+    return {
+        "gamma": np.array([1580.0, 5000.0][:n]),
+        "E_total": np.array(E),
+        "kappa_c_mean": np.full(n, 0.01 * (1 + r_d)),
+        "mean_tilt": np.full(n, 0.3),
+        "converged": np.array([r <= 1.0 for r in run]),
+        "max_run": np.array(run),
+        "attrs": {"r_d": r_d, "amplitude": A},
+    }
+
+
+def test_offcentre_scan_keeps_the_lowest_resolved_start():
+    # at r_d = 1 the lower start (A = 1) ran beyond max_run at gamma = 5,000: the scan keeps the
+    # other one there, and says that a minimum is unresolved where no start has one within it
+    data = {
+        "attrs": {"max_run_limit": 1.0},
+        "tasks": {
+            "a": _start(1.0, 1.0, [10.0, 8.0], [0.5, 3.0]),
+            "b": _start(1.0, 0.5, [10.5, 9.0], [0.5, 0.7]),
+            "c": _start(2.0, 1.0, [7.0, 6.0], [0.4, 2.0]),
+        },
+    }
+    assert list(resolved(data, data["tasks"]["a"])) == [True, False]
+    scan = offcentre_scan(data)
+    np.testing.assert_array_equal(scan["amplitude"], [[1.0, 1.0], [0.5, 1.0]])
+    np.testing.assert_array_equal(scan["E_total"], [[10.0, 7.0], [9.0, 6.0]])
+    np.testing.assert_array_equal(scan["resolved"], [[True, True], [True, False]])
+    old = {
+        "attrs": {},
+        "tasks": {"a": {k: v for k, v in _start(1.0, 1.0, [1.0], [5.0]).items() if k != "max_run"}},
+    }
+    assert resolved(old, old["tasks"]["a"]).all()  # compact data made before max_run: no verdict
 
 
 @pytest.mark.slow
