@@ -118,7 +118,7 @@ def test_offcentre_defect_bends_the_centreline_and_a_central_one_does_not(reduce
     assert list(groups) == [0.0, 1.0, 2.0, 3.0]
     assert all(sorted(t["attrs"]["amplitude"] for t in starts) == [0.5, 1.0] for starts in groups.values())
     tasks = list(data["tasks"].values())
-    assert all(t["converged"].all() and list(t["gamma"]) == [1580.0, 5000.0] for t in tasks)
+    assert all(t["converged"].all() and list(t["gamma"]) == [200.0, 400.0] for t in tasks)
     scan = offcentre_scan(data)
     for j, starts in enumerate(groups.values()):  # the scan holds the lower start at each gamma
         np.testing.assert_array_equal(scan["E_total"][:, j], np.min([t["E_total"] for t in starts], axis=0))
