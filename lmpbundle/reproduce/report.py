@@ -446,9 +446,12 @@ def _starts_row(scan: dict, proto: str) -> Claim:
     """Which seed amplitude gave the lowest minimum at each (gamma, r_d), and where the starts
     found distinct minima (E_total further apart than RTOL_DISTINCT relative)."""
     parts = []
-    for g, amp, spread, energy in zip(scan["gamma"], scan["amplitude"], scan["spread"], scan["E_total"]):
-        won = ", ".join(f"{r:g}: A = {a:g}" for r, a in zip(scan["r_d"], amp) if np.isfinite(a))
-        distinct = spread > RTOL_DISTINCT * np.abs(energy)
+    for g, amp, spread, energy, ok in zip(
+        scan["gamma"], scan["amplitude"], scan["spread"], scan["E_total"], scan["resolved"]
+    ):
+        # (where no start is resolved there is no minimum to compare: the convergence row says so)
+        won = ", ".join(f"{r:g}: A = {a:g}" for r, a, k in zip(scan["r_d"], amp, ok) if np.isfinite(a) and k)
+        distinct = ok & (spread > RTOL_DISTINCT * np.abs(energy))
         apart = ", ".join(f"{r:g} ({d:.3g})" for r, d in zip(scan["r_d"][distinct], spread[distinct]))
         parts.append(f"gamma = {g:g}: the lowest at r_d = {won}; distinct minima at r_d = {apart or 'none'}")
     return Claim(
