@@ -542,7 +542,7 @@ def sevenfold_dtheta(data: dict, out_dir: Path) -> list[Path]:
     br = sevenfold_branches(data)
     fig = Figure(figsize=(6.4, 4.4))
     ax = fig.subplots()
-    beyond_label = "beyond max_run (not resolved)"
+    beyond_label: str | None = "beyond max_run (not resolved)"
     for k, (lr, b) in enumerate(br["branches"].items()):
         n = b["resolved"]
         (line,) = ax.plot(
