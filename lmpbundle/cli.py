@@ -198,6 +198,21 @@ def energy(data, topology, gamma, R, B, eps, bending, np_ranks, as_json, engine)
 @click.option("--ftol", type=float, default=1e-8, show_default=True)
 @click.option("--maxiter", type=int, default=20000, show_default=True)
 @click.option("--maxeval", type=int, default=200000, show_default=True)
+@click.option(
+    "--max-run",
+    type=float,
+    default=1.0,
+    show_default=True,
+    help="Delta0: a minimum whose segments run farther in-plane over one layer is not converged "
+    "(docs/model.md, Resolution).",
+)
+@click.option(
+    "--max-run-patience",
+    type=int,
+    default=250,
+    show_default=True,
+    help="The L-BFGS styles stop ('max run') after this many checks in a row beyond --max-run.",
+)
 @click.option("-o", "output", type=click.Path(path_type=Path), required=True, help="OUT.data")
 def minimize(
     data,
@@ -214,6 +229,8 @@ def minimize(
     ftol,
     maxiter,
     maxeval,
+    max_run,
+    max_run_patience,
     output,
 ):
     """One minimisation on LAMMPS's forces; writes OUT.data and OUT.topology."""
@@ -223,7 +240,9 @@ def minimize(
     try:
         bundle = read_bundle(data, topology)
         model, radius = _model(bundle, data, gamma, R, B, eps, bending)
-        minimizer = Minimizer(min_style, etol, ftol, maxiter, maxeval)
+        minimizer = Minimizer(
+            min_style, etol, ftol, maxiter, maxeval, max_run=max_run, max_run_patience=max_run_patience
+        )
         require_writable(output, "-o")
         require_writable(topology_path(output), "-o")
         with tempfile.TemporaryDirectory(prefix="lmpbundle-min-") as tmp:

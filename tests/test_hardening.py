@@ -93,6 +93,18 @@ def test_energy_and_minimize_take_R_from_the_data_file_and_refuse_another(built)
     assert bare["E_total"] == own["E_total"] and bare["bundle"] is None
 
 
+def test_minimize_reports_a_minimum_beyond_max_run_and_refuses_a_bad_limit(tmp_path):
+    # a twisted start (rim slope 0.5: runs of 0.1 Delta0 per layer) against a limit of 1e-4
+    build = ["build", "--R", "2", "--length-ratio", "2", "--seed-n", "0", "--seed-A", "0.5", "-o", "b.data"]
+    assert _cli(*build, cwd=tmp_path).returncode == 0
+    args = ["minimize", "b.data", "--gamma", "300", "--json", "-o", "m.data"]
+    r = _cli(*args, "--max-run", "1e-4", "--max-run-patience", "1", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["stop_criterion"] == "max run" and out["converged"] is False and out["max_run"] > 1e-4
+    _refused(_cli(*args, "--max-run", "0", cwd=tmp_path), "minimizer.max_run", "> 0")
+
+
 def test_a_lammps_written_minimum_knows_its_bundle_from_its_topology(tmp_path):
     # the sweep's step_KKKK.data come from LAMMPS write_data (no records); their topology has them
     proc = _cli("build", "--R", "2", "--length-ratio", "2", "-o", "b.data", cwd=tmp_path)

@@ -39,7 +39,8 @@ class Minimizer:
     may have (docs/model.md, "Resolution"); a minimum beyond it is not converged. The two
     L-BFGS styles stop with ``max run`` once their state has exceeded it for
     ``max_run_patience`` iterations in a row (the first steps from a strained start may cross
-    it on their way); a LAMMPS style runs on and its step is flagged.
+    it on their way); a LAMMPS style runs on and its step is flagged. A polish stage runs after
+    a ``max run`` stop too, and the step stays flagged if its minimum is still beyond.
 
     The values are checked (and numbers made float and int) on construction; the fields keep
     the keys of ``[minimizer]``."""

@@ -201,7 +201,7 @@ def offcentre_scan(data: dict) -> dict:
                 out[key][k, j] = best[name][k]
             out["resolved"][k, j] = resolved(data, best)[k]
             out["amplitude"][k, j] = best["attrs"]["amplitude"]
-            highest = max(t["E_total"][k] for t in starts if len(t["E_total"]) > k)
+            highest = max(t["E_total"][k] for t in within or starts if len(t["E_total"]) > k)
             out["spread"][k, j] = highest - best["E_total"][k]
     return out
 
