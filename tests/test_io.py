@@ -206,9 +206,14 @@ def test_step_records_of_every_back_end_read_back_and_lbfgs_json_round_trips(tmp
     with pytest.raises(LammpsError, match="does not record step 1"):
         StepRecord.from_log(DECK_LOG.replace("index=1", "index=2"), 1)
     # stored rows need what the driver adds
-    with pytest.raises(ValueError, match="eps, mean_tilt"):
+    with pytest.raises(ValueError, match="eps, mean_tilt, max_run"):
         rec.stored()
-    assert rec.with_(eps=1.0, mean_tilt=0.1).stored()["mean_tilt"] == 0.1
+    assert rec.with_(eps=1.0, mean_tilt=0.1, max_run=0.2).stored()["mean_tilt"] == 0.1
+    # the driver's verdict on the resolution: within the limit the stop decides, beyond it not
+    xy = np.zeros((1, 3, 2))
+    xy[0, 2, 0] = 0.5  # one segment running 0.5 Delta0 over its layer
+    assert rec.resolved(xy, 1.0).max_run == 0.5 and rec.resolved(xy, 1.0).converged
+    assert not rec.resolved(xy, 0.4).converged
     # the printed lines are the ones the decks have always printed
     assert (
         result_print() == "LMPBUNDLE_RESULT E_total=$(pe:%.17g) E_bend=$(c_ebend:%.17g) E_coh=$(f_coh:%.17g)"
