@@ -273,6 +273,15 @@ def rigid_claims(data: dict) -> list[Claim]:
                 agree = abs(law.exponent - RIGID_EXPONENTS[key]) <= max(3 * law.exponent_err, 0.1)
             except InputError as exc:
                 ours, agree = f"no fit ({exc})", False
+            # the prediction is asymptotic in L/R: the local exponent of the longest bundles says
+            # whether the scan reaches that regime
+            xs, vs = x[fit], ys[key][fit]
+            local = (
+                f"; local exponent between the two longest L/R ({xs[-2]:g}, {xs[-1]:g}): "
+                f"{np.log(vs[-1] / vs[-2]) / np.log(xs[-1] / xs[-2]):.2f}"
+                if len(xs) >= 2 and np.all(vs[-2:] > 0)
+                else ""
+            )
             rows.append(
                 Claim(
                     "sevenfold-rigid",
@@ -280,7 +289,7 @@ def rigid_claims(data: dict) -> list[Claim]:
                     ours,
                     proto,
                     "agrees" if agree else "differs",
-                    "" if agree else "within 3 sigma or 0.1 of the predicted exponent: no",
+                    ("" if agree else "within 3 sigma or 0.1 of the predicted exponent: no") + local,
                 )
             )
         y = ys["mean_tilt"]
