@@ -192,14 +192,15 @@ def offcentre_scan(data: dict) -> dict:
     out["converged"] = np.full(shape, False)
     out["resolved"] = np.full(shape, False)
     for j, starts in enumerate(groups.values()):
+        ok = {id(t): resolved(data, t) for t in starts}
         for k in range(len(gamma)):
-            within = [t for t in starts if len(t["gamma"]) > k and resolved(data, t)[k]]
+            within = [t for t in starts if len(t["gamma"]) > k and ok[id(t)][k]]
             best = lowest_start(within or starts, k)
             if best is None:
                 continue
             for key, name in {**fields, "converged": "converged"}.items():
                 out[key][k, j] = best[name][k]
-            out["resolved"][k, j] = resolved(data, best)[k]
+            out["resolved"][k, j] = ok[id(best)][k]
             out["amplitude"][k, j] = best["attrs"]["amplitude"]
             highest = max(t["E_total"][k] for t in within or starts if len(t["E_total"]) > k)
             out["spread"][k, j] = highest - best["E_total"][k]

@@ -358,12 +358,13 @@ def _convergence_row(figure: str, data: dict, proto: str, tasks: dict | None = N
     """The minima that did not converge, per task (``tasks``: label -> task, default every task
     by name), and how many of them lie beyond the run's ``max_run``."""
     tasks = tasks if tasks is not None else dict(sorted(data["tasks"].items()))
-    bad = {}
+    bad, any_far = {}, False
     for label, t in tasks.items():
         n = int((~t["converged"].astype(bool)).sum())
         far = int((~resolved(data, t)).sum())
         if n:
             bad[label] = f"{n} not converged" + (f" ({far} beyond max_run)" if far else "")
+            any_far = any_far or far > 0
     if not bad:
         return []
     limit = data["attrs"].get("max_run_limit")
@@ -378,7 +379,7 @@ def _convergence_row(figure: str, data: dict, proto: str, tasks: dict | None = N
             + (
                 f"; beyond max_run: a segment runs more than {limit:g} Delta0 in-plane over one layer, "
                 'which the layers do not resolve (docs/model.md, "Resolution")'
-                if limit is not None and any("beyond" in v for v in bad.values())
+                if limit is not None and any_far
                 else ""
             ),
         )
