@@ -842,15 +842,27 @@ void Lbfgs::run()
     if (neval >= set.maxeval) { stop = "max force evaluations"; break; }
     bool ok = false;
     int attempt = 0;
+    double steepest = 0.0;    // g.P^-1 g: minus the slope of the energy along -P^-1 grad E
     for (; attempt < 3 && !ok; ++attempt) {
       if (attempt > 0) stored = 0;    // start afresh along -P^-1 grad E
       direction();
       const double dphi0 = dot(g, dir);
+      if (attempt > 0) steepest = std::max(0.0, -dphi0);
       if (!(dphi0 < 0.0)) continue;    // lost descent in the last bits
       ok = attempt < 2 ? wolfe(dphi0, alpha) : backtrack(dphi0, alpha);
       atoms_at_x = false;
     }
-    if (!ok) { stop = "linesearch failed"; break; }
+    if (!ok) {
+      // the full step along -P^-1 grad E would change E by about g.P^-1 g (P the Hessian's
+      // model): within the energy tolerance, no step can pass the energy test by more than its
+      // rounding, and the minimum is reached to etol (a converged stop); else a failure
+      const double tolerance = set.etol * 0.5 * (2.0 * std::fabs(E) + kEpsEnergy);
+      stop = steepest <= tolerance ? "linesearch at energy tolerance" : "linesearch failed";
+      if (comm->me == 0)
+        utils::logmesg(lmp, "  bundle/minimize: no step lowers E along -P^-1 grad E: g.P^-1 g = {:.6g}, energy "
+                       "tolerance {:.6g}, |grad E| {:.6g}\n", steepest, tolerance, fn[0]);
+      break;
+    }
     const bool backtracked = attempt == 3;
     // the accepted step is the last evaluation: xt, gt, Et
     precondition(gt, pgt);

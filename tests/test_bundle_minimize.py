@@ -104,6 +104,29 @@ def test_max_run_stops_both_l_bfgs_and_flags_a_lammps_style(tmp_path):
     assert cg.max_run > limit
 
 
+@pytest.mark.parametrize("style", ["bundle/lbfgs", "lbfgs"])
+def test_a_line_search_that_fails_within_the_energy_tolerance_is_a_converged_stop(tmp_path, style):
+    # minimised without tolerances (etol = ftol = 0), both L-BFGS go on until no step along
+    # -P^-1 grad E lowers E, with |grad E| ~1e-4 (far above the default ftol) but the full step's
+    # predicted change g.P^-1 g ~1e-12 |E| (at R = 3 it is 1e-12 to 5e-12 |E|: the rounding of E
+    # and E_coh's kinks): a failure without an energy tolerance, a converged stop within one
+    b, m = _seeded("5", 3.0, n=0, gamma=0.25, A=1.0)
+    floor = lammps_minimize(b, m, tmp_path / "floor", Minimizer(style, etol=0.0, ftol=0.0))
+    assert floor.stop_criterion == "linesearch failed" and not floor.converged
+    assert floor.fnorm > 1e-8  # the default force tolerance is out of reach here
+    if style == "bundle/lbfgs":
+        log = "".join(p.read_text() for p in (tmp_path / "floor").glob("*log*"))
+        steepest = float(re.search(r"g\.P\^-1 g = (\S+), energy tolerance 0,", log).group(1))
+        assert steepest <= 1e-11 * abs(floor.E_total)
+    at_floor = read_bundle(tmp_path / "floor" / "minimum.data")
+    again = lammps_minimize(at_floor, m, tmp_path / "again", Minimizer(style, etol=1e-11, ftol=0.0))
+    assert again.stop_criterion == "linesearch at energy tolerance" and again.converged
+    assert again.iterations == 0 and again.E_total == pytest.approx(floor.E_total, rel=1e-14)
+    # the usual stop, on the energy tolerance, lies at or above that floor
+    usual = lammps_minimize(b, m, tmp_path / "usual", Minimizer(style))
+    assert usual.converged and floor.E_total <= usual.E_total
+
+
 def _minimize_in_session(session, tmp_path, args):
     log = tmp_path / "bm.log"
     session.command(f"log {log}")

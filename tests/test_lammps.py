@@ -1,5 +1,6 @@
 """LAMMPS with the lmpbundle plugin against the numpy reference."""
 
+import functools
 import json
 import re
 import subprocess
@@ -290,16 +291,18 @@ def test_contact_virial_is_the_strain_derivative_of_the_cohesion(tmp_path, np_ra
     assert np.all(off == 0.0)
 
 
-@pytest.mark.parametrize("style", ["cg", "lbfgs"])
-def test_minimum_matches_scipy_lbfgs_on_reference(tmp_path, style):
+def _scipy_bundle():
     b = wrinkled_bundle("5", R=2, length_ratio=2, seed_n=0, A=0.2, wrinkle=0.0)
-    m = Model.from_gamma(300, 2, l0=b.l0)
-    rec = lammps_minimize(b, m, tmp_path, Minimizer(style, etol=1e-14, ftol=1e-10))
-    assert rec.E_total < rec.E_initial
-    shape = b.xy.shape
+    return b, Model.from_gamma(300, 2, l0=b.l0)
+
+
+@functools.cache
+def _scipy_minimum() -> float:
+    """scipy's L-BFGS-B on the numpy reference from the start of _scipy_bundle (once per session)."""
+    b, m = _scipy_bundle()
 
     def fun(flat):
-        e = reference.energy(flat.reshape(shape), b.pairs, m)
+        e = reference.energy(flat.reshape(b.xy.shape), b.pairs, m)
         return e.E_total, e.gradient.ravel()
 
     res = minimize(
@@ -309,7 +312,15 @@ def test_minimum_matches_scipy_lbfgs_on_reference(tmp_path, style):
         method="L-BFGS-B",
         options={"maxiter": 50000, "maxcor": 30, "ftol": 1e-16, "gtol": 1e-10},
     )
-    assert rec.E_total == pytest.approx(res.fun, rel=1e-6)
+    return float(res.fun)
+
+
+@pytest.mark.parametrize("style", ["cg", "lbfgs"])
+def test_minimum_matches_scipy_lbfgs_on_reference(tmp_path, style):
+    b, m = _scipy_bundle()
+    rec = lammps_minimize(b, m, tmp_path, Minimizer(style, etol=1e-14, ftol=1e-10))
+    assert rec.E_total < rec.E_initial
+    assert rec.E_total == pytest.approx(_scipy_minimum(), rel=1e-6)
     # the written minimum scores the same energy in the reference
     back = read_bundle(tmp_path / "minimum.data")
     e = reference.energy(back.xy, back.pairs, m)

@@ -29,28 +29,34 @@ from lmpbundle.reproduce.report import reproduce
 from lmpbundle.reproduce.run import read_compact
 
 
-# the reduced campaign (real sweeps of 33 minima and a rigid scan) takes minutes: marked slow,
-# run by `make test-slow` and by CI
+# the reduced 5-fold and rigid campaigns (33 minima, a rigid scan: about a minute) run in the
+# default test run; the off-centre and flexible 7-fold ones (minutes) in the slow tests, which
+# resume the first two from the same run directories
 @pytest.fixture(scope="module")
-def reduced(tmp_path_factory):
-    root = tmp_path_factory.mktemp("reproduce")
-    report = reproduce(
-        ["fivefold", "sevenfold-rigid", "offcentre", "sevenfold"],
-        "reduced",
-        root / "out",
-        root / "runs",
-        quiet=True,
-    )
-    return root, report
+def reduced_root(tmp_path_factory):
+    return tmp_path_factory.mktemp("reproduce")
+
+
+def _reproduce(root, figures):
+    return root, reproduce(figures, "reduced", root / "out", root / "runs", quiet=True)
+
+
+@pytest.fixture(scope="module")
+def reduced_core(reduced_root):
+    return _reproduce(reduced_root, ["fivefold", "sevenfold-rigid"])
+
+
+@pytest.fixture(scope="module")
+def reduced(reduced_root):
+    return _reproduce(reduced_root, ["fivefold", "sevenfold-rigid", "offcentre", "sevenfold"])
 
 
 def _data(root, name):
     return read_compact(root / "out" / "reproduction" / "data" / f"{name}-reduced.h5")
 
 
-@pytest.mark.slow
-def test_fivefold_branches_at_reduced_size(reduced):
-    root, _ = reduced
+def test_fivefold_branches_at_reduced_size(reduced_core):
+    root, _ = reduced_core
     data = _data(root, "fivefold")
     seeds = {t["attrs"]["seed"]: t for t in data["tasks"].values()}
     assert sorted(seeds) == [0, 1, 2]
@@ -71,9 +77,8 @@ def test_fivefold_branches_at_reduced_size(reduced):
     assert np.degrees(seeds[0]["mean_tilt"][0]) > 15.0  # strongly twisted at gamma = 25,000
 
 
-@pytest.mark.slow
-def test_rigid_sevenfold_tilts_and_the_tilt_falls_with_length(reduced):
-    root, _ = reduced
+def test_rigid_sevenfold_tilts_and_the_tilt_falls_with_length(reduced_core):
+    root, _ = reduced_core
     tasks = sorted(_data(root, "sevenfold-rigid")["tasks"].values(), key=lambda t: t["attrs"]["length_ratio"])
     lr = np.array([t["attrs"]["length_ratio"] for t in tasks])
     tilt = np.degrees([t["mean_tilt"][0] for t in tasks])

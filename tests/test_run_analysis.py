@@ -184,7 +184,7 @@ def test_plot_draws_every_figure_read_only_with_surfaces_on_request(sweep_run, r
         f.pop("analysis", None)
     h5 = run / "results.h5"
     before = _sha_and_mtime(h5)
-    proc = _cli_plot(run)
+    proc = _cli_plot(run, "--heights", "0.5,2.5", "--colour", "keff")
     assert proc.returncode == 0, proc.stderr
     figures = {p.name for p in (run / "figures").iterdir()}
     assert {
@@ -219,9 +219,6 @@ def test_plot_draws_every_figure_read_only_with_surfaces_on_request(sweep_run, r
     for name in ("n0", "n1"):
         assert (tmp_path / run.name / f"surface_{name}.png").stat().st_size > 10_000
     assert _sha_and_mtime(h5) == before and not (run / "analysis").exists()
-    chosen = _cli_plot(run, "--heights", "0.5,2.5", "--colour", "keff", "--out", str(tmp_path / "f"))
-    assert chosen.returncode == 0, chosen.stderr
-    assert (tmp_path / "f" / "maps_n0.png").stat().st_size > 1000
     for args, words in (
         (["--trim", "0.7"], ["--trim", "0.5"]),
         (["--heights", "1,99"], ["--heights", "L = 5"]),

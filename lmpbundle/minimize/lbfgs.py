@@ -11,12 +11,16 @@ this loop costs a few vector operations per stored pair. The line search is scip
 Stop criteria, as LAMMPS names them: ``energy tolerance`` (|E_k - E_{k-1}| <= etol (|E_k| +
 |E_{k-1}| + 1e-8) / 2, LAMMPS's test), ``force tolerance`` (|grad E|_2 <= ftol), ``max
 iterations``, ``max force evaluations`` (tested between iterations: the last line search may
-go a few evaluations past the cap); and ``linesearch failed``: no strong-Wolfe step along the
+go a few evaluations past the cap); ``linesearch failed``: no strong-Wolfe step along the
 L-BFGS direction nor, after clearing the memory, along -P^-1 grad E, and no sufficient decrease
-on halving the step along the latter 30 times; ``max run`` (minimize_function's
+on halving the step along the latter 30 times; ``linesearch at energy tolerance``: the same, where
+the full step along -P^-1 grad E would change E by g.P^-1 g <= etol |E| (P models the Hessian,
+so E is within about that of the minimum: the rounding of E or a kink of E_coh, not the path,
+stops the search);
+``max run`` (minimize_function's
 ``run_of``: a segment has run farther in-plane over one layer than ``max_run`` at ``patience``
 checks in a row).
-The first two count as converged; the energy
+The first two and ``linesearch at energy tolerance`` count as converged; the energy
 test is not applied after a backtracking step (a short step at a kink of E_coh, not a sign of a
 minimum) nor on the iteration that rebuilt P (the next step, with the pairs cleared, is a short
 one).
@@ -122,17 +126,23 @@ def minimize(
             stop = "max force evaluations"
             break
         alpha = None
+        steepest = 0.0  # g.P^-1 g: minus the slope of E along -P^-1 grad E
         for attempt in ("memory", "cleared", "backtracking"):
             if attempt != "memory":
                 stored = 0  # start afresh along -P^-1 grad E
             d = -_two_loop(g, S, Y, rho, stored, newest, precondition)
+            if attempt != "memory":
+                steepest = max(0.0, -float(np.dot(d, g)))
             if not np.dot(d, g) < 0:  # lost descent in the last bits
                 continue
             alpha = _backtrack(f, x, d, E, g) if attempt == "backtracking" else _wolfe(f, x, d, E, g)
             if alpha is not None:
                 break
         if alpha is None:
-            stop = "linesearch failed"
+            # the full step along -P^-1 grad E would change E by about g.P^-1 g: within the
+            # energy tolerance the minimum is reached to etol (converged), else a failure
+            at_tolerance = steepest <= etol * 0.5 * (2 * abs(E) + _EPS_ENERGY)
+            stop = "linesearch at energy tolerance" if at_tolerance else "linesearch failed"
             break
         x_new = x + alpha * d
         E_new, g_new = f(x_new)

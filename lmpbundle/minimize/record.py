@@ -40,7 +40,7 @@ from pathlib import Path
 from ..errors import LammpsError
 from ..geometry.bundle import largest_run
 
-CONVERGED_CRITERIA = ("energy tolerance", "force tolerance")
+CONVERGED_CRITERIA = ("energy tolerance", "force tolerance", "linesearch at energy tolerance")
 
 # the parts of the pipeline that fill a field
 MINIMISER = "minimiser"  # the back-end's minimisation (or its log)
