@@ -1,5 +1,7 @@
 #include "bundle_precondition.h"
 
+#include "simd_clones.h"
+
 #include <cblas.h>
 #include <lapacke.h>
 
@@ -10,6 +12,58 @@
 #include <string>
 
 using namespace LAMMPS_NS;
+
+namespace {
+
+// The banded solves A_m u = r of every local mode m at once, x and y alike: rows of `p` are the
+// (layer, component) pairs 2 i + c, columns the nm local modes; the factors of A_m = L L^T are
+// rows i of d (1 / L_ii), l1 (L_{i,i-1}) and l2 (L_{i,i-2}), a column per mode. The recurrences run
+// along the layers, the arithmetic of one step across the modes (vectorised)
+LMPBUNDLE_SIMD_CLONES
+void banded_solves(double *__restrict p, const double *__restrict d, const double *__restrict l1,
+                   const double *__restrict l2, int nv, int nm)
+{
+  const size_t w = (size_t) nm;
+  for (int i = 0; i < nv; ++i) {
+    const double *di = d + i * w, *a1 = l1 + i * w, *a2 = l2 + i * w;
+    for (int c = 0; c < 2; ++c) {
+      double *row = p + (2 * (size_t) i + c) * w;
+      if (i >= 2) {
+        const double *r1 = row - 2 * w, *r2 = row - 4 * w;
+#pragma omp simd
+        for (size_t q = 0; q < w; ++q) row[q] = (row[q] - a1[q] * r1[q] - a2[q] * r2[q]) * di[q];
+      } else if (i == 1) {
+        const double *r1 = row - 2 * w;
+#pragma omp simd
+        for (size_t q = 0; q < w; ++q) row[q] = (row[q] - a1[q] * r1[q]) * di[q];
+      } else {
+#pragma omp simd
+        for (size_t q = 0; q < w; ++q) row[q] *= di[q];
+      }
+    }
+  }
+  for (int i = nv - 1; i >= 0; --i) {
+    const double *di = d + i * w;
+    const double *b1 = i + 1 < nv ? l1 + (i + 1) * w : nullptr, *b2 = i + 2 < nv ? l2 + (i + 2) * w : nullptr;
+    for (int c = 0; c < 2; ++c) {
+      double *row = p + (2 * (size_t) i + c) * w;
+      if (b2) {
+        const double *r1 = row + 2 * w, *r2 = row + 4 * w;
+#pragma omp simd
+        for (size_t q = 0; q < w; ++q) row[q] = (row[q] - b1[q] * r1[q] - b2[q] * r2[q]) * di[q];
+      } else if (b1) {
+        const double *r1 = row + 2 * w;
+#pragma omp simd
+        for (size_t q = 0; q < w; ++q) row[q] = (row[q] - b1[q] * r1[q]) * di[q];
+      } else {
+#pragma omp simd
+        for (size_t q = 0; q < w; ++q) row[q] *= di[q];
+      }
+    }
+  }
+}
+
+}    // namespace
 
 StraightBundlePreconditioner::StraightBundlePreconditioner(MPI_Comm world_, const LayerBlocks &blocks_,
                                                            const std::vector<int> &nbr_start,
@@ -62,17 +116,17 @@ StraightBundlePreconditioner::StraightBundlePreconditioner(MPI_Comm world_, cons
   const int n = blocks.count(), nm = mode_start[blocks.me + 1] - mode_start[blocks.me];
   gf.assign(blocks.size(), 0.0f);
   modes.assign(blocks.size(), 0.0f);
-  pencil.assign((size_t) nm * nv * 2, 0.0);
+  pencil.assign((size_t) nv * 2 * nm, 0.0);
   scount.resize(np);
   sdispl.resize(np);
   rcount.resize(np);
   rdispl.resize(np);
   int displ = 0;
   for (int r = 0; r < np; ++r) {
-    // to rank r: the rows of its modes over this block's layers (contiguous in `modes`)
+    // to rank r: its modes (columns of `modes`) over this block's layers, row by row
     scount[r] = (mode_start[r + 1] - mode_start[r]) * 2 * n;
     sdispl[r] = mode_start[r] * 2 * n;
-    // from rank r: this rank's modes over r's layers
+    // from rank r: this rank's modes over r's layers, row by row
     rcount[r] = nm * 2 * blocks.count(r);
     rdispl[r] = displ;
     displ += rcount[r];
@@ -93,86 +147,104 @@ void StraightBundlePreconditioner::set_bending(double B, double l0, double omega
     s1[i] = b * M1[i] - (i + 1 < nv ? omega : 0.0);
     s2[i] = b * M2[i];
   }
-  d.assign((size_t) nm * nv, 0.0);
-  l1.assign((size_t) nm * nv, 0.0);
-  l2.assign((size_t) nm * nv, 0.0);
-  // banded Cholesky A_m = L L^T of A_m = mu_m I + b D^T D + omega D1^T D1
+  d.assign((size_t) nv * nm, 0.0);
+  l1.assign((size_t) nv * nm, 0.0);
+  l2.assign((size_t) nv * nm, 0.0);
+  // banded Cholesky A_m = L L^T of A_m = mu_m I + b D^T D + omega D1^T D1; factor (i, q) of
+  // mode q at layer i at i * nm + q (banded_solves)
+  std::vector<double> dq(nv), a1(nv), a2(nv);
   for (int q = 0; q < nm; ++q) {
     const double c = mu[m0 + q];
-    double *dq = &d[(size_t) q * nv], *a1 = &l1[(size_t) q * nv], *a2 = &l2[(size_t) q * nv];
     for (int i = 0; i < nv; ++i) {
       a2[i] = i >= 2 ? s2[i - 2] * dq[i - 2] : 0.0;
       a1[i] = i >= 1 ? (s1[i - 1] - a2[i] * (i >= 2 ? a1[i - 1] : 0.0)) * dq[i - 1] : 0.0;
       const double diag = c + s0[i] - a1[i] * a1[i] - a2[i] * a2[i];
       dq[i] = 1.0 / std::sqrt(diag);
     }
+    for (int i = 0; i < nv; ++i) {
+      d[(size_t) i * nm + q] = dq[i];
+      l1[(size_t) i * nm + q] = a1[i];
+      l2[(size_t) i * nm + q] = a2[i];
+    }
   }
 }
 
+// `modes` (this block's rows (layer, c), a column per mode) -> `pencil` (every layer's rows,
+// this rank's modes): on one rank a conversion, on several an all-to-all of column blocks
 void StraightBundlePreconditioner::to_pencils()
 {
-  const int nv = blocks.nlayer, np = blocks.nprocs, nm = mode_start[blocks.me + 1] - mode_start[blocks.me];
-  const float *in = modes.data();
-  if (np > 1) {
-    MPI_Alltoallv(modes.data(), scount.data(), sdispl.data(), MPI_FLOAT, recvbuf.data(), rcount.data(),
-                  rdispl.data(), MPI_FLOAT, world);
-    in = recvbuf.data();
+  const int np = blocks.nprocs, nf = blocks.nfil, n2 = 2 * blocks.count();
+  const int nm = mode_start[blocks.me + 1] - mode_start[blocks.me];
+  if (np == 1) {
+    const size_t all = (size_t) n2 * nf;
+    for (size_t k = 0; k < all; ++k) pencil[k] = modes[k];
+    return;
   }
-  for (int r = 0; r < np; ++r) {
-    const int nr = blocks.count(r), l0 = blocks.start[r];
-    const float *chunk = in + (np > 1 ? rdispl[r] : 0);
-    for (int q = 0; q < nm; ++q)
-      for (int j = 0; j < 2 * nr; ++j) pencil[((size_t) q * nv + l0) * 2 + j] = chunk[(size_t) q * 2 * nr + j];
+  for (int r = 0; r < np; ++r) {    // rank r's modes over this block's rows, row by row
+    const int m0 = mode_start[r], w = mode_start[r + 1] - m0;
+    float *chunk = sendbuf.data() + sdispl[r];
+    for (int j = 0; j < n2; ++j)
+      std::memcpy(chunk + (size_t) j * w, &modes[(size_t) j * nf + m0], w * sizeof(float));
+  }
+  MPI_Alltoallv(sendbuf.data(), scount.data(), sdispl.data(), MPI_FLOAT, recvbuf.data(), rcount.data(),
+                rdispl.data(), MPI_FLOAT, world);
+  for (int r = 0; r < np; ++r) {    // this rank's modes over rank r's rows
+    const float *chunk = recvbuf.data() + rdispl[r];
+    const size_t first = (size_t) 2 * blocks.start[r] * nm, count = (size_t) rcount[r];
+    for (size_t k = 0; k < count; ++k) pencil[first + k] = chunk[k];
   }
 }
 
+// the reverse of to_pencils
 void StraightBundlePreconditioner::from_pencils()
 {
-  const int nv = blocks.nlayer, np = blocks.nprocs, nm = mode_start[blocks.me + 1] - mode_start[blocks.me];
-  float *out = np > 1 ? sendbuf.data() : modes.data();
-  for (int r = 0; r < np; ++r) {
-    const int nr = blocks.count(r), l0 = blocks.start[r];
-    float *chunk = out + (np > 1 ? rdispl[r] : 0);
-    for (int q = 0; q < nm; ++q)
-      for (int j = 0; j < 2 * nr; ++j) chunk[(size_t) q * 2 * nr + j] = (float) pencil[((size_t) q * nv + l0) * 2 + j];
+  const int np = blocks.nprocs, nf = blocks.nfil, n2 = 2 * blocks.count();
+  const int nm = mode_start[blocks.me + 1] - mode_start[blocks.me];
+  if (np == 1) {
+    const size_t all = (size_t) n2 * nf;
+    for (size_t k = 0; k < all; ++k) modes[k] = (float) pencil[k];
+    return;
   }
-  if (np > 1)
-    MPI_Alltoallv(sendbuf.data(), rcount.data(), rdispl.data(), MPI_FLOAT, modes.data(), scount.data(),
-                  sdispl.data(), MPI_FLOAT, world);
+  for (int r = 0; r < np; ++r) {
+    float *chunk = recvbuf.data() + rdispl[r];
+    const size_t first = (size_t) 2 * blocks.start[r] * nm, count = (size_t) rcount[r];
+    for (size_t k = 0; k < count; ++k) chunk[k] = (float) pencil[first + k];
+  }
+  MPI_Alltoallv(recvbuf.data(), rcount.data(), rdispl.data(), MPI_FLOAT, sendbuf.data(), scount.data(),
+                sdispl.data(), MPI_FLOAT, world);
+  for (int r = 0; r < np; ++r) {
+    const int m0 = mode_start[r], w = mode_start[r + 1] - m0;
+    const float *chunk = sendbuf.data() + sdispl[r];
+    for (int j = 0; j < n2; ++j)
+      std::memcpy(&modes[(size_t) j * nf + m0], chunk + (size_t) j * w, w * sizeof(float));
+  }
 }
 
 void StraightBundlePreconditioner::apply(const double *g, double *out)
 {
   const int nf = blocks.nfil, nv = blocks.nlayer, n2 = 2 * blocks.count();
   const int nm = mode_start[blocks.me + 1] - mode_start[blocks.me];
-  for (int f = 0; f < nf; ++f)    // C^-1/2
-    for (int j = 0; j < n2; ++j) gf[(size_t) f * n2 + j] = (float) g[(size_t) f * n2 + j] * scale[f];
-  if (n2 > 0)    // modes = U^T g
-    scipy_cblas_sgemm(CblasRowMajor, CblasTrans, CblasNoTrans, nf, n2, nf, 1.0f, U.data(), nf, gf.data(), n2,
-                      0.0f, modes.data(), n2);
-  to_pencils();
-  for (int q = 0; q < nm; ++q) {    // A_m^-1 along the filament, x and y together
-    const double *dq = &d[(size_t) q * nv], *a1 = &l1[(size_t) q * nv], *a2 = &l2[(size_t) q * nv];
-    double *p = &pencil[(size_t) q * nv * 2];
-    for (int i = 0; i < nv; ++i)
-      for (int c = 0; c < 2; ++c) {
-        double v = p[2 * i + c];
-        if (i >= 1) v -= a1[i] * p[2 * (i - 1) + c];
-        if (i >= 2) v -= a2[i] * p[2 * (i - 2) + c];
-        p[2 * i + c] = v * dq[i];
-      }
-    for (int i = nv - 1; i >= 0; --i)
-      for (int c = 0; c < 2; ++c) {
-        double v = p[2 * i + c];
-        if (i + 1 < nv) v -= a1[i + 1] * p[2 * (i + 1) + c];
-        if (i + 2 < nv) v -= a2[i + 2] * p[2 * (i + 2) + c];
-        p[2 * i + c] = v * dq[i];
-      }
+  for (int f = 0; f < nf; ++f) {    // C^-1/2
+    const float sf = scale[f];
+    const double *gr = g + (size_t) f * n2;
+    float *row = &gf[(size_t) f * n2];
+#pragma omp simd
+    for (int j = 0; j < n2; ++j) row[j] = (float) gr[j] * sf;
   }
+  if (n2 > 0)    // modes = (U^T g)^T: a row per (layer, c), a column per mode
+    scipy_cblas_sgemm(CblasRowMajor, CblasTrans, CblasNoTrans, n2, nf, nf, 1.0f, gf.data(), n2, U.data(), nf,
+                      0.0f, modes.data(), nf);
+  to_pencils();
+  if (nm > 0) banded_solves(pencil.data(), d.data(), l1.data(), l2.data(), nv, nm);    // A_m^-1
   from_pencils();
-  if (n2 > 0)    // g = U modes
-    scipy_cblas_sgemm(CblasRowMajor, CblasNoTrans, CblasNoTrans, nf, n2, nf, 1.0f, U.data(), nf, modes.data(), n2,
+  if (n2 > 0)    // g = U modes^T
+    scipy_cblas_sgemm(CblasRowMajor, CblasNoTrans, CblasTrans, nf, n2, nf, 1.0f, U.data(), nf, modes.data(), nf,
                       0.0f, gf.data(), n2);
-  for (int f = 0; f < nf; ++f)
-    for (int j = 0; j < n2; ++j) out[(size_t) f * n2 + j] = (double) (gf[(size_t) f * n2 + j] * scale[f]);
+  for (int f = 0; f < nf; ++f) {
+    const float sf = scale[f];
+    const float *row = &gf[(size_t) f * n2];
+    double *o = out + (size_t) f * n2;
+#pragma omp simd
+    for (int j = 0; j < n2; ++j) o[j] = (double) (row[j] * sf);
+  }
 }

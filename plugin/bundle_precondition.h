@@ -60,10 +60,11 @@ class StraightBundlePreconditioner {
   std::vector<double> mu;            // eigenvalues of H (> 0)
   std::vector<float> scale;          // C^(-1/2), per filament
   std::vector<double> M0, M1, M2;    // D^T D: diagonal, first and second superdiagonal
-  std::vector<double> d, l1, l2;     // per local mode, N_v each: 1 / L_ii, L_{i,i-1}, L_{i,i-2}
-  std::vector<float> gf, modes;      // N_f x 2 n (this block): g, then U^T g, then the solution
+  std::vector<double> d, l1, l2;     // N_v x local modes: 1 / L_ii, L_{i,i-1}, L_{i,i-2} of A_m
+  std::vector<float> gf;             // N_f x 2 n (this block): C^-1/2 g, then the solution
+  std::vector<float> modes;          // 2 n x N_f: (U^T C^-1/2 g)^T, a row per (layer, c)
   std::vector<float> sendbuf, recvbuf;
-  std::vector<double> pencil;        // local modes x N_v x 2: the banded solves' right-hand sides
+  std::vector<double> pencil;        // 2 N_v x local modes: the banded solves' right-hand sides
   std::vector<int> scount, sdispl, rcount, rdispl;
   void to_pencils();
   void from_pencils();
