@@ -347,6 +347,11 @@ class Lbfgs : protected Pointers {
   double energy_forces(bool setup);
   double evaluate(const std::vector<double> &at, std::vector<double> &grad);
   void precondition(const std::vector<double> &v, std::vector<double> &out);
+  // LAMMPS's energy tolerance between two energies: etol (|a| + |b| + EPS_ENERGY) / 2
+  double energy_tolerance(double a, double b) const
+  {
+    return set.etol * 0.5 * (std::fabs(a) + std::fabs(b) + kEpsEnergy);
+  }
   double dot(const std::vector<double> &a, const std::vector<double> &b);
   int slot(int k) const;
   void direction();
@@ -856,7 +861,7 @@ void Lbfgs::run()
       // the full step along -P^-1 grad E would change E by about g.P^-1 g (P the Hessian's
       // model): within the energy tolerance, no step can pass the energy test by more than its
       // rounding, and the minimum is reached to etol (a converged stop); else a failure
-      const double tolerance = set.etol * 0.5 * (2.0 * std::fabs(E) + kEpsEnergy);
+      const double tolerance = energy_tolerance(E, E);
       stop = steepest <= tolerance ? "linesearch at energy tolerance" : "linesearch failed";
       if (comm->me == 0)
         utils::logmesg(lmp, "  bundle/minimize: no step lowers E along -P^-1 grad E: g.P^-1 g = {:.6g}, energy "
@@ -889,7 +894,7 @@ void Lbfgs::run()
       stop = "max run";
     else if (fn[0] <= set.ftol)
       stop = "force tolerance";
-    else if (!backtracked && !rebuilt && std::fabs(E - Eprev) <= set.etol * 0.5 * (std::fabs(E) + std::fabs(Eprev) + kEpsEnergy))
+    else if (!backtracked && !rebuilt && std::fabs(E - Eprev) <= energy_tolerance(E, Eprev))
       stop = "energy tolerance";
   }
   if (!atoms_at_x) {    // the atoms hold the last trial: put back the minimum (not counted)

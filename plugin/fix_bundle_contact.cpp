@@ -309,8 +309,8 @@ namespace {
 // half-width of the pair's chunk), certified as in window_contact, with j's local tau at layer
 // n, at the edge vertices q + K (height zu above the vertex) and q - K (zd below). Branch-free,
 // so that the compiler vectorises it; per-lane results go to scratch rows. Certified owned
-// contacts add their energy and their force on (i, n); the force on j's closest segment (offset `so` from q, parameter `st`, force g) is added after
-// the loop. Owned contacts that the window does not certify (or that touch a missing vertex) are
+// contacts add their energy and their force on (i, n); the force on j's closest segment
+// (offset `so` from q, parameter `st`, force g) is added after the loop. Owned contacts that the window does not certify (or that touch a missing vertex) are
 // marked in `flagged` and left to window_contact. Returns the energy; `offset` sums the closest
 // point's height above layer n (in layer spacings) over the certified contacts, `nflag` counts
 // the flagged contacts and `nowned` the owned ones.

@@ -42,6 +42,11 @@ from .record import CONVERGED_CRITERIA
 _EPS_ENERGY = 1e-8
 
 
+def _energy_tolerance(etol: float, E: float, E_old: float) -> float:
+    """LAMMPS's energy tolerance between two energies: etol (|E| + |E_old| + 1e-8) / 2."""
+    return etol * 0.5 * (abs(E) + abs(E_old) + _EPS_ENERGY)
+
+
 @dataclass(frozen=True)
 class LbfgsResult:
     x: np.ndarray
@@ -132,9 +137,10 @@ def minimize(
             if attempt != "memory":
                 stored = 0  # start afresh along -P^-1 grad E
             d = -_two_loop(g, S, Y, rho, stored, newest, precondition)
+            slope = float(np.dot(d, g))
             if attempt != "memory":
-                steepest = max(0.0, -float(np.dot(d, g)))
-            if not np.dot(d, g) < 0:  # lost descent in the last bits
+                steepest = max(0.0, -slope)
+            if not slope < 0:  # lost descent in the last bits
                 continue
             alpha = _backtrack(f, x, d, E, g) if attempt == "backtracking" else _wolfe(f, x, d, E, g)
             if alpha is not None:
@@ -142,7 +148,7 @@ def minimize(
         if alpha is None:
             # the full step along -P^-1 grad E would change E by about g.P^-1 g: within the
             # energy tolerance the minimum is reached to etol (converged), else a failure
-            at_tolerance = steepest <= etol * 0.5 * (2 * abs(E) + _EPS_ENERGY)
+            at_tolerance = steepest <= _energy_tolerance(etol, E, E)
             stop = "linesearch at energy tolerance" if at_tolerance else "linesearch failed"
             break
         x_new = x + alpha * d
@@ -170,7 +176,7 @@ def minimize(
         elif (
             attempt != "backtracking"
             and rebuilt is None
-            and abs(E - E_old) <= etol * 0.5 * (abs(E) + abs(E_old) + _EPS_ENERGY)
+            and abs(E - E_old) <= _energy_tolerance(etol, E, E_old)
         ):
             stop = "energy tolerance"
     return LbfgsResult(
