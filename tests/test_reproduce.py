@@ -12,6 +12,8 @@ repeats every number.
 import json
 import subprocess
 import sys
+import tomllib
+from importlib.resources import files
 
 import numpy as np
 import pytest
@@ -90,6 +92,15 @@ def test_rigid_sevenfold_tilts_and_the_tilt_falls_with_length(reduced_core):
         assert abs(d["double_twist_upper"] + d["double_twist_lower"]) < 0.2 * abs(
             d["double_twist_upper"] - d["double_twist_lower"]
         )
+
+
+def test_report_states_the_energy_tolerance_each_run_stopped_on(reduced_core):
+    _, report = reduced_core
+    for figure in ("fivefold", "sevenfold-rigid"):
+        config = files("lmpbundle").joinpath("configs", "reproduce", f"{figure}-reduced.toml")
+        etol = tomllib.loads(config.read_text())["minimizer"]["etol"]
+        rows = [r for r in report["rows"] if r["figure"] == figure and r["protocol"].startswith("reduced")]
+        assert rows and all(f"; etol {etol:g}" in r["protocol"] for r in rows)
 
 
 @pytest.mark.parametrize("angle", [0.0, 0.7, -2.0])

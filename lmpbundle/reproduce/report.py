@@ -29,6 +29,7 @@ from .. import __version__
 from ..analysis.fits import fit_power_law
 from ..errors import InputError, require
 from ..lammps.environment import templates_directory
+from ..minimize.settings import Minimizer
 from ..theory.continuum import gamma_c as continuum_gamma_c
 from .figures import PANELS
 from .quantities import (
@@ -79,6 +80,12 @@ def _done_text(data: dict) -> str:
     return "" if computed == planned else f"; {computed} of {planned} minima computed so far"
 
 
+def _tolerance_text(data: dict) -> str:
+    """ "; etol X": the energy tolerance the run's minimisations stopped on (docs/minimizers.md)."""
+    etol = tomllib.loads(data["attrs"]["config_toml"]).get("minimizer", {}).get("etol", Minimizer().etol)
+    return f"; etol {etol:g}"
+
+
 def _protocol_text(data: dict) -> str:
     """Size and protocol of a run of one bundle and several seeds (the 5-fold sweeps)."""
     t = next(iter(data["tasks"].values()))["attrs"]
@@ -86,7 +93,8 @@ def _protocol_text(data: dict) -> str:
     seeds = cfg.get("protocol", {}).get("seeds", [0])
     return (
         _size_text(data, t) + f"L/R = {t['length_ratio']:g}, l0 = {t['l0']:g}, "
-        f"seeds n = {', '.join(map(str, seeds))}, rim seed tilt A = {t['amplitude']:g}{_done_text(data)}"
+        f"seeds n = {', '.join(map(str, seeds))}, rim seed tilt A = {t['amplitude']:g}"
+        f"{_tolerance_text(data)}{_done_text(data)}"
     )
 
 
@@ -253,7 +261,7 @@ def rigid_claims(data: dict) -> list[Claim]:
         proto = (
             f"{data['attrs']['size']}: R = {R:g} ({n_f} filaments), L/R = {', '.join(f'{v:g}' for v in x)}, "
             f"{how}; counter-twist, uniform-tilt and random starts, kicked, no overlapping lines"
-            f"{_done_text(data)}"
+            f"{_tolerance_text(data)}{_done_text(data)}"
         )
         untilted = np.degrees(ys["mean_tilt"]) < RIGID_TILTED_DEG
         fit = (x >= RIGID_FIT_MIN_LR) & ~untilted
@@ -323,7 +331,7 @@ def _domains_claim(data: dict) -> Claim:
         f"(y' < 0) 1/Delta0; mean splay {d['splay_ahead']:+.3g} ahead, {d['splay_behind']:+.3g} behind "
         "(x' along the mean tilt, middle layer)",
         f"{data['attrs']['size']}: R = {a['R']:g}, L/R = {a['length_ratio']:g}, l0 = {a['l0']:g} "
-        "(the task nearest the paper's)",
+        f"(the task nearest the paper's){_tolerance_text(data)}",
         "agrees" if opposite else "differs",
         "" if opposite else "the double twist has the same sign on both sides of the mean tilt",
     )
@@ -350,23 +358,35 @@ def _scan_text(data: dict, key: str, label: str) -> str:
         + "".join(v for k, v in fixed.items() if k != key)
         + f"l0 = {t['l0']:g}, {label} = "
         + ", ".join(f"{v:g}" for v in sorted({x["attrs"][key] for x in tasks}))
-        + f"; {path}, seed n = 0, rim seed tilt A = {amplitudes}{_done_text(data)}"
+        + f"; {path}, seed n = 0, rim seed tilt A = {amplitudes}"
+        f"{_tolerance_text(data)}{_done_text(data)}"
     )
 
 
 def _convergence_row(figure: str, data: dict, proto: str, tasks: dict | None = None) -> list[Claim]:
     """The minima that did not converge, per task (``tasks``: label -> task, default every task
-    by name), and how many of them lie beyond the run's ``max_run``."""
+    by name), and how many of them lie beyond the run's ``max_run``; "agrees" when every one
+    converged."""
     tasks = tasks if tasks is not None else dict(sorted(data["tasks"].items()))
-    bad, any_far = {}, False
+    bad, any_far, total = {}, False, 0
     for label, t in tasks.items():
         n = int((~t["converged"].astype(bool)).sum())
         far = int((~resolved(data, t)).sum())
+        total += len(t["converged"])
         if n:
             bad[label] = f"{n} not converged" + (f" ({far} beyond max_run)" if far else "")
             any_far = any_far or far > 0
     if not bad:
-        return []
+        return [
+            Claim(
+                figure,
+                "(check) every minimisation converged",
+                f"{total} of {total} minima converged",
+                proto,
+                "agrees",
+                "stop criteria in the compact data",
+            )
+        ]
     limit = data["attrs"].get("max_run_limit")
     return [
         Claim(
