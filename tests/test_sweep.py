@@ -476,3 +476,45 @@ def test_metastable_steps_are_flagged_from_the_records():
     assert not metastable_previous(
         prev, {"B": 2.0, "E_total": 10.8, "E_bend": 1.0, "E_coh": 9.8}
     )  # 10.3 > 10
+
+
+STRAIGHT_SEVENFOLD = """
+name = "straight-7"
+[bundle]
+defects = "7"
+R = 7.0
+length_ratio = 2.0
+l0 = 0.2
+[protocol]
+seeds = [0]
+amplitude = 0.2
+[protocol.gamma]
+values = [100.0, 200.0]
+[minimizer]
+etol = 1e-10
+"""
+
+
+def test_saddle_check_takes_the_sevenfold_bundle_off_its_straight_saddle(tmp_path):
+    # the uniform-twist seed of a 7-fold bundle relaxes onto the straight state, a stationary
+    # point by symmetry; at gamma = 100 it is a saddle (the rigid limit tilts), which the energy
+    # test accepts; the kicked minimisation leaves it for the tilted, lower state
+    runs = {}
+    for kick in (0.0, 0.01):
+        text = STRAIGHT_SEVENFOLD.replace("amplitude = 0.2", f"amplitude = 0.2\nkick = {kick!r}")
+        summary = execute(_config(tmp_path, text, f"k{kick}.toml"), tmp_path / f"k{kick}", quiet=True)
+        assert not summary.failed
+        runs[kick] = read_results(tmp_path / f"k{kick}" / "results.h5")["tasks"]["n0"]
+    straight, kicked = runs[0.0], runs[0.01]
+    assert np.all(np.degrees(straight["mean_tilt"]) < 1e-3)
+    E_straight = straight["E_total"][0]
+    np.testing.assert_allclose(straight["E_total"], E_straight, rtol=1e-9)  # straight: no E_bend, flat in B
+    assert np.all(kicked["E_total"] < E_straight * (1 - 1e-3))
+    assert np.all(np.degrees(kicked["mean_tilt"]) > 5.0)
+    log = (tmp_path / "k0.01" / "tasks" / "n0" / "step_0000.log").read_text()
+    assert "LMPBUNDLE_KICK lower=1" in log and log.count("Minimization stats:") == 2
+    with pytest.raises(InputError, match=r"protocol.kick = 0.6 is invalid: allowed 0 <= kick <= 0.5"):
+        parse_config(tomllib.loads(STRAIGHT_SEVENFOLD.replace("amplitude = 0.2", "kick = 0.6")))
+    python_style = STRAIGHT_SEVENFOLD.replace("[minimizer]", '[minimizer]\nstyle = "lbfgs"')
+    with pytest.raises(InputError, match=r"protocol.kick = 0.01 is invalid: allowed 0 with minimizer.style"):
+        parse_config(tomllib.loads(python_style.replace("amplitude = 0.2", "kick = 0.01")))

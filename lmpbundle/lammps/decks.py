@@ -166,9 +166,15 @@ def render_sweep_deck(
     minimizer: Minimizer | None = None,
     main_log: str = "log.lammps",
     title: str = "continuation sweep",
+    kick: float = 0.0,
+    kick_rtol: float = 1e-6,
 ) -> str:
     """Text of a deck that minimises at each step's B in turn, in one LAMMPS process, starting
-    from ``data_file`` (``model.B`` is replaced by each step's B; eps, l0, bending are kept)."""
+    from ``data_file`` (``model.B`` is replaced by each step's B; eps, l0, bending are kept).
+    ``kick`` > 0: each step's minimum is kicked (x, y of every atom displaced uniformly in
+    [-kick, kick], LAMMPS's ``displace_atoms random``, seed 1 + the step's index) and minimised
+    again; the kicked minimum is kept if it is lower by more than ``kick_rtol`` (relative), else
+    the first is put back."""
     require(len(steps) >= 1, "steps", len(steps), ">= 1")
     return (
         _environment()
@@ -178,6 +184,8 @@ def render_sweep_deck(
             **_minimizer_vars(minimizer or Minimizer()),
             steps=steps,
             main_log=main_log,
+            kick=kick,
+            kick_rtol=kick_rtol,
         )
     )
 

@@ -45,7 +45,7 @@ from ..minimize.precondition import BundlePreconditioner
 from ..minimize.record import StepFiles, StepRecord
 from ..minimize.settings import LAMMPS_MIN_STYLES, Minimizer
 from .config import RunConfig, Task
-from .protocols import bending_values, initial_bundle, minimize_rigid_checked
+from .protocols import SADDLE_RTOL, bending_values, initial_bundle, minimize_rigid_checked
 
 StopCheck = Callable[[], bool] | None
 
@@ -186,6 +186,8 @@ class DeckBackend(_Continuation):
             minimizer=cfg.minimizer,
             main_log=main_log,
             title=f"{cfg.name} {task.name} from step {from_step}",
+            kick=cfg.protocol.kick,
+            kick_rtol=SADDLE_RTOL,
         )
         deck_path = d / f"deck_{from_step:04d}.in"
         deck_path.write_text(deck)

@@ -38,6 +38,7 @@ from .resources import footprint, require_run_fits
 
 PROTOCOLS = ("sweep", "rigid")
 PATTERNS = ("twist", "counter-twist")
+MAX_KICK = 0.5  # Delta0: the saddle check displaces by less than half a lattice spacing
 SPACINGS = ("log", "linear")
 JOBQUEUE_KINDS = ("slurm", "pbs", "sge", "lsf")
 CLUSTER_KINDS = ("local", "scheduler") + JOBQUEUE_KINDS
@@ -89,8 +90,12 @@ class ProtocolSpec:
     """Protocol kind, twist seed modes n, the seed's rim tilt slopes ``amplitudes`` A (the seed
     is t_phi(r, z) = A (r / R) cos(n pi z / L), :mod:`lmpbundle.geometry.bundle`; the default and why:
     docs/model.md, "Twist seeds"; one task per A and n: several A are several starts of the same
-    branch, of which the analyses keep the lowest), the gamma path, and for the rigid protocol the
-    start pattern, the counter-twist slope dtheta and the number of extra random starts."""
+    branch, of which the analyses keep the lowest), the gamma path, for the rigid protocol the
+    start pattern, the counter-twist slope dtheta and the number of extra random starts, and for
+    a sweep the saddle check's ``kick`` (Delta0; 0: none): after each step's minimisation every
+    in-plane coordinate is displaced by a uniform random amount in [-kick, kick] and minimised
+    again, and the lower of the two minima is kept (a minimisation that starts on a stationary
+    point of a symmetric state, such as the straight 7-fold bundle, can end on a saddle)."""
 
     kind: str = "sweep"
     seeds: tuple[int, ...] = (0,)
@@ -99,6 +104,7 @@ class ProtocolSpec:
     pattern: str = "twist"  # rigid only: "twist" or "counter-twist"
     counter_amplitude: float = 0.0  # rigid counter-twist: dtheta (slope units)
     restarts: int = 0  # rigid only: extra random counter-twist starts
+    kick: float = 0.0  # sweep only: the saddle check's displacement (Delta0), 0: no check
 
 
 @dataclass(frozen=True)
@@ -179,6 +185,7 @@ class RunConfig:
                 "pattern": self.protocol.pattern,
                 "counter_amplitude": self.protocol.counter_amplitude,
                 "restarts": self.protocol.restarts,
+                "kick": self.protocol.kick,
                 "gamma": list(self.protocol.gamma.values),
             },
             "minimizer": asdict(self.minimizer),
@@ -193,7 +200,7 @@ _SCHEMA = {
     "": {"name", "bundle", "model", "protocol", "minimizer", "resources", "cluster"},
     "bundle": {"defects", "R", "length_ratio", "l0", "r_d"},
     "model": {"eps", "bending"},
-    "protocol": {"kind", "seeds", "amplitude", "gamma", "pattern", "counter_amplitude", "restarts"},
+    "protocol": {"kind", "seeds", "amplitude", "gamma", "pattern", "counter_amplitude", "restarts", "kick"},
     "protocol.gamma": {"start", "stop", "steps", "spacing", "direction", "values"},
     "minimizer": {
         "style",
@@ -401,9 +408,25 @@ def parse_config(data: dict, default_name: str = "run", source_text: str = "") -
         require(
             key not in p or kind == "rigid", f"protocol.{key}", p.get(key), "absent for the sweep protocol"
         )
-    protocol = ProtocolSpec(kind, seeds, amplitudes, gamma, pattern, counter, restarts)
+    kick = _number(
+        "protocol.kick",
+        p.get("kick", 0.0),
+        f"0 <= kick <= {MAX_KICK:g} (Delta0; 0: no saddle check)",
+        lambda x: 0 <= x <= MAX_KICK,
+    )
+    require(
+        "kick" not in p or kind == "sweep", "protocol.kick", p.get("kick"), "absent for the rigid protocol"
+    )
+    protocol = ProtocolSpec(kind, seeds, amplitudes, gamma, pattern, counter, restarts, kick)
 
     minimizer = Minimizer(**_check_keys("minimizer", data.get("minimizer", {})))  # validates itself
+    require(
+        kick == 0 or minimizer.style != "lbfgs",
+        "protocol.kick",
+        kick,
+        "0 with minimizer.style lbfgs (the saddle check runs in the deck styles: bundle/lbfgs or a "
+        "LAMMPS min_style)",
+    )
 
     r = _check_keys("resources", data.get("resources", {}))
     resources = Resources(

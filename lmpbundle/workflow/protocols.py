@@ -162,6 +162,9 @@ def minimize_rigid(bundle: Bundle, energy_gradient, minimizer: Minimizer) -> Rig
 
 
 OVERLAP = 0.5  # Delta0: two filaments closer than this in one layer pass through each other
+# a kicked minimisation found a distinct, lower state when its energy is lower by more than this
+# (relative): above the scatter of converged minimisations of one state
+SADDLE_RTOL = 1e-6
 
 
 def minimize_rigid_checked(
@@ -175,7 +178,7 @@ def minimize_rigid_checked(
     seed: int,
     checks: int = 2,
     kick: float = 0.02,
-    rtol: float = 1e-6,
+    rtol: float = SADDLE_RTOL,
     overlap: float = OVERLAP,
 ) -> tuple[RigidResult, dict]:
     """The lowest of several rigid minimisations, checked to be a minimum, not a saddle.

@@ -155,7 +155,7 @@ def _comparable(resolved: dict) -> dict:
     d["resources"].pop("parallel_runs", None)
     d.pop("cluster", None)
     # runs made before these keys existed: the values they ran with
-    for key, default in (("pattern", "twist"), ("counter_amplitude", 0.0), ("restarts", 0)):
+    for key, default in (("pattern", "twist"), ("counter_amplitude", 0.0), ("restarts", 0), ("kick", 0.0)):
         d["protocol"].setdefault(key, default)
     if not isinstance(d["protocol"]["amplitude"], list):  # one amplitude, a number before lists
         d["protocol"]["amplitude"] = [d["protocol"]["amplitude"]]
