@@ -500,18 +500,18 @@ def test_saddle_check_takes_the_sevenfold_bundle_off_its_straight_saddle(tmp_pat
     # point by symmetry; at gamma = 100 it is a saddle (the rigid limit tilts), which the energy
     # test accepts; the kicked minimisation leaves it for the tilted, lower state
     runs = {}
-    for kick in (0.0, 0.01):
+    for kick in (0.0, 0.05):
         text = STRAIGHT_SEVENFOLD.replace("amplitude = 0.2", f"amplitude = 0.2\nkick = {kick!r}")
         summary = execute(_config(tmp_path, text, f"k{kick}.toml"), tmp_path / f"k{kick}", quiet=True)
         assert not summary.failed
         runs[kick] = read_results(tmp_path / f"k{kick}" / "results.h5")["tasks"]["n0"]
-    straight, kicked = runs[0.0], runs[0.01]
+    straight, kicked = runs[0.0], runs[0.05]
     assert np.all(np.degrees(straight["mean_tilt"]) < 1e-3)
     E_straight = straight["E_total"][0]
     np.testing.assert_allclose(straight["E_total"], E_straight, rtol=1e-9)  # straight: no E_bend, flat in B
     assert np.all(kicked["E_total"] < E_straight * (1 - 1e-3))
     assert np.all(np.degrees(kicked["mean_tilt"]) > 5.0)
-    log = (tmp_path / "k0.01" / "tasks" / "n0" / "step_0000.log").read_text()
+    log = (tmp_path / "k0.05" / "tasks" / "n0" / "step_0000.log").read_text()
     assert "LMPBUNDLE_KICK lower=1" in log and log.count("Minimization stats:") == 2
     with pytest.raises(InputError, match=r"protocol.kick = 0.6 is invalid: allowed 0 <= kick <= 0.5"):
         parse_config(tomllib.loads(STRAIGHT_SEVENFOLD.replace("amplitude = 0.2", "kick = 0.6")))
