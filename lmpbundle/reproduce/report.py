@@ -81,9 +81,12 @@ def _done_text(data: dict) -> str:
 
 
 def _tolerance_text(data: dict) -> str:
-    """ "; etol X": the energy tolerance the run's minimisations stopped on (docs/minimizers.md)."""
-    etol = tomllib.loads(data["attrs"]["config_toml"]).get("minimizer", {}).get("etol", Minimizer().etol)
-    return f"; etol {etol:g}"
+    """The energy tolerance the run's minimisations stopped on (docs/minimizers.md) and the
+    sweep's saddle check (docs/model.md), if it had one: "; etol X[, saddle check kick K]"."""
+    cfg = tomllib.loads(data["attrs"]["config_toml"])
+    etol = cfg.get("minimizer", {}).get("etol", Minimizer().etol)
+    kick = cfg.get("protocol", {}).get("kick", 0.0)
+    return f"; etol {etol:g}" + (f", saddle check kick {kick:g}" if kick else "")
 
 
 def _protocol_text(data: dict) -> str:
