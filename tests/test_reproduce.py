@@ -190,7 +190,7 @@ def test_sevenfold_tilts_about_its_centreline_more_as_gamma_grows(reduced):
     for t in _data(root, "sevenfold")["tasks"].values():
         assert t["converged"].all()
         assert np.all(np.diff(t["gamma"]) > 0)  # the sweep goes up
-        assert t["mean_dtheta"][-1] > 2 * t["mean_dtheta"][0]
+        assert np.all(np.diff(t["mean_dtheta"]) > 0)  # more tilt about the centreline at every step
 
 
 @pytest.mark.slow
