@@ -96,6 +96,11 @@ def _wait_for(predicate, proc, timeout=300):
         time.sleep(0.01)
 
 
+def _session(pid):
+    """The LAMMPS session process (``lmpbundle.lammps.session``) under ``pid``, or None."""
+    return next((p for p in _descendants(pid) if "lmpbundle.lammps.session" in _cmdline(p)), None)
+
+
 def _children(pid):
     """Child pids of ``pid`` (from /proc)."""
     out = []
@@ -229,10 +234,12 @@ def test_a_signal_stops_the_run_within_seconds_and_it_resumes(tmp_path, two_task
         text=True,
         start_new_session=True,
     )
-    _wait_for(lambda: (out / "tasks" / "n0" / "step_0001.done").exists(), proc)
     # the first task's session is paused in its third step while the status is read and the
-    # signal is sent (its steps take a fraction of a second)
-    session = next(p for p in _descendants(proc.pid) if "lmpbundle.lammps.session" in _cmdline(p))
+    # signal is sent (its steps take a fraction of a second: the process is found beforehand,
+    # so that nothing but the 10 ms poll lies between the second step's end and the pause)
+    _wait_for(lambda: _session(proc.pid) is not None, proc)
+    session = _session(proc.pid)
+    _wait_for(lambda: (out / "tasks" / "n0" / "step_0001.done").exists(), proc)
     os.kill(session, signal.SIGSTOP)
     try:
         st = _status(out)
