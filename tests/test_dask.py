@@ -183,7 +183,8 @@ def test_a_killed_worker_costs_only_the_step_in_progress(tmp_path):
     proc = subprocess.Popen(_lmpbundle("run", str(cfg_path), "--out", str(cut), "--quiet"))
     d = cut / "tasks" / "n1"
     _wait_for(lambda: (d / "step_0002.done").exists(), proc)
-    session = next(p for p in _descendants(proc.pid) if "lmpbundle.lammps.session" in _cmdline(p))
+    session = _session(proc.pid)
+    assert session is not None
     worker = int(Path(f"/proc/{session}/stat").read_text().rsplit(")", 1)[1].split()[1])
     os.kill(worker, signal.SIGKILL)
     t0 = time.time()
@@ -271,7 +272,8 @@ def test_force_is_refused_while_another_run_uses_the_directory(tmp_path):
     first = subprocess.Popen(_lmpbundle("run", str(cfg_path), "--out", str(out), "--quiet"))
     _wait_for(lambda: (out / "tasks" / "n1" / "step_0000.done").exists(), first)
     # the first run's LAMMPS session is paused meanwhile, so that it is still going
-    session = next(p for p in _descendants(first.pid) if "lmpbundle.lammps.session" in _cmdline(p))
+    session = _session(first.pid)
+    assert session is not None
     os.kill(session, signal.SIGSTOP)
     before = {
         p: p.stat().st_ino for p in out.rglob("*") if p.is_file() and p.name.startswith(("config", "initial"))

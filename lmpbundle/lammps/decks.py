@@ -167,7 +167,7 @@ def render_sweep_deck(
     main_log: str = "log.lammps",
     title: str = "continuation sweep",
     kick: float = 0.0,
-    kick_rtol: float = 1e-6,
+    kick_rtol: float | None = None,
 ) -> str:
     """Text of a deck that minimises at each step's B in turn, in one LAMMPS process, starting
     from ``data_file`` (``model.B`` is replaced by each step's B; eps, l0, bending are kept).
@@ -176,6 +176,7 @@ def render_sweep_deck(
     again; the kicked minimum is kept if it is lower by more than ``kick_rtol`` (relative), else
     the first is put back."""
     require(len(steps) >= 1, "steps", len(steps), ">= 1")
+    require(kick == 0 or kick_rtol is not None, "kick_rtol", kick_rtol, "a relative tolerance with kick > 0")
     return (
         _environment()
         .get_template("sweep.in.j2")
