@@ -205,6 +205,21 @@ def test_step_records_of_every_back_end_read_back_and_lbfgs_json_round_trips(tmp
     )
     with pytest.raises(LammpsError, match="does not record step 1"):
         StepRecord.from_log(DECK_LOG.replace("index=1", "index=2"), 1)
+    # a saddle check: the record describes the minimum kept, the counts cover both
+    first, result = DECK_LOG.split('print           "LMPBUNDLE_RESULT')
+    kicked = "LMPBUNDLE_KICK kick=0.050000000000000003\n" + first.split(
+        "LMPBUNDLE_STEP index=1 gamma=316.2277660168379 B=0.12649110640673517\n"
+    )[1].replace("energy tolerance", "max iterations").replace("1.25e-07", "0.003")
+    for lower, stop, fnorm in ((0, "energy tolerance", 1.25e-07), (1, "max iterations", 0.003)):
+        verdict = f"LMPBUNDLE_KICK lower={lower} first=1.7690886134805999\n"
+        checked = StepRecord.from_log(first + kicked + verdict + 'print           "LMPBUNDLE_RESULT' + result)
+        assert (checked.stop_criterion, checked.converged, checked.fnorm) == (stop, lower == 0, fnorm)
+        assert checked.stage_criteria == (
+            "linesearch alpha is zero; energy tolerance; kick: linesearch alpha is zero; kick: max iterations"
+        )
+        assert (checked.iterations, checked.evaluations, checked.E_initial) == (458, 1148, 1.9255652703470569)
+    with pytest.raises(LammpsError, match="unfinished saddle check"):
+        StepRecord.from_log(first + kicked + 'print           "LMPBUNDLE_RESULT' + result)
     # stored rows need what the driver adds
     with pytest.raises(ValueError, match="eps, mean_tilt, max_run"):
         rec.stored()

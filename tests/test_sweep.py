@@ -512,7 +512,13 @@ def test_saddle_check_takes_the_sevenfold_bundle_off_its_straight_saddle(tmp_pat
     assert np.all(kicked["E_total"] < E_straight * (1 - 1e-3))
     assert np.all(np.degrees(kicked["mean_tilt"]) > 5.0)
     log = (tmp_path / "k0.05" / "tasks" / "n0" / "step_0000.log").read_text()
-    assert "LMPBUNDLE_KICK lower=1" in log and log.count("Minimization stats:") == 2
+    assert "\nLMPBUNDLE_KICK lower=1" in log and log.count("Minimization stats:") == 2
+    # from the tilted minimum at gamma = 200 the kick is not lower: the first minimum is put
+    # back, and the record's force norm is the first minimisation's, not the kicked one's
+    log = (tmp_path / "k0.05" / "tasks" / "n0" / "step_0001.log").read_text()
+    assert "\nLMPBUNDLE_KICK lower=0" in log
+    norms = [float(v) for v in re.findall(r"Force two-norm initial, final = \S+ (\S+)", log)]
+    assert len(norms) == 2 and kicked["fnorm"][1] == norms[0] != norms[1]
     with pytest.raises(InputError, match=r"protocol.kick = 0.6 is invalid: allowed 0 <= kick <= 0.5"):
         parse_config(tomllib.loads(STRAIGHT_SEVENFOLD.replace("amplitude = 0.2", "kick = 0.6")))
     python_style = STRAIGHT_SEVENFOLD.replace("[minimizer]", '[minimizer]\nstyle = "lbfgs"')

@@ -2,8 +2,9 @@
 
 The templates take what they print from Python, so that it has one definition: the angle
 coefficient (:func:`lmpbundle.energy.model.angle_coefficient`, a template function), the
-``LMPBUNDLE_RESULT`` and ``LMPBUNDLE_STEP`` lines (:func:`lmpbundle.minimize.record.result_print`,
-:func:`lmpbundle.minimize.record.step_header`) and the minimiser's settings (:class:`Minimizer`).
+``LMPBUNDLE_RESULT``, ``LMPBUNDLE_STEP`` and ``LMPBUNDLE_KICK`` lines (the printing functions of
+:mod:`lmpbundle.minimize.record`, which also parses them) and the minimiser's settings
+(:class:`Minimizer`).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from .. import __version__
 from ..energy.model import Model, angle_coefficient
 from ..errors import require
 from ..geometry.bundle import Bundle
-from ..minimize.record import StepFiles, result_print, step_header
+from ..minimize.record import StepFiles, kick_print, kick_verdict_print, result_print, step_header
 from ..minimize.settings import Minimizer
 from .environment import templates_directory
 
@@ -47,7 +48,11 @@ def _environment() -> jinja2.Environment:
         keep_trailing_newline=True,
     )
     env.globals.update(
-        angle_coefficient=angle_coefficient, step_header=step_header, result_print=result_print()
+        angle_coefficient=angle_coefficient,
+        step_header=step_header,
+        result_print=result_print(),
+        kick_print=kick_print,
+        kick_verdict_print=kick_verdict_print,
     )
     return env
 

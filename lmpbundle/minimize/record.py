@@ -109,8 +109,9 @@ class StepRecord:
     def from_log(cls, log: str, index: int | None = None, where: str = "step log") -> StepRecord:
         """A record from a LAMMPS log (a deck's step log, or any log of a ``minimize`` run):
         the energies of its last ``LMPBUNDLE_RESULT`` line, the stop and counts of its
-        ``Minimization stats`` blocks and, if it has one, gamma and B of its ``LMPBUNDLE_STEP``
-        line; ``index`` given: that line must be there and name step ``index``."""
+        ``Minimization stats`` blocks (:func:`parse_minimization`) and, if it has one, gamma
+        and B of its ``LMPBUNDLE_STEP`` line; ``index`` given: that line must be there and
+        name step ``index``."""
         out = {**parse_result(log), **parse_minimization(log)}
         head = parse_step_header(log)
         if index is not None and (head is None or head[0] != index):
@@ -171,6 +172,7 @@ def fields_of(dtype: str) -> tuple[str, ...]:
 
 STEP_TAG = "LMPBUNDLE_STEP"
 RESULT_TAG = "LMPBUNDLE_RESULT"
+KICK_TAG = "LMPBUNDLE_KICK"  # the saddle check's lines (templates/sweep.in.j2)
 # record field -> LAMMPS expression (the system of templates/_system.in.j2), printed after
 # every minimisation's final ``run 0``; the session reads the variables of the same names
 RESULT_EXPRESSIONS = (("E_total", "pe"), ("E_bend", "c_ebend"), ("E_coh", "f_coh"))
@@ -203,36 +205,75 @@ def parse_result(log: str) -> dict:
     return {k: float(v) for (k, _), v in zip(RESULT_EXPRESSIONS, values)}
 
 
+def kick_print(kick: float) -> str:
+    """The text of the ``print`` that opens a step's saddle check (kick of ``kick`` Delta0)."""
+    return f"{KICK_TAG} kick={kick:.17g}"
+
+
+def kick_verdict_print(lower: int) -> str:
+    """The text of the ``print`` that closes a saddle check: ``lower`` 1, the kicked minimum is
+    kept; 0, the first (its energy in LAMMPS variable ``lmpb_first``) is put back."""
+    return f"{KICK_TAG} lower={lower} first=${{lmpb_first}}"
+
+
 def parse_minimization(log: str) -> dict:
-    """Stop criterion, force norms of the last ``Minimization stats`` block; initial energy of
-    the first; iterations and evaluations summed over all stages (main + polish)."""
+    """Stop criterion and force norms of the minimum the log kept (the last ``Minimization
+    stats`` block; with a saddle check that was not lower, the last block before the kick),
+    initial energy of the first block, iterations and evaluations summed over all blocks
+    (stages and saddle check). ``stage_criteria`` lists every block's stop, the kicked ones
+    prefixed "kick: "."""
+    kick = re.search(rf"^{KICK_TAG} kick=", log, re.M)
+    verdict = re.search(rf"^{KICK_TAG} lower=([01])", log, re.M)
+    if (kick is None) != (verdict is None):
+        raise LammpsError(f"LAMMPS log has an unfinished saddle check ({KICK_TAG} lines)")
+    first, kicked = (log, "") if kick is None else (log[: kick.start()], log[kick.start() :])
+    stages = _stats_blocks(first)
+    kicked_stages = _stats_blocks(kicked) if kicked else []
+    if verdict is not None and not kicked_stages:
+        raise LammpsError("LAMMPS log's saddle check has no 'Minimization stats' block")
+    kept = kicked_stages if verdict is not None and verdict.group(1) == "1" else stages
+    return {
+        "stop_criterion": kept[-1]["criterion"],
+        "converged": kept[-1]["criterion"] in CONVERGED_CRITERIA,
+        "stage_criteria": "; ".join(
+            [b["criterion"] for b in stages] + [f"kick: {b['criterion']}" for b in kicked_stages]
+        ),
+        "E_initial": stages[0]["E_initial"],
+        "fnorm": kept[-1]["fnorm"],
+        "fmax": kept[-1]["fmax"],
+        "iterations": sum(b["iterations"] for b in stages + kicked_stages),
+        "evaluations": sum(b["evaluations"] for b in stages + kicked_stages),
+    }
+
+
+def _stats_blocks(log: str) -> list[dict]:
+    """Stop criterion, counts, initial energy and final force norms of each ``Minimization
+    stats`` block of ``log``, in order (at least one)."""
     blocks = log.split("Minimization stats:")[1:]
     if not blocks:
         raise LammpsError("LAMMPS log has no 'Minimization stats' block")
-    crits, iters, evals = [], 0, 0
+    out = []
     for b in blocks:
         crit = re.search(r"Stopping criterion = (.+)", b)
         it = re.search(r"Iterations, force evaluations = (\d+) (\d+)", b)
+        e = re.search(rf"Energy initial, next-to-last, final =\s*\n\s*{_FLOAT}\s+{_FLOAT}\s+{_FLOAT}", b)
+        fn = re.search(rf"Force two-norm initial, final = {_FLOAT} {_FLOAT}", b)
+        fm = re.search(rf"Force max component initial, final = {_FLOAT} {_FLOAT}", b)
         if crit is None or it is None:
             raise LammpsError("LAMMPS log's 'Minimization stats' block lacks the stop criterion or counts")
-        crits.append(crit.group(1).strip())
-        iters += int(it.group(1))
-        evals += int(it.group(2))
-    e = re.search(rf"Energy initial, next-to-last, final =\s*\n\s*{_FLOAT}\s+{_FLOAT}\s+{_FLOAT}", blocks[0])
-    fn = re.search(rf"Force two-norm initial, final = {_FLOAT} {_FLOAT}", blocks[-1])
-    fm = re.search(rf"Force max component initial, final = {_FLOAT} {_FLOAT}", blocks[-1])
-    if e is None or fn is None or fm is None:
-        raise LammpsError("LAMMPS log's 'Minimization stats' block lacks the energies or force norms")
-    return {
-        "stop_criterion": crits[-1],
-        "converged": crits[-1] in CONVERGED_CRITERIA,
-        "stage_criteria": "; ".join(crits),
-        "E_initial": float(e.group(1)),
-        "fnorm": float(fn.group(2)),
-        "fmax": float(fm.group(2)),
-        "iterations": iters,
-        "evaluations": evals,
-    }
+        if e is None or fn is None or fm is None:
+            raise LammpsError("LAMMPS log's 'Minimization stats' block lacks the energies or force norms")
+        out.append(
+            {
+                "criterion": crit.group(1).strip(),
+                "iterations": int(it.group(1)),
+                "evaluations": int(it.group(2)),
+                "E_initial": float(e.group(1)),
+                "fnorm": float(fn.group(2)),
+                "fmax": float(fm.group(2)),
+            }
+        )
+    return out
 
 
 # ---- the files of a step ----------------------------------------------------------------------
