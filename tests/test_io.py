@@ -229,6 +229,10 @@ def test_step_records_of_every_back_end_read_back_and_lbfgs_json_round_trips(tmp
     xy[0, 2, 0] = 0.5  # one segment running 0.5 Delta0 over its layer
     assert rec.resolved(xy, 1.0).max_run == 0.5 and rec.resolved(xy, 1.0).converged
     assert not rec.resolved(xy, 0.4).converged
+    assert rec.resolved(xy, 0.4).why_not_converged(0.4) == (
+        "energy tolerance, but a segment runs 0.5 Delta0 over its layer (minimizer.max_run = 0.4)"
+    )
+    assert rec.with_(stop_criterion="max iterations").why_not_converged(0.4) == "max iterations"
     # the printed lines are the ones the decks have always printed
     assert (
         result_print() == "LMPBUNDLE_RESULT E_total=$(pe:%.17g) E_bend=$(c_ebend:%.17g) E_coh=$(f_coh:%.17g)"

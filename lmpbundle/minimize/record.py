@@ -133,6 +133,16 @@ class StepRecord:
         run = largest_run(xy)
         return self.with_(max_run=run, converged=bool(self.converged and run <= max_run))
 
+    def why_not_converged(self, max_run: float) -> str:
+        """The reason a record is not converged: its stop criterion or, where that is one of
+        :data:`CONVERGED_CRITERIA`, its run beyond the limit ``max_run`` (Delta0)."""
+        if self.stop_criterion in CONVERGED_CRITERIA and self.max_run is not None and self.max_run > max_run:
+            return (
+                f"{self.stop_criterion}, but a segment runs {self.max_run:.3g} Delta0 over its layer "
+                f"(minimizer.max_run = {max_run:g})"
+            )
+        return self.stop_criterion
+
     def with_(self, **changes) -> StepRecord:
         return dataclasses.replace(self, **changes)
 

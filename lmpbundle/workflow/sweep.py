@@ -354,7 +354,7 @@ def _ingest(run: RunDirectory, state: TaskState, log: logging.Logger) -> int:
                 state.task.name,
                 k,
                 rec.gamma,
-                rec.stop_criterion,
+                rec.why_not_converged(cfg.minimizer.max_run),
                 rec.fnorm,
             )
         added += 1
