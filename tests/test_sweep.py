@@ -524,3 +524,14 @@ def test_saddle_check_takes_the_sevenfold_bundle_off_its_straight_saddle(tmp_pat
     python_style = STRAIGHT_SEVENFOLD.replace("[minimizer]", '[minimizer]\nstyle = "lbfgs"')
     with pytest.raises(InputError, match=r"protocol.kick = 0.01 is invalid: allowed 0 with minimizer.style"):
         parse_config(tomllib.loads(python_style.replace("amplitude = 0.2", "kick = 0.01")))
+
+
+def test_the_largest_task_starts_first(tmp_path):
+    # one run slot, three bundles listed short to long: the longest (most work left) starts
+    # first, so that it is not the one left running alone at the end of a campaign
+    text = TINY.replace("length_ratio = 2.0", "length_ratio = [1.0, 2.0, 4.0]")
+    text = text.replace("seeds = [0, 1]", "seeds = [0]").replace("parallel_runs = 2", "parallel_runs = 1")
+    summary = execute(_config(tmp_path, text), tmp_path / "run", quiet=True)
+    assert not summary.failed
+    started = re.findall(r"task (\S+) running on", (tmp_path / "run" / "run.log").read_text())
+    assert started == ["LR4-n0", "LR2-n0", "LR1-n0"]

@@ -118,6 +118,13 @@ class TaskState:
     non_converged: list = field(default_factory=list)
 
 
+def _work(state: TaskState) -> float:
+    """A task's remaining work, for the order tasks start in (largest first, so that the
+    longest does not start last): its vertex count, ~ R^3 (L/R) / l0, times its steps to go."""
+    t = state.task
+    return t.R**3 * t.length_ratio / t.l0 * (state.n_total - state.n_stored)
+
+
 def _write_json(path: Path, obj: dict) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(obj, indent=1) + "\n")
@@ -701,7 +708,7 @@ def execute(config: RunConfig, root: str | Path, force: bool = False, quiet: boo
                 s.status = "done"
         before = sum(s.n_stored for s in states)
         display = _Display(console, states)
-        pending = [s for s in states if s.status != "done"]
+        pending = sorted((s for s in states if s.status != "done"), key=_work, reverse=True)
         run_id = uuid.uuid4().hex[:8]
         status = _Status(root / "status.json", run_id, where, link)
         status.write(states, "running")
@@ -718,6 +725,7 @@ def execute(config: RunConfig, root: str | Path, force: bool = False, quiet: boo
                     key=f"{cluster.TASK_PREFIX}-{s.task.name}-{run_id}",
                     resources={cluster.RESOURCE: res.ranks_per_run},
                     pure=False,
+                    priority=_work(s),
                 )
                 for s in pending
             }
