@@ -516,6 +516,12 @@ def sevenfold_claims(data: dict) -> list[Claim]:
     if cut:
         note = "read on the resolved steps (max_run), " + ", ".join(cut)
         partial = f"{partial}; {note}" if partial else note
+    steps = [
+        float(np.max(b["gamma"][1:] / b["gamma"][:-1]))
+        for b in br["branches"].values()
+        if len(b["gamma"]) > 1
+    ]
+    grid = f"a factor up to {max(steps):.3g}" if steps else "-"
     rows = []
     if ths:
         longest = max(ths)
@@ -530,7 +536,8 @@ def sevenfold_claims(data: dict) -> list[Claim]:
                 + ", ".join(f"L/R = {lr:g}: gamma = {g:.3g}" for lr, g in sorted(ths.items())),
                 proto,
                 "agrees" if ok else "differs",
-                f"read at the longest bundle (L/R = {longest:g}), on the sweep's gamma grid; "
+                f"read at the longest bundle (L/R = {longest:g}), on the sweep's gamma grid "
+                f"(one step: {grid}); "
                 "agrees = within a factor 2 of the paper's" + (f"; {partial}" if partial else ""),
             )
         )
@@ -545,7 +552,10 @@ def sevenfold_claims(data: dict) -> list[Claim]:
             "not run" if inf is None else ("agrees" if paper_inf / 2 <= inf <= 2 * paper_inf else "differs"),
             "needs two lengths or more"
             if inf is None
-            else "agrees = within a factor 2 of the paper's" + (f"; {partial}" if partial else ""),
+            else "agrees = within a factor 2 of the paper's; each threshold is read to one grid step "
+            f"({grid}), "
+            "and a finer grid near the rise moves them (docs/model.md, the 7-fold protocol)"
+            + (f"; {partial}" if partial else ""),
         )
     )
     return rows + _convergence_row("sevenfold", data, proto)
