@@ -236,11 +236,10 @@ def parse_minimization(log: str) -> dict:
     verdict = re.search(rf"^{KICK_TAG} lower=([01])", log, re.M)
     if (kick is None) != (verdict is None):
         raise LammpsError(f"LAMMPS log has an unfinished saddle check ({KICK_TAG} lines)")
-    first, kicked = (log, "") if kick is None else (log[: kick.start()], log[kick.start() :])
-    stages = _stats_blocks(first)
-    kicked_stages = _stats_blocks(kicked) if kicked else []
-    if verdict is not None and not kicked_stages:
-        raise LammpsError("LAMMPS log's saddle check has no 'Minimization stats' block")
+    if kick is None:
+        stages, kicked_stages = _stats_blocks(log), []
+    else:  # each part has its blocks (_stats_blocks refuses a part without)
+        stages, kicked_stages = _stats_blocks(log[: kick.start()]), _stats_blocks(log[kick.start() :])
     kept = kicked_stages if verdict is not None and verdict.group(1) == "1" else stages
     return {
         "stop_criterion": kept[-1]["criterion"],

@@ -81,6 +81,7 @@ from . import cluster, storage
 from .backends import backend_for
 from .config import RunConfig, Task
 from .protocols import initial_bundle
+from .resources import footprint
 
 POLL_S = 1.0  # the driver looks for new steps and finished tasks this often (a step takes seconds)
 WIDE = 200  # console columns when stderr is not a terminal (no table cut at 80)
@@ -118,11 +119,11 @@ class TaskState:
     non_converged: list = field(default_factory=list)
 
 
-def _work(state: TaskState) -> float:
+def _work(state: TaskState, defects) -> float:
     """A task's remaining work, for the order tasks start in (largest first, so that the
-    longest does not start last): its vertex count, ~ R^3 (L/R) / l0, times its steps to go."""
+    longest does not start last): its estimated vertex count times its steps to go."""
     t = state.task
-    return t.R**3 * t.length_ratio / t.l0 * (state.n_total - state.n_stored)
+    return footprint(defects, t.R, t.length_ratio, t.l0).vertices * (state.n_total - state.n_stored)
 
 
 def _write_json(path: Path, obj: dict) -> None:
@@ -708,7 +709,10 @@ def execute(config: RunConfig, root: str | Path, force: bool = False, quiet: boo
                 s.status = "done"
         before = sum(s.n_stored for s in states)
         display = _Display(console, states)
-        pending = sorted((s for s in states if s.status != "done"), key=_work, reverse=True)
+        work = {s.task.name: _work(s, config.bundle.defects) for s in states if s.status != "done"}
+        pending = sorted(
+            (s for s in states if s.task.name in work), key=lambda s: work[s.task.name], reverse=True
+        )
         run_id = uuid.uuid4().hex[:8]
         status = _Status(root / "status.json", run_id, where, link)
         status.write(states, "running")
@@ -725,7 +729,7 @@ def execute(config: RunConfig, root: str | Path, force: bool = False, quiet: boo
                     key=f"{cluster.TASK_PREFIX}-{s.task.name}-{run_id}",
                     resources={cluster.RESOURCE: res.ranks_per_run},
                     pure=False,
-                    priority=_work(s),
+                    priority=work[s.task.name],
                 )
                 for s in pending
             }
