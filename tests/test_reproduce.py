@@ -25,9 +25,10 @@ from lmpbundle.reproduce.quantities import (
     fivefold_analysis,
     offcentre_scan,
     resolved,
+    sharpening_gamma,
     starts_by_rd,
 )
-from lmpbundle.reproduce.report import reproduce
+from lmpbundle.reproduce.report import _threshold_step, reproduce
 from lmpbundle.reproduce.run import read_compact
 
 
@@ -182,6 +183,23 @@ def test_offcentre_scan_keeps_the_lowest_resolved_start():
         "tasks": {"a": {k: v for k, v in _start(1.0, 1.0, [1.0], [5.0]).items() if k != "max_run"}},
     }
     assert resolved(old, old["tasks"]["a"]).all()  # compact data made before max_run: no verdict
+
+
+def test_sharpening_threshold_on_a_grid_finer_near_the_rise():
+    # <delta theta> = tanh(ln(gamma / 2,400) / 0.1): steepest at gamma = 2,400; a 1.41x grid
+    # with 1.12x steps between 1,581 and 4,452 finds the 1.12x step around 2,400
+    coarse = np.geomspace(100, 25000, 17)
+    gamma = np.concatenate([coarse[:8], np.geomspace(coarse[8], coarse[11], 10), coarse[12:]])
+    dtheta = np.tanh(np.log(gamma / 2400) / 0.1)
+    k = int(np.searchsorted(gamma, 2400))
+    threshold = sharpening_gamma(gamma, dtheta)
+    assert threshold == pytest.approx(np.sqrt(gamma[k - 1] * gamma[k]))
+    assert _threshold_step({"gamma": gamma, "threshold": threshold}) == pytest.approx(
+        (coarse[11] / coarse[8]) ** (1 / 9)
+    )
+    assert sharpening_gamma(coarse, np.tanh(np.log(coarse / 2400) / 0.1)) == pytest.approx(
+        np.sqrt(coarse[9] * coarse[10])
+    )
 
 
 @pytest.mark.slow

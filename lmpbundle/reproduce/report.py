@@ -346,7 +346,14 @@ def _scan_text(data: dict, key: str, label: str) -> str:
     t = tasks[0]["attrs"]
     cfg = tomllib.loads(data["attrs"]["config_toml"])
     gam = cfg["protocol"]["gamma"]
-    if "values" in gam:
+    if "values" in gam and len(gam["values"]) > 6:
+        v = np.asarray(gam["values"], dtype=float)
+        ratio = np.exp(np.abs(np.diff(np.log(v))))
+        path = (
+            f"gamma {v[0]:g} -> {v[-1]:g} in {len(v) - 1} steps of a factor {ratio.min():.3g} to "
+            f"{ratio.max():.3g} (listed values)"
+        )
+    elif "values" in gam:
         path = "gamma = " + ", ".join(f"{v:g}" for v in gam["values"])
     else:
         path = (
@@ -498,6 +505,13 @@ def _starts_row(scan: dict, proto: str) -> Claim:
     )
 
 
+def _threshold_step(branch: dict) -> float:
+    """The ratio gamma_{k+1} / gamma_k of the grid step whose midpoint is ``branch``'s threshold."""
+    g = branch["gamma"]
+    k = int(np.argmin(np.abs(np.log(np.sqrt(g[1:] * g[:-1]) / branch["threshold"]))))
+    return float(g[k + 1] / g[k])
+
+
 def sevenfold_claims(data: dict) -> list[Claim]:
     br = sevenfold_branches(data)
     proto = _scan_text(data, "length_ratio", "L/R")
@@ -516,12 +530,8 @@ def sevenfold_claims(data: dict) -> list[Claim]:
     if cut:
         note = "read on the resolved steps (max_run), " + ", ".join(cut)
         partial = f"{partial}; {note}" if partial else note
-    steps = [
-        float(np.max(b["gamma"][1:] / b["gamma"][:-1]))
-        for b in br["branches"].values()
-        if len(b["gamma"]) > 1
-    ]
-    grid = f"a factor up to {max(steps):.3g}" if steps else "-"
+    steps = [_threshold_step(b) for b in br["branches"].values() if b["threshold"] is not None]
+    grid = f"a factor up to {max(steps):.3g} where they lie" if steps else "-"
     rows = []
     if ths:
         longest = max(ths)
@@ -553,8 +563,7 @@ def sevenfold_claims(data: dict) -> list[Claim]:
             "needs two lengths or more"
             if inf is None
             else "agrees = within a factor 2 of the paper's; each threshold is read to one grid step "
-            f"({grid}), "
-            "and a finer grid near the rise moves them (docs/model.md, the 7-fold protocol)"
+            f"({grid}); how the grid moves them: docs/model.md, the 7-fold protocol"
             + (f"; {partial}" if partial else ""),
         )
     )
