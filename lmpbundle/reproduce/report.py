@@ -250,6 +250,16 @@ def fivefold_claims(data: dict) -> list[Claim]:
     return rows + _convergence_row("fivefold", data, proto, nonconv)
 
 
+def _window_trend(x: np.ndarray, y: np.ndarray) -> str:
+    """The power-law exponent fitted from L/R = 2, 3, ... on (at least four points each): whether
+    it moves towards the predicted one as the window moves to longer bundles."""
+    fits = []
+    for lo in x[x >= 2][:-3]:
+        law = fit_power_law(x[x >= lo], y[x >= lo])
+        fits.append(f">= {lo:g}: {law.exponent:.3f} +- {law.exponent_err:.2g}")
+    return "; the exponent fitted from L/R " + ", ".join(fits) if fits else ""
+
+
 def rigid_claims(data: dict) -> list[Claim]:
     tasks = list(data["tasks"].values())
     l0s = sorted({t["attrs"]["l0"] for t in tasks})
@@ -293,6 +303,7 @@ def rigid_claims(data: dict) -> list[Claim]:
                 if len(xs) >= 2 and np.all(vs[-2:] > 0)
                 else ""
             )
+            local += _window_trend(x[fit], np.degrees(ys[key][fit]))
             rows.append(
                 Claim(
                     "sevenfold-rigid",
