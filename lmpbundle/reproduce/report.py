@@ -315,6 +315,27 @@ def rigid_claims(data: dict) -> list[Claim]:
                 )
             )
         y = ys["mean_tilt"]
+        tilts, falls = y[0] > np.radians(5), np.all(np.diff(y[x >= RIGID_FIT_MIN_LR]) <= 0)
+        peak = int(np.argmax(y))
+        why = [] if tilts else [f"untilted at L/R = {x[0]:g}"]
+        near_one = int(np.argmin(np.abs(np.log(x))))
+        at_l0 = "; ".join(
+            f"at l0 = {t['attrs']['l0']:g}: {np.degrees(t['mean_tilt'][-1]):.1f} deg"
+            for t in sorted(
+                (t for t in tasks if t["attrs"]["R"] == R and t["attrs"]["length_ratio"] == x[near_one]),
+                key=lambda t: -t["attrs"]["l0"],
+            )
+        )
+        why.append(
+            f"at L/R = {x[near_one]:g}: {np.degrees(y[near_one]):.1f} deg (the paper: near 20; {at_l0})"
+            if len(l0s) > 1
+            else f"at L/R = {x[near_one]:g}: {np.degrees(y[near_one]):.1f} deg (the paper: near 20)"
+        )
+        if not falls:
+            why.append(
+                f"the tilt rises from L/R = {RIGID_FIT_MIN_LR:g} to {np.degrees(y[peak]):.2f} deg "
+                f"at L/R = {x[peak]:g}, and falls beyond"
+            )
         rows.append(
             Claim(
                 "sevenfold-rigid",
@@ -322,9 +343,8 @@ def rigid_claims(data: dict) -> list[Claim]:
                 "tilt falls with L/R",
                 ", ".join(f"L/R = {v:g}: {np.degrees(w):.2f} deg" for v, w in zip(x, y)),
                 proto,
-                "agrees"
-                if (y[0] > np.radians(5) and np.all(np.diff(y[x >= RIGID_FIT_MIN_LR]) <= 0))
-                else "differs",
+                "agrees" if tilts and falls else "differs",
+                "; ".join(why),
             )
         )
     rows.append(_domains_claim(data))
