@@ -137,6 +137,16 @@ def _alive(pid):
         return False
 
 
+def _pending(pid, sig):
+    """True if ``sig`` waits to be delivered to ``pid`` (a stopped process): /proc/pid/status."""
+    try:
+        lines = Path(f"/proc/{pid}/status").read_text().splitlines()
+    except OSError:
+        return False
+    masks = [int(ln.split()[1], 16) for ln in lines if ln.startswith(("SigPnd:", "ShdPnd:"))]
+    return any(m >> (sig - 1) & 1 for m in masks)
+
+
 def _status(root):
     proc = subprocess.run(
         _lmpbundle("status", str(root), "--json"), capture_output=True, text=True, check=True
@@ -237,7 +247,9 @@ def test_a_signal_stops_the_run_within_seconds_and_it_resumes(tmp_path, two_task
     )
     # the first task's session is paused in its third step while the status is read and the
     # signal is sent (its steps take a fraction of a second: the process is found beforehand,
-    # so that nothing but the 10 ms poll lies between the second step's end and the pause)
+    # so that nothing but the 10 ms poll lies between the second step's end and the pause); it
+    # stays paused until the run has ended it (its SIGTERM pending, or gone), so that a loaded
+    # machine cannot let it finish its steps between the signal and the end
     _wait_for(lambda: _session(proc.pid) is not None, proc)
     session = _session(proc.pid)
     _wait_for(lambda: (out / "tasks" / "n0" / "step_0001.done").exists(), proc)
@@ -247,7 +259,9 @@ def test_a_signal_stops_the_run_within_seconds_and_it_resumes(tmp_path, two_task
         assert (st["n0"]["state"], st["n1"]["state"], st["n1"]["steps"]) == ("running", "queued", 0)
         t0 = time.time()
         os.killpg(proc.pid, sig) if target == "group" else os.kill(proc.pid, sig)
-        time.sleep(1.0)
+        while _alive(session) and not _pending(session, signal.SIGTERM):
+            assert time.time() - t0 < 10, "the run did not end its paused child within 10 s"
+            time.sleep(0.01)
     finally:
         os.kill(session, signal.SIGCONT)
     _, err = proc.communicate(timeout=60)
