@@ -26,9 +26,10 @@ from lmpbundle.reproduce.quantities import (
     offcentre_scan,
     resolved,
     sharpening_gamma,
+    sharpening_step,
     starts_by_rd,
 )
-from lmpbundle.reproduce.report import _threshold_step, reproduce
+from lmpbundle.reproduce.report import reproduce
 from lmpbundle.reproduce.run import read_compact
 
 
@@ -194,9 +195,8 @@ def test_sharpening_threshold_on_a_grid_finer_near_the_rise():
     k = int(np.searchsorted(gamma, 2400))
     threshold = sharpening_gamma(gamma, dtheta)
     assert threshold == pytest.approx(np.sqrt(gamma[k - 1] * gamma[k]))
-    assert _threshold_step({"gamma": gamma, "threshold": threshold}) == pytest.approx(
-        (coarse[11] / coarse[8]) ** (1 / 9)
-    )
+    step = sharpening_step(gamma, dtheta)
+    assert gamma[step + 1] / gamma[step] == pytest.approx((coarse[11] / coarse[8]) ** (1 / 9))
     assert sharpening_gamma(coarse, np.tanh(np.log(coarse / 2400) / 0.1)) == pytest.approx(
         np.sqrt(coarse[9] * coarse[10])
     )

@@ -213,32 +213,38 @@ def interior_maximum(x: np.ndarray, y: np.ndarray) -> float | None:
     return float(x[k]) if 0 < k < len(y) - 1 else None
 
 
+def sharpening_step(gamma: np.ndarray, dtheta: np.ndarray) -> int:
+    """Index k of the grid step gamma_k -> gamma_{k+1} with the largest d<delta theta> / d ln gamma."""
+    return int(np.argmax(np.diff(dtheta) / np.diff(np.log(gamma))))
+
+
 def sharpening_gamma(gamma: np.ndarray, dtheta: np.ndarray) -> float:
     """The gamma at which <delta theta> rises fastest per logarithmic step of gamma: the geometric
-    midpoint of the step with the largest d<delta theta> / d ln gamma."""
-    slope = np.diff(dtheta) / np.diff(np.log(gamma))
-    k = int(np.argmax(slope))
+    midpoint of the :func:`sharpening_step`."""
+    k = sharpening_step(gamma, dtheta)
     return float(np.sqrt(gamma[k] * gamma[k + 1]))
 
 
 def sevenfold_branches(data: dict) -> dict:
     """Per L/R (sorted) of a flexible 7-fold run: ``gamma``, ``mean_dtheta``, ``mean_tilt``
     (rad), ``resolved`` (:func:`resolved_steps`), ``threshold`` (:func:`sharpening_gamma` on
-    the resolved steps), and ``threshold_infinite``: the thresholds extrapolated linearly in R/L
+    the resolved steps) and ``threshold_ratio`` (gamma_{k+1} / gamma_k of that grid step, its
+    resolution), and ``threshold_infinite``: the thresholds extrapolated linearly in R/L
     to L -> infinity (None with fewer than two lengths)."""
     tasks = sorted(data["tasks"].values(), key=lambda t: t["attrs"]["length_ratio"])
     out: dict = {"branches": {}}
     for t in tasks:
         lr = float(t["attrs"]["length_ratio"])
         k = resolved_steps(data, t)
+        gamma, dtheta = np.asarray(t["gamma"]), np.asarray(t["mean_dtheta"])
+        step = sharpening_step(gamma[:k], dtheta[:k]) if k >= 2 else None
         out["branches"][lr] = {
-            "gamma": np.asarray(t["gamma"]),
-            "mean_dtheta": np.asarray(t["mean_dtheta"]),
+            "gamma": gamma,
+            "mean_dtheta": dtheta,
             "mean_tilt": np.asarray(t["mean_tilt"]),
             "resolved": k,
-            "threshold": sharpening_gamma(np.asarray(t["gamma"][:k]), np.asarray(t["mean_dtheta"][:k]))
-            if k >= 2
-            else None,
+            "threshold": None if step is None else float(np.sqrt(gamma[step] * gamma[step + 1])),
+            "threshold_ratio": None if step is None else float(gamma[step + 1] / gamma[step]),
         }
     pts = [(1.0 / lr, b["threshold"]) for lr, b in out["branches"].items() if b["threshold"] is not None]
     if len(pts) >= 2:

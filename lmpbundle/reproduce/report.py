@@ -327,9 +327,8 @@ def rigid_claims(data: dict) -> list[Claim]:
             )
         )
         why.append(
-            f"at L/R = {x[near_one]:g}: {np.degrees(y[near_one]):.1f} deg (the paper: near 20; {at_l0})"
-            if len(l0s) > 1
-            else f"at L/R = {x[near_one]:g}: {np.degrees(y[near_one]):.1f} deg (the paper: near 20)"
+            f"at L/R = {x[near_one]:g}: {np.degrees(y[near_one]):.1f} deg (the paper: near 20"
+            + (f"; {at_l0})" if len(l0s) > 1 else ")")
         )
         if not falls:
             why.append(
@@ -536,13 +535,6 @@ def _starts_row(scan: dict, proto: str) -> Claim:
     )
 
 
-def _threshold_step(branch: dict) -> float:
-    """The ratio gamma_{k+1} / gamma_k of the grid step whose midpoint is ``branch``'s threshold."""
-    g = branch["gamma"]
-    k = int(np.argmin(np.abs(np.log(np.sqrt(g[1:] * g[:-1]) / branch["threshold"]))))
-    return float(g[k + 1] / g[k])
-
-
 def sevenfold_claims(data: dict) -> list[Claim]:
     br = sevenfold_branches(data)
     proto = _scan_text(data, "length_ratio", "L/R")
@@ -561,7 +553,7 @@ def sevenfold_claims(data: dict) -> list[Claim]:
     if cut:
         note = "read on the resolved steps (max_run), " + ", ".join(cut)
         partial = f"{partial}; {note}" if partial else note
-    steps = [_threshold_step(b) for b in br["branches"].values() if b["threshold"] is not None]
+    steps = [b["threshold_ratio"] for b in br["branches"].values() if b["threshold"] is not None]
     grid = f"a factor up to {max(steps):.3g} where they lie" if steps else "-"
     rows = []
     if ths:
