@@ -405,6 +405,30 @@ def _bundle_minimum(b: Bundle, m: Model, workdir: Path, minimizer: Minimizer, ra
     }
 
 
+def _best_bundle_minima(
+    b: Bundle, m: Model, workdir: Path, minimizer: Minimizer, ranks: tuple[int, ...], repeats: int
+) -> list[dict]:
+    """:func:`_bundle_minimum` on each rank count, ``repeats`` rounds taken in turn; per rank
+    count the first run's record with ``ms_per_eval`` the best of the rounds (every round's in
+    ``ms_per_eval_runs``) and ``reproducible``: every round ended on the same energy after the
+    same evaluations (a minimisation is deterministic on a given rank count)."""
+    rounds = [
+        [_bundle_minimum(b, m, workdir / f"min_bundle_np{r}", minimizer, r) for r in ranks]
+        for _ in range(max(repeats, 1))
+    ]
+    out = []
+    for k in range(len(ranks)):
+        runs = [rnd[k] for rnd in rounds]
+        first = runs[0]
+        first["ms_per_eval_runs"] = [r["ms_per_eval"] for r in runs]
+        first["ms_per_eval"] = min(first["ms_per_eval_runs"])
+        first["reproducible"] = all(
+            r["E"] == first["E"] and r["evaluations"] == first["evaluations"] for r in runs
+        )
+        out.append(first)
+    return out
+
+
 def _reference_function(b: Bundle, m: Model):
     def fun(x):
         e = reference.energy(x.reshape(b.xy.shape), b.pairs, m)
@@ -509,6 +533,7 @@ def time_to_minimum(
     lbfgs_arms: bool = True,
     bundle_ranks: tuple[int, ...] = (1, 2),
     reference_arms: bool = True,
+    bundle_repeats: int = 3,
 ) -> dict:
     """Each method from the same seed; evaluations and time to within ``rel_energy`` of the
     lowest energy any of them found (module docstring): the plugin's bundle/minimize on
@@ -516,10 +541,12 @@ def time_to_minimum(
     evaluation under ``minimizer``); LAMMPS ``styles``; lmpbundle's preconditioned L-BFGS in
     Python on the plugin (``lbfgs_arms``) and on the reference (``lbfgs_arms`` and
     ``reference_arms``); scipy L-BFGS-B on the plugin (``scipy_plugin``) and on the reference
-    (``scipy`` and ``reference_arms``). ``scipy_wall_s`` caps the wall time of each scipy arm."""
+    (``scipy`` and ``reference_arms``). ``scipy_wall_s`` caps the wall time of each scipy arm.
+    bundle/minimize runs ``bundle_repeats`` times per rank count, in turn (as
+    :func:`best_plugin_evals`): its ms per evaluation is the best of them."""
     minimizer = minimizer or ttm_minimizer()
     b, m = case.build()
-    bundle_runs = [_bundle_minimum(b, m, workdir / f"min_bundle_np{r}", minimizer, r) for r in bundle_ranks]
+    bundle_runs = _best_bundle_minima(b, m, workdir, minimizer, bundle_ranks, bundle_repeats)
     runs = list(bundle_runs) + [_lammps_minimum(b, m, s, workdir / f"min_{s}", minimizer) for s in styles]
     if lbfgs_arms or scipy_plugin:
         with LammpsSession(b, m, workdir / "session") as session:
@@ -557,6 +584,8 @@ def time_to_minimum(
         summary: dict = {
             "style": "bundle/lbfgs",
             "ms_per_eval": one["ms_per_eval"],
+            "ms_per_eval_runs": one["ms_per_eval_runs"],
+            "reproducible": one["reproducible"],
             "evaluations": one["evaluations"],
             "plugin_ms_per_eval_at_minimum": at_min,
             "ratio_to_plugin": one["ms_per_eval"] / at_min,
@@ -565,6 +594,8 @@ def time_to_minimum(
             r.pop("xy")
             summary[f"ranks_{r['ranks']}"] = {
                 "ms_per_eval": r["ms_per_eval"],
+                "ms_per_eval_runs": r["ms_per_eval_runs"],
+                "reproducible": r["reproducible"],
                 "evaluations": r["evaluations"],
                 "speedup_per_eval": one["ms_per_eval"] / r["ms_per_eval"],
                 "E_difference": r["E"] - one["E"],
@@ -759,7 +790,8 @@ def ttm_markdown(t: dict) -> str:
     if "minimizer" in t:
         mz = t["minimizer"]
         line = (
-            f"Default minimiser (bundle/lbfgs): {mz['ms_per_eval']:.2f} ms per evaluation over "
+            f"Default minimiser (bundle/lbfgs): {mz['ms_per_eval']:.2f} ms per evaluation (best of "
+            f"{len(mz['ms_per_eval_runs'])}) over "
             f"{mz['evaluations']} evaluations, {mz['ratio_to_plugin']:.2f}x the plugin's own evaluation "
             "at the minimum "
             f"({mz['plugin_ms_per_eval_at_minimum']:.2f} ms)"

@@ -70,60 +70,58 @@ void kernel_step(const double *__restrict x, const double *__restrict d, double 
   for (size_t q = 0; q < n; ++q) xt[q] = x[q] + alpha * d[q];
 }
 
-// the new pair s = xt - x, y = gt - g, z = pgt - pg and s.y, s.s, y.y
+// the new pair s = xt - x, z = pgt - pg into sn, zn and, with y = gt - g, at the new point:
+// out = s.y, s.s, y.y, y.z, s.gt, z.gt, gt.gt, max |gt|
 LMPBUNDLE_SIMD_CLONES
 void kernel_new_pair(const double *__restrict x, const double *__restrict xt, const double *__restrict g,
                      const double *__restrict gt, const double *__restrict pg, const double *__restrict pgt,
-                     double *__restrict sn, double *__restrict yn, double *__restrict zn, size_t n, double out[3])
+                     double *__restrict sn, double *__restrict zn, size_t n, double out[8])
 {
-  double l0s = 0.0, l1s = 0.0, l2s = 0.0;
-#pragma omp simd reduction(+ : l0s, l1s, l2s)
+  double sy = 0.0, ss = 0.0, yy = 0.0, yz = 0.0, sg = 0.0, zg = 0.0, gg = 0.0, gmax = 0.0;
+#pragma omp simd reduction(+ : sy, ss, yy, yz, sg, zg, gg) reduction(max : gmax)
   for (size_t q = 0; q < n; ++q) {
-    const double sv = xt[q] - x[q], yv = gt[q] - g[q];
+    const double sv = xt[q] - x[q], yv = gt[q] - g[q], zv = pgt[q] - pg[q], gv = gt[q];
     sn[q] = sv;
-    yn[q] = yv;
-    zn[q] = pgt[q] - pg[q];
-    l0s += sv * yv;
-    l1s += sv * sv;
-    l2s += yv * yv;
+    zn[q] = zv;
+    sy += sv * yv;
+    ss += sv * sv;
+    yy += yv * yv;
+    yz += yv * zv;
+    sg += sv * gv;
+    zg += zv * gv;
+    gg += gv * gv;
+    gmax = std::max(gmax, std::fabs(gv));
   }
-  out[0] = l0s;
-  out[1] = l1s;
-  out[2] = l2s;
+  out[0] = sy;
+  out[1] = ss;
+  out[2] = yy;
+  out[3] = yz;
+  out[4] = sg;
+  out[5] = zg;
+  out[6] = gg;
+  out[7] = gmax;
 }
 
-// over [q0, q1), for a stored pair (sv, yv, zv) and the new one (sn, yn, zn): adds s.gt,
-// y.pgt and (with the new pair) sn.yv, sv.yn, yn.zv, yv.zn to out[0..5]
+// over [q0, q1), for a stored pair (sv, zv = P^-1 y) at the new point gt, with y = gt - g of the
+// new pair: adds s.gt, z.gt, s.y, z.y to out[0..3] (z.gt = y.P^-1 gt and z.y = y_stored.P^-1 y:
+// P^-1 is symmetric, so that y needs no storing)
 LMPBUNDLE_SIMD_CLONES
-void kernel_products(const double *__restrict sv, const double *__restrict yv, const double *__restrict zv,
-                     const double *__restrict sn, const double *__restrict yn, const double *__restrict zn,
-                     const double *__restrict gt, const double *__restrict pgt, size_t q0, size_t q1, bool pair,
-                     double out[6])
+void kernel_products(const double *__restrict sv, const double *__restrict zv, const double *__restrict g,
+                     const double *__restrict gt, size_t q0, size_t q1, double out[4])
 {
-  double aa = 0.0, bb = 0.0, c1 = 0.0, c2 = 0.0, c3 = 0.0, c4 = 0.0;
-  if (pair) {
-#pragma omp simd reduction(+ : aa, bb, c1, c2, c3, c4)
-    for (size_t q = q0; q < q1; ++q) {
-      aa += sv[q] * gt[q];
-      bb += yv[q] * pgt[q];
-      c1 += sn[q] * yv[q];
-      c2 += sv[q] * yn[q];
-      c3 += yn[q] * zv[q];
-      c4 += yv[q] * zn[q];
-    }
-  } else {
-#pragma omp simd reduction(+ : aa, bb)
-    for (size_t q = q0; q < q1; ++q) {
-      aa += sv[q] * gt[q];
-      bb += yv[q] * pgt[q];
-    }
+  double sg = 0.0, zg = 0.0, sy = 0.0, zy = 0.0;
+#pragma omp simd reduction(+ : sg, zg, sy, zy)
+  for (size_t q = q0; q < q1; ++q) {
+    const double yv = gt[q] - g[q];
+    sg += sv[q] * gt[q];
+    zg += zv[q] * gt[q];
+    sy += sv[q] * yv;
+    zy += zv[q] * yv;
   }
-  out[0] += aa;
-  out[1] += bb;
-  out[2] += c1;
-  out[3] += c2;
-  out[4] += c3;
-  out[5] += c4;
+  out[0] += sg;
+  out[1] += zg;
+  out[2] += sy;
+  out[3] += zy;
 }
 
 // over [q0, q1): d = -(gamma pg + sum_k (cz_k z_k + cs_k s_k))
@@ -324,13 +322,14 @@ class Lbfgs : protected Pointers {
   // positions, gradient, P^-1 gradient at the current point; the trial point; the direction
   std::vector<double> x, g, pg, xt, gt, pgt, dir;
   double E = 0.0, Et = 0.0;
-  // the stored pairs (a ring of memory + 1 slots): s, y and z = P^-1 y, their Gram
-  // matrices SY[i][j] = s_i.y_j and YZ[i][j] = y_i.z_j, rho_i = 1 / s_i.y_i, and at the current
-  // point a_i = s_i.g, b_i = y_i.P^-1 g
+  // the stored pairs (a ring of memory + 1 slots): s and z = P^-1 y (y itself is not needed: P^-1 is
+  // symmetric), the Gram matrices SY[i][j] = s_i.y_j (i older than j, and i = j: all the
+  // recursion uses) and YZ[i][j] = y_i.z_j (symmetric), rho_i = 1 / s_i.y_i, and at the current
+  // point a_i = s_i.g, b_i = y_i.P^-1 g = z_i.g
   // (double: stored in float32, their rounding stalled the 7-fold minimisations some 1e-6 above
   // the minimum, where the energy falls by 1e-11 per iteration, and stopped them there on the
   // energy tolerance)
-  std::vector<std::vector<double>> S, Y, Z;
+  std::vector<std::vector<double>> S, Z;
   std::vector<double> SY, YZ, rho, a, b;
   int stored = 0, newest = -1;
   double time_forces = 0.0, time_preconditioner = 0.0;    // wall time in evaluate() and P^-1
@@ -355,7 +354,7 @@ class Lbfgs : protected Pointers {
   double dot(const std::vector<double> &a, const std::vector<double> &b);
   int slot(int k) const;
   void direction();
-  void update_products();
+  void update_products(double gnorm[2]);
   bool wolfe(double dphi0, double &alpha);
   bool zoom(double dphi0, double alo, double plo, double dlo, double ahi, double phi_hi, double dhi, double &alpha);
   bool backtrack(double dphi0, double &alpha);
@@ -543,53 +542,52 @@ void Lbfgs::direction()
                      std::min(n, q0 + kChunk));
 }
 
-// After a step (x, g, pg: old; xt, gt, pgt: new): the pair (s, y, z) stored if its curvature is
+// After a step (x, g, pg: old; xt, gt, pgt: new): the pair (s, z) stored if its curvature is
 // positive (a ring of memory + 1 slots: the candidate goes into the free one); then, in one pass
-// over the stored pairs, the new pair's Gram entries and a_j = s_j.g, b_j = y_j.P^-1 g at the
-// new point
-void Lbfgs::update_products()
+// over the pairs kept from before, their Gram entries with the new pair and a_j = s_j.gt,
+// b_j = z_j.gt at the new point; |gt| and max |gt_q| into gnorm
+void Lbfgs::update_products(double gnorm[2])
 {
   const int ring = set.memory + 1, k = (newest + 1) % ring;
-  double *sn = S[k].data(), *yn = Y[k].data(), *zn = Z[k].data();
-  double loc[3], all[3];
-  kernel_new_pair(x.data(), xt.data(), g.data(), gt.data(), pg.data(), pgt.data(), sn, yn, zn, n, loc);
-  MPI_Allreduce(loc, all, 3, MPI_DOUBLE, MPI_SUM, world);
+  double loc[8], all[8];
+  kernel_new_pair(x.data(), xt.data(), g.data(), gt.data(), pg.data(), pgt.data(), S[k].data(), Z[k].data(), n, loc);
+  MPI_Allreduce(loc, all, 7, MPI_DOUBLE, MPI_SUM, world);
+  MPI_Allreduce(&loc[7], &all[7], 1, MPI_DOUBLE, MPI_MAX, world);
+  gnorm[0] = std::sqrt(all[6]);
+  gnorm[1] = all[7];
   const bool keep = all[0] > 1e-12 * std::sqrt(all[1]) * std::sqrt(all[2]);    // kinks can break it
-  if (keep) {
-    newest = k;
-    stored = std::min(stored + 1, set.memory);
-  }
-  // per stored j: a_j, b_j and, for a new pair, s_k.y_j, s_j.y_k, y_k.z_j, y_j.z_k
-  const int per = keep ? 6 : 2;
-  std::vector<double> local((size_t) per * stored, 0.0), sums((size_t) per * stored, 0.0);
-  std::vector<const double *> sj(stored), yj(stored), zj(stored);
-  for (int j = 0; j < stored; ++j) {
+  // the pairs from before that stay: all, or all but the oldest when a kept pair fills the ring
+  const int old = keep ? std::min(stored, set.memory - 1) : stored;
+  std::vector<double> local((size_t) 4 * old, 0.0), sums((size_t) 4 * old, 0.0);
+  std::vector<const double *> sj(old), zj(old);
+  for (int j = 0; j < old; ++j) {
     sj[j] = S[slot(j)].data();
-    yj[j] = Y[slot(j)].data();
     zj[j] = Z[slot(j)].data();
   }
   for (size_t q0 = 0; q0 < n; q0 += kChunk) {
     const size_t q1 = std::min(n, q0 + kChunk);
-    for (int j = 0; j < stored; ++j) {
-      double out[6] = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0};
-      kernel_products(sj[j], yj[j], zj[j], sn, yn, zn, gt.data(), pgt.data(), q0, q1, keep, out);
-      for (int r = 0; r < per; ++r) local[(size_t) per * j + r] += out[r];
-    }
+    for (int j = 0; j < old; ++j) kernel_products(sj[j], zj[j], g.data(), gt.data(), q0, q1, &local[(size_t) 4 * j]);
   }
-  if (stored) MPI_Allreduce(local.data(), sums.data(), per * stored, MPI_DOUBLE, MPI_SUM, world);
-  for (int j = 0; j < stored; ++j) {
+  if (old) MPI_Allreduce(local.data(), sums.data(), 4 * old, MPI_DOUBLE, MPI_SUM, world);
+  for (int j = 0; j < old; ++j) {
     const int i = slot(j);
-    const double *r = &sums[(size_t) per * j];
+    const double *r = &sums[(size_t) 4 * j];
     a[i] = r[0];
     b[i] = r[1];
     if (keep) {
-      SY[k * ring + i] = r[2];
-      SY[i * ring + k] = r[3];
-      YZ[k * ring + i] = r[4];
-      YZ[i * ring + k] = r[5];
+      SY[i * ring + k] = r[2];
+      YZ[i * ring + k] = YZ[k * ring + i] = r[3];
     }
   }
-  if (keep) rho[k] = 1.0 / SY[k * ring + k];
+  if (keep) {
+    newest = k;
+    stored = std::min(stored + 1, set.memory);
+    SY[k * ring + k] = all[0];
+    YZ[k * ring + k] = all[3];
+    rho[k] = 1.0 / all[0];
+    a[k] = all[4];
+    b[k] = all[5];
+  }
 }
 
 // E at x + alpha d (into xt, gt, Et); returns the slope gt.d
@@ -800,7 +798,6 @@ void Lbfgs::run()
   const double omega_start = omega;
   const int m = set.memory;
   S.assign(m + 1, std::vector<double>(n));
-  Y.assign(m + 1, std::vector<double>(n));
   Z.assign(m + 1, std::vector<double>(n));
   SY.assign((size_t) (m + 1) * (m + 1), 0.0);
   YZ.assign((size_t) (m + 1) * (m + 1), 0.0);
@@ -871,7 +868,7 @@ void Lbfgs::run()
     const bool backtracked = attempt == 3;
     // the accepted step is the last evaluation: xt, gt, Et
     precondition(gt, pgt);
-    update_products();
+    update_products(fn);
     x.swap(xt);
     g.swap(gt);
     pg.swap(pgt);
@@ -882,7 +879,6 @@ void Lbfgs::run()
     ++update->ntimestep;
     // (the energy test waits for a step with the new P: the first after clearing is a short one)
     const bool rebuilt = pre && set.tilted && it % kRefreshEvery == 0 && refresh_preconditioner(B, shift);
-    norms(g, fn);
     if (every > 0 && it % every == 0) {
       utils::logmesg(lmp, "  bundle/minimize: iteration {} E {:.17g} fnorm {:.6g} evaluations {} time {:.6f}\n", it, E,
                      fn[0], neval, platform::walltime() - t0);

@@ -63,6 +63,9 @@ def test_time_to_minimum_methods_agree_on_the_minimum(tmp_path):
         assert ours["E"] == pytest.approx(e_scipy, rel=1e-6) and ours["stop_criterion"] == "energy tolerance"
     mz = r["minimizer"]
     assert mz["evaluations"] == by["lmpbundle bundle/lbfgs (1 rank)"]["evaluations"] and mz["ms_per_eval"] > 0
+    # best of three rounds, each repeating the same minimisation to the last bit
+    assert len(mz["ms_per_eval_runs"]) == 3 and mz["ms_per_eval"] == min(mz["ms_per_eval_runs"])
+    assert mz["reproducible"] and mz["ranks_2"]["reproducible"]
     assert mz["ratio_to_plugin"] == pytest.approx(mz["ms_per_eval"] / mz["plugin_ms_per_eval_at_minimum"])
     assert abs(mz["ranks_2"]["E_difference"]) <= 1e-6 * abs(e_scipy)
     for engine in ("plugin", "reference"):
