@@ -382,32 +382,37 @@ def _cli(*args, cwd):
 
 
 def test_cli_lammps_energy_and_minimize(tmp_path):
+    # a 5-fold bundle whose minimum is one point from this seed (test_bundle_minimize.py: on
+    # twisted 7-fold bundles E_coh's kinks hold minima 1e-7 to 1e-6 apart, and which one a path
+    # reaches depends on the last bits of its force sums, so that 1 and 2 ranks part there)
     assert (
         _cli(
             "build",
             "--defect",
-            "7",
+            "5",
             "--R",
-            "2",
+            "3",
             "--length-ratio",
-            "2",
+            "4",
             "--seed-n",
             "1",
+            "--seed-A",
+            "0.3",
             "-o",
             "b.data",
             cwd=tmp_path,
         ).returncode
         == 0
     )
-    ref = json.loads(_cli("energy", "b.data", "--gamma", "80", "--R", "2", "--json", cwd=tmp_path).stdout)
+    ref = json.loads(_cli("energy", "b.data", "--gamma", "300", "--R", "3", "--json", cwd=tmp_path).stdout)
     lmp = json.loads(
         _cli(
             "energy",
             "b.data",
             "--gamma",
-            "80",
+            "300",
             "--R",
-            "2",
+            "3",
             "--json",
             "--engine",
             "lammps",
@@ -419,7 +424,7 @@ def test_cli_lammps_energy_and_minimize(tmp_path):
     assert lmp["engine"] == "lammps"
     for k in ("E_bend", "E_coh", "E_total"):
         assert lmp[k] == pytest.approx(ref[k], rel=1e-10)
-    r = _cli("minimize", "b.data", "--gamma", "80", "--R", "2", "--json", "-o", "out/m.data", cwd=tmp_path)
+    r = _cli("minimize", "b.data", "--gamma", "300", "--R", "3", "--json", "-o", "out/m.data", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     for k in (
@@ -435,7 +440,7 @@ def test_cli_lammps_energy_and_minimize(tmp_path):
     ):
         assert k in out
     again = json.loads(
-        _cli("energy", "out/m.data", "--gamma", "80", "--R", "2", "--json", cwd=tmp_path).stdout
+        _cli("energy", "out/m.data", "--gamma", "300", "--R", "3", "--json", cwd=tmp_path).stdout
     )
     assert again["E_total"] == pytest.approx(out["E_total"], rel=1e-12)
     assert out["E_total"] < ref["E_total"] and out["converged"]
@@ -445,9 +450,9 @@ def test_cli_lammps_energy_and_minimize(tmp_path):
             "minimize",
             "b.data",
             "--gamma",
-            "80",
+            "300",
             "--R",
-            "2",
+            "3",
             "--np",
             "2",
             "--json",
@@ -462,9 +467,9 @@ def test_cli_lammps_energy_and_minimize(tmp_path):
         "minimize",
         "b.data",
         "--gamma",
-        "80",
+        "300",
         "--R",
-        "2",
+        "3",
         "--np",
         "2",
         "--min-style",
