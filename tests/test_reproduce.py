@@ -25,11 +25,12 @@ from lmpbundle.reproduce.quantities import (
     fivefold_analysis,
     offcentre_scan,
     resolved,
+    rigid_scan,
     sharpening_gamma,
     sharpening_step,
     starts_by_rd,
 )
-from lmpbundle.reproduce.report import reproduce
+from lmpbundle.reproduce.report import _mixed_text, reproduce
 from lmpbundle.reproduce.run import read_compact
 
 
@@ -94,6 +95,30 @@ def test_rigid_sevenfold_tilts_and_the_tilt_falls_with_length(reduced_core):
         assert abs(d["double_twist_upper"] + d["double_twist_lower"]) < 0.2 * abs(
             d["double_twist_upper"] - d["double_twist_lower"]
         )
+
+
+def test_rigid_scan_extrapolates_one_state_and_leaves_out_a_length_with_two():
+    # tilts linear in l0 (the end-slip error): Richardson from l0 = 0.1, 0.2 gives the l0 -> 0
+    # value exactly; at L/R = 24 the l0 = 0.2 minimum is the untilted state, another state than
+    # l0 = 0.1's, so that length has no extrapolated value and the report says so
+    def task(lr, l0, tilt):
+        return {
+            "attrs": {"R": 7.0, "length_ratio": lr, "l0": l0, "n_filaments": 218},
+            "mean_tilt": np.array([tilt]),
+            "mean_dtheta": np.array([tilt / 10]),
+        }
+
+    at0 = {2.0: 0.40, 4.0: 0.33, 8.0: 0.27, 16.0: 0.22, 24.0: 0.20}
+    tasks = {}
+    for lr, t0 in at0.items():
+        for l0 in (0.1, 0.2):
+            untilted = lr == 24.0 and l0 == 0.2
+            tasks[f"L{lr}-{l0}"] = task(lr, l0, 0.003 if untilted else t0 - 0.3 * l0)
+    x, ys, mixed = rigid_scan({"tasks": tasks})[7.0]
+    np.testing.assert_allclose(x, [2.0, 4.0, 8.0, 16.0])
+    np.testing.assert_allclose(ys["mean_tilt"], [at0[v] for v in x], rtol=1e-12)
+    assert set(mixed) == {24.0} and mixed[24.0] == pytest.approx({0.1: 0.17, 0.2: 0.003})
+    assert "L/R = 24 (9.7 deg at l0 = 0.1, 0.2 deg at l0 = 0.2)" in _mixed_text(mixed)
 
 
 def test_report_states_the_energy_tolerance_each_run_stopped_on(reduced_core):

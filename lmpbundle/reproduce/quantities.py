@@ -75,10 +75,13 @@ def fivefold_analysis(data: dict) -> dict:
 
 
 def rigid_scan(data: dict) -> dict:
-    """``{R: (L/R values, {observable: values})}`` of a rigid run: the last minimum of each task,
-    extrapolated to l0 -> 0 (:func:`lmpbundle.workflow.protocols.richardson`, from the two smallest l0)
-    where the run scanned l0, else at its one l0; in an unfinished scan of l0 an (R, L/R) with one
-    l0 done so far is left out (its value is not comparable). Angles in radians."""
+    """``{R: (L/R values, {observable: values}, mixed)}`` of a rigid run: the last minimum of each
+    task, extrapolated to l0 -> 0 (:func:`lmpbundle.workflow.protocols.richardson`, from the two
+    smallest l0) where the run scanned l0, else at its one l0. Left out: in an unfinished scan of
+    l0 an (R, L/R) with one l0 done so far (its value is not comparable), and, listed in ``mixed``
+    as ``{L/R: {l0: mean tilt}}``, an (R, L/R) whose lowest states are tilted at some l0 and
+    untilted (below RIGID_TILTED_DEG) at others: two states, no extrapolation. Angles in
+    radians."""
     from ..workflow.protocols import richardson
 
     groups: dict = {}
@@ -88,18 +91,23 @@ def rigid_scan(data: dict) -> dict:
     scanned = len({t["attrs"]["l0"] for t in data["tasks"].values()}) > 1
     out: dict = {}
     for (R, lr), ts in sorted(groups.items()):
+        xs, ys, mixed = out.setdefault(R, ([], {"mean_tilt": [], "mean_dtheta": []}, {}))
         if scanned and len(ts) < 2:
             continue
+        tilt = {t["attrs"]["l0"]: float(t["mean_tilt"][-1]) for t in ts}
+        if len({np.degrees(v) >= RIGID_TILTED_DEG for v in tilt.values()}) > 1:
+            mixed[lr] = dict(sorted(tilt.items()))
+            continue
         l0 = np.array([t["attrs"]["l0"] for t in ts])
-        vals = {}
-        for key in ("mean_tilt", "mean_dtheta"):
-            v = np.array([t[key][-1] for t in ts])
-            vals[key] = richardson(l0, v) if len(ts) >= 2 else float(v[0])
-        xs, ys = out.setdefault(R, ([], {"mean_tilt": [], "mean_dtheta": []}))
         xs.append(lr)
-        for key in vals:
-            ys[key].append(vals[key])
-    return {R: (np.array(x), {k: np.array(v) for k, v in y.items()}) for R, (x, y) in out.items()}
+        for key in ys:
+            v = np.array([t[key][-1] for t in ts])
+            ys[key].append(richardson(l0, v) if len(ts) >= 2 else float(v[0]))
+    return {
+        R: (np.array(x), {k: np.array(v) for k, v in y.items()}, mixed)
+        for R, (x, y, mixed) in out.items()
+        if x
+    }
 
 
 RIGID_FIT_MIN_LR = 1.0  # the power laws are predicted for long bundles: fitted from L/R = 1 up

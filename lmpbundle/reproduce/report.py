@@ -260,6 +260,23 @@ def _window_trend(x: np.ndarray, y: np.ndarray) -> str:
     return "; the exponent fitted from L/R " + ", ".join(fits) if fits else ""
 
 
+def _mixed_text(mixed: dict) -> str:
+    """The (R, L/R) left out of a rigid scan because its lowest states differ in kind between
+    l0 values (rigid_scan's ``mixed``), with the mean tilt at each l0."""
+    if not mixed:
+        return ""
+    return (
+        "; left out, tilted at one l0 and untilted at another (two states, not extrapolated to "
+        "l0 -> 0): "
+        + ", ".join(
+            f"L/R = {lr:g} ("
+            + ", ".join(f"{np.degrees(v):.1f} deg at l0 = {l0:g}" for l0, v in by_l0.items())
+            + ")"
+            for lr, by_l0 in sorted(mixed.items())
+        )
+    )
+
+
 def rigid_claims(data: dict) -> list[Claim]:
     tasks = list(data["tasks"].values())
     l0s = sorted({t["attrs"]["l0"] for t in tasks})
@@ -269,7 +286,7 @@ def rigid_claims(data: dict) -> list[Claim]:
         else f"l0 = {l0s[0]:g}, not extrapolated to l0 -> 0"
     )
     rows = []
-    for R, (x, ys) in rigid_scan(data).items():
+    for R, (x, ys, mixed) in rigid_scan(data).items():
         n_f = next(t["attrs"]["n_filaments"] for t in tasks if t["attrs"]["R"] == R)
         proto = (
             f"{data['attrs']['size']}: R = {R:g} ({n_f} filaments), L/R = {', '.join(f'{v:g}' for v in x)}, "
@@ -283,7 +300,7 @@ def rigid_claims(data: dict) -> list[Claim]:
             + ", ".join(f"{v:g}" for v in x[untilted])
             if untilted.any()
             else ""
-        )
+        ) + _mixed_text(mixed)
         for key, label in (("mean_tilt", "<theta>"), ("mean_dtheta", "<delta theta>")):
             try:
                 law = fit_power_law(x[fit], np.degrees(ys[key][fit]))
@@ -330,6 +347,8 @@ def rigid_claims(data: dict) -> list[Claim]:
             f"at L/R = {x[near_one]:g}: {np.degrees(y[near_one]):.1f} deg (the paper: near 20"
             + (f"; {at_l0})" if len(l0s) > 1 else ")")
         )
+        if mixed:
+            why.append(_mixed_text(mixed).removeprefix("; "))
         if not falls:
             why.append(
                 f"the tilt rises from L/R = {RIGID_FIT_MIN_LR:g} to {np.degrees(y[peak]):.2f} deg "
