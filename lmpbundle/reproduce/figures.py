@@ -26,6 +26,7 @@ from .quantities import (
     RIGID_FIT_MIN_LR,
     RIGID_MAPS_AT,
     RIGID_SECTIONS_AT,
+    RIGID_TILTED_DEG,
     fivefold_analysis,
     lowest_start,
     offcentre_scan,
@@ -315,8 +316,19 @@ def rigid_lengths(data: dict, out_dir: Path) -> list[Path]:
     ):
         for k, (R, (x, ys, _)) in enumerate(scan.items()):
             y = np.degrees(ys[key])
-            (pts,) = ax.plot(x, y, MARKERS[k], label=f"R = {R:g}")
-            fit = (x >= RIGID_FIT_MIN_LR) & (y > 0)
+            # the untilted state (another state, as in the report): open markers, not fitted
+            tilted = np.degrees(ys["mean_tilt"]) >= RIGID_TILTED_DEG
+            (pts,) = ax.plot(x[tilted], y[tilted], MARKERS[k], label=f"R = {R:g}")
+            if (~tilted & (y > 0)).any():
+                ax.plot(
+                    x[~tilted],
+                    y[~tilted],
+                    MARKERS[k],
+                    mfc="none",
+                    color=pts.get_color(),
+                    label=f"R = {R:g}, untilted (not fitted)",
+                )
+            fit = (x >= RIGID_FIT_MIN_LR) & tilted & (y > 0)
             xx = np.geomspace(x.min(), x.max(), 100)
             if fit.sum() >= 3:
                 law = fit_power_law(x[fit], y[fit])
@@ -329,8 +341,9 @@ def rigid_lengths(data: dict, out_dir: Path) -> list[Path]:
                     lw=0.8,
                     label=f"fit: exponent {law.exponent:.2f} $\\pm$ {law.exponent_err:.2g}",
                 )
-            if y[-1] > 0:
-                ax.plot(xx, y[-1] * (xx / x[-1]) ** RIGID_EXPONENTS[key], "k--", lw=1)
+            if fit.any():  # through the longest fitted bundle
+                last = np.flatnonzero(fit)[-1]
+                ax.plot(xx, y[last] * (xx / x[last]) ** RIGID_EXPONENTS[key], "k--", lw=1)
         ax.plot([], [], "k--", label=f"predicted exponent {RIGID_EXPONENTS[key]:.3g}")
         ax.set_xscale("log")
         ax.set_yscale("log")

@@ -347,6 +347,11 @@ def rigid_claims(data: dict) -> list[Claim]:
             f"at L/R = {x[near_one]:g}: {np.degrees(y[near_one]):.1f} deg (the paper: near 20"
             + (f"; {at_l0})" if len(l0s) > 1 else ")")
         )
+        if untilted.any():
+            why.append(
+                "untilted (another state, left out of the fits) at L/R = "
+                + ", ".join(f"{v:g}" for v in x[untilted])
+            )
         if mixed:
             why.append(_mixed_text(mixed).removeprefix("; "))
         if not falls:
