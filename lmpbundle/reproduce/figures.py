@@ -26,7 +26,6 @@ from .quantities import (
     RIGID_FIT_MIN_LR,
     RIGID_MAPS_AT,
     RIGID_SECTIONS_AT,
-    RIGID_TILTED_DEG,
     fivefold_analysis,
     lowest_start,
     offcentre_scan,
@@ -35,6 +34,7 @@ from .quantities import (
     sevenfold_branches,
     starts_by_rd,
     tilt_frame,
+    untilted,
 )
 
 
@@ -317,7 +317,7 @@ def rigid_lengths(data: dict, out_dir: Path) -> list[Path]:
         for k, (R, (x, ys, _)) in enumerate(scan.items()):
             y = np.degrees(ys[key])
             # the untilted state (another state, as in the report): open markers, not fitted
-            tilted = np.degrees(ys["mean_tilt"]) >= RIGID_TILTED_DEG
+            tilted = ~untilted(ys["mean_tilt"])
             (pts,) = ax.plot(x[tilted], y[tilted], MARKERS[k], label=f"R = {R:g}")
             if (~tilted & (y > 0)).any():
                 ax.plot(

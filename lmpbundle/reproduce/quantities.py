@@ -74,6 +74,15 @@ def fivefold_analysis(data: dict) -> dict:
     return out
 
 
+RIGID_TILTED_DEG = 1.0  # the power laws describe the tilted state: minima below this mean tilt are left out
+
+
+def untilted(mean_tilt):
+    """Whether a rigid minimum's mean tilt (radians; scalar or array) is the untilted state:
+    below RIGID_TILTED_DEG."""
+    return np.degrees(mean_tilt) < RIGID_TILTED_DEG
+
+
 def rigid_scan(data: dict) -> dict:
     """``{R: (L/R values, {observable: values}, mixed)}`` of a rigid run: the last minimum of each
     task, extrapolated to l0 -> 0 (:func:`lmpbundle.workflow.protocols.richardson`, from the two
@@ -95,7 +104,7 @@ def rigid_scan(data: dict) -> dict:
         if scanned and len(ts) < 2:
             continue
         tilt = {t["attrs"]["l0"]: float(t["mean_tilt"][-1]) for t in ts}
-        if len({np.degrees(v) >= RIGID_TILTED_DEG for v in tilt.values()}) > 1:
+        if len({bool(untilted(v)) for v in tilt.values()}) > 1:
             mixed[lr] = dict(sorted(tilt.items()))
             continue
         l0 = np.array([t["attrs"]["l0"] for t in ts])
@@ -111,7 +120,6 @@ def rigid_scan(data: dict) -> dict:
 
 
 RIGID_FIT_MIN_LR = 1.0  # the power laws are predicted for long bundles: fitted from L/R = 1 up
-RIGID_TILTED_DEG = 1.0  # the power laws describe the tilted state: minima below this mean tilt are left out
 RIGID_MAPS_AT = (7.0, 1.2)  # (R, L/R) of the paper's double-twist and splay maps
 RIGID_SECTIONS_AT = (5.0, (1.0, 2.0))  # (R, L/R values) of its counter-twist cross-sections
 

@@ -50,6 +50,7 @@ from .quantities import (
     rigid_scan,
     rigid_task,
     sevenfold_branches,
+    untilted,
 )
 from .run import FIGURES, SIZES, compact_run, read_compact, run_figure
 
@@ -293,12 +294,12 @@ def rigid_claims(data: dict) -> list[Claim]:
             f"{how}; counter-twist, uniform-tilt and random starts, kicked, no overlapping lines"
             f"{_tolerance_text(data)}{_done_text(data)}"
         )
-        untilted = np.degrees(ys["mean_tilt"]) < RIGID_TILTED_DEG
-        fit = (x >= RIGID_FIT_MIN_LR) & ~untilted
+        flat = untilted(ys["mean_tilt"])
+        flat_lr = ", ".join(f"{v:g}" for v in x[flat])
+        fit = (x >= RIGID_FIT_MIN_LR) & ~flat
         left_out = (
-            f"; left out, untilted (< {RIGID_TILTED_DEG:g} deg: another state): L/R = "
-            + ", ".join(f"{v:g}" for v in x[untilted])
-            if untilted.any()
+            f"; left out, untilted (< {RIGID_TILTED_DEG:g} deg: another state): L/R = {flat_lr}"
+            if flat.any()
             else ""
         ) + _mixed_text(mixed)
         for key, label in (("mean_tilt", "<theta>"), ("mean_dtheta", "<delta theta>")):
@@ -347,11 +348,8 @@ def rigid_claims(data: dict) -> list[Claim]:
             f"at L/R = {x[near_one]:g}: {np.degrees(y[near_one]):.1f} deg (the paper: near 20"
             + (f"; {at_l0})" if len(l0s) > 1 else ")")
         )
-        if untilted.any():
-            why.append(
-                "untilted (another state, left out of the fits) at L/R = "
-                + ", ".join(f"{v:g}" for v in x[untilted])
-            )
+        if flat.any():
+            why.append(f"untilted (another state, left out of the fits) at L/R = {flat_lr}")
         if mixed:
             why.append(_mixed_text(mixed).removeprefix("; "))
         if not falls:
