@@ -119,6 +119,16 @@ def test_rigid_scan_extrapolates_one_state_and_leaves_out_a_length_with_two():
     np.testing.assert_allclose(ys["mean_tilt"], [at0[v] for v in x], rtol=1e-12)
     assert set(mixed) == {24.0} and mixed[24.0] == pytest.approx({0.1: 0.17, 0.2: 0.003})
     assert "L/R = 24 (9.7 deg at l0 = 0.1, 0.2 deg at l0 = 0.2)" in _mixed_text(mixed)
+    # a third, finer l0: the two smallest decide. L/R = 24 is one state there (extrapolated from
+    # l0 = 0.05 and 0.1 exactly, the untilted l0 = 0.2 minimum aside); L/R = 16 is untilted at
+    # l0 = 0.05 and tilted at 0.1: two states; L/R = 8 without its l0 = 0.05 minimum yet: left out
+    for lr, t0 in at0.items():
+        if lr != 8.0:
+            tasks[f"L{lr}-0.05"] = task(lr, 0.05, 0.002 if lr == 16.0 else t0 - 0.3 * 0.05)
+    x, ys, mixed = rigid_scan({"tasks": tasks})[7.0]
+    np.testing.assert_allclose(x, [2.0, 4.0, 24.0])
+    np.testing.assert_allclose(ys["mean_tilt"], [at0[v] for v in x], rtol=1e-12)
+    assert set(mixed) == {16.0} and list(mixed[16.0]) == [0.05, 0.1, 0.2]
 
 
 def test_report_states_the_energy_tolerance_each_run_stopped_on(reduced_core):

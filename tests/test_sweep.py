@@ -535,3 +535,35 @@ def test_the_largest_task_starts_first(tmp_path):
     assert not summary.failed
     started = re.findall(r"task (\S+) running on", (tmp_path / "run" / "run.log").read_text())
     assert started == ["LR4-n0", "LR2-n0", "LR1-n0"]
+
+
+def test_a_configuration_with_more_tasks_extends_the_run(tmp_path):
+    """More seeds (or more values of a scanned list) resume a run and compute only the new tasks,
+    which then hold the numbers a run of the whole configuration from scratch gives; any other
+    change is still refused by name."""
+    one = _config(tmp_path, TINY.replace("seeds = [0, 1]", "seeds = [0]"), "one.toml")
+    both = _config(tmp_path, TINY, "both.toml")
+    out = tmp_path / "run"
+    assert execute(one, out, quiet=True).computed_steps == 3
+    before = _datasets(out / "results.h5")
+    extended = execute(both, out, quiet=True)
+    assert extended.computed_steps == 3 and not extended.failed
+    after = _datasets(out / "results.h5")
+    assert all(np.array_equal(before[k], after[k]) for k in before)  # the first task untouched
+    scratch = execute(both, tmp_path / "scratch", quiet=True)
+    assert scratch.computed_steps == 6
+    fresh = _datasets(tmp_path / "scratch" / "results.h5")
+    for k in ("tasks/n1/E_total", "tasks/n1/positions", "tasks/n1/evaluations"):
+        assert np.array_equal(after[k], fresh[k]), k
+    assert "seeds = [0, 1]" in (out / "config.toml").read_text()
+    resolved = json.loads((out / "config.resolved.json").read_text())
+    assert [t["name"] for t in resolved["tasks"]] == ["n0", "n1"]
+    assert read_results(out)["attrs"]["config_toml"] == TINY
+    assert "adds tasks to the run: n1" in (out / "run.log").read_text()
+    # fewer tasks, or more tasks with another setting, are another configuration
+    fewer = r"different configuration: protocol.seeds \(\[0, 1\] in the run, \[0\] here\)"
+    with pytest.raises(InputError, match=fewer):
+        execute(one, out, quiet=True)
+    more = TINY.replace("seeds = [0, 1]", "seeds = [0, 1, 2]").replace("etol = 1e-10", "etol = 1e-9")
+    with pytest.raises(InputError, match=r"different configuration: minimizer.etol"):
+        execute(_config(tmp_path, more, "more.toml"), out, quiet=True)

@@ -85,27 +85,28 @@ def untilted(mean_tilt):
 
 def rigid_scan(data: dict) -> dict:
     """``{R: (L/R values, {observable: values}, mixed)}`` of a rigid run: the last minimum of each
-    task, extrapolated to l0 -> 0 (:func:`lmpbundle.workflow.protocols.richardson`, from the two
-    smallest l0) where the run scanned l0, else at its one l0. Left out: in an unfinished scan of
-    l0 an (R, L/R) with one l0 done so far (its value is not comparable), and, listed in ``mixed``
-    as ``{L/R: {l0: mean tilt}}``, an (R, L/R) whose lowest states are tilted at some l0 and
-    untilted (below RIGID_TILTED_DEG) at others: two states, no extrapolation. Angles in
-    radians."""
+    task, extrapolated to l0 -> 0 from the two smallest l0
+    (:func:`lmpbundle.workflow.protocols.richardson`) where the run scanned l0, else at its one
+    l0. Left out: in an unfinished scan of l0 an (R, L/R) with fewer l0 done than the run scans
+    (its value is not comparable), and, listed in ``mixed`` as ``{L/R: {l0: mean tilt}}``, an
+    (R, L/R) whose lowest states at the two smallest l0 are tilted at one and untilted (below
+    RIGID_TILTED_DEG) at the other: two states, no extrapolation. Angles in radians."""
     from ..workflow.protocols import richardson
 
     groups: dict = {}
     for t in data["tasks"].values():
         a = t["attrs"]
         groups.setdefault((a["R"], a["length_ratio"]), []).append(t)
-    scanned = len({t["attrs"]["l0"] for t in data["tasks"].values()}) > 1
+    n_l0 = len({t["attrs"]["l0"] for t in data["tasks"].values()})
     out: dict = {}
     for (R, lr), ts in sorted(groups.items()):
         xs, ys, mixed = out.setdefault(R, ([], {"mean_tilt": [], "mean_dtheta": []}, {}))
-        if scanned and len(ts) < 2:
+        if len(ts) < n_l0:
             continue
+        ts = sorted(ts, key=lambda t: t["attrs"]["l0"])
         tilt = {t["attrs"]["l0"]: float(t["mean_tilt"][-1]) for t in ts}
-        if len({bool(untilted(v)) for v in tilt.values()}) > 1:
-            mixed[lr] = dict(sorted(tilt.items()))
+        if len({bool(untilted(tilt[t["attrs"]["l0"]])) for t in ts[:2]}) > 1:
+            mixed[lr] = tilt
             continue
         l0 = np.array([t["attrs"]["l0"] for t in ts])
         xs.append(lr)

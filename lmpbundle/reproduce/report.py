@@ -267,8 +267,8 @@ def _mixed_text(mixed: dict) -> str:
     if not mixed:
         return ""
     return (
-        "; left out, tilted at one l0 and untilted at another (two states, not extrapolated to "
-        "l0 -> 0): "
+        "; left out, tilted at one of the two smallest l0 and untilted at the other (two states, "
+        "not extrapolated to l0 -> 0): "
         + ", ".join(
             f"L/R = {lr:g} ("
             + ", ".join(f"{np.degrees(v):.1f} deg at l0 = {l0:g}" for l0, v in by_l0.items())
@@ -282,7 +282,8 @@ def rigid_claims(data: dict) -> list[Claim]:
     tasks = list(data["tasks"].values())
     l0s = sorted({t["attrs"]["l0"] for t in tasks})
     how = (
-        f"l0 = {', '.join(f'{v:g}' for v in l0s)} extrapolated to l0 -> 0 (Richardson)"
+        f"l0 = {', '.join(f'{v:g}' for v in l0s)} extrapolated to l0 -> 0 (Richardson"
+        + (f", from l0 = {l0s[0]:g} and {l0s[1]:g})" if len(l0s) > 2 else ")")
         if len(l0s) > 1
         else f"l0 = {l0s[0]:g}, not extrapolated to l0 -> 0"
     )

@@ -180,6 +180,13 @@ def is_readable(path: Path) -> bool:
         return False
 
 
+def set_attrs(path: Path, attrs: dict) -> None:
+    """Replace file attributes of ``path`` (a run extended by more tasks: its configuration)."""
+    with _writing(path) as f:
+        for k, v in attrs.items():
+            f.attrs[k] = v
+
+
 def add_task(path: Path, name: str, attrs: dict, pairs: np.ndarray, initial_xy: np.ndarray) -> None:
     """Create the group of a task (no-op if it exists)."""
     with _writing(path) as f:

@@ -126,10 +126,14 @@ def _work(state: TaskState, defects) -> float:
     return footprint(defects, t.R, t.length_ratio, t.l0).vertices * (state.n_total - state.n_stored)
 
 
-def _write_json(path: Path, obj: dict) -> None:
+def _write_text(path: Path, text: str) -> None:
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1) + "\n")
+    tmp.write_text(text)
     os.replace(tmp, path)
+
+
+def _write_json(path: Path, obj: dict) -> None:
+    _write_text(path, json.dumps(obj, indent=1) + "\n")
 
 
 def _read_json(path: Path) -> dict:
@@ -206,21 +210,55 @@ def _refuse_foreign(root: Path) -> None:
         )
 
 
+#: what a configuration may change in a run and still extend it: the scanned lists (the new
+#: tasks' parameters) and the task list itself
+_EXTENDABLE = {f"bundle.{k}" for k in ("R", "length_ratio", "l0", "r_d")} | {
+    "protocol.seeds",
+    "protocol.amplitude",
+    "tasks",
+}
+
+
+def _added_tasks(old: dict, new: dict) -> list[str] | None:
+    """Names of the tasks a configuration ``new`` adds to a run of ``old`` (resolved, comparable
+    forms) when it only adds tasks: the same settings, every task of ``old`` kept as it was
+    (name and parameters) and more scanned values; None when it changes anything else."""
+    if any(k not in _EXTENDABLE for k, _, _ in _differences(old, new)):
+        return None
+    before = {t["name"]: t for t in old["tasks"]}
+    after = {t["name"]: t for t in new["tasks"]}
+    if any(after.get(name) != t for name, t in before.items()):
+        return None
+    return [name for name in after if name not in before]
+
+
 def check_existing(root: Path, config: RunConfig) -> bool:
-    """True if ``root`` holds a run of this configuration; InputError if it holds another."""
+    """True if ``root`` holds a run of this configuration, or of one that this configuration
+    extends by more tasks (:func:`tasks_added`); InputError if it holds another."""
     _refuse_foreign(root)
     resolved = root / "config.resolved.json"
     if not resolved.exists():
         return False
     old, new = _comparable(json.loads(resolved.read_text())), _comparable(config.resolved())
-    if old != new:
+    if old != new and _added_tasks(old, new) is None:
         differ = [f"{k} ({a!r} in the run, {b!r} here)" for k, a, b in _differences(old, new) if k != "tasks"]
         shown = ", ".join(differ) or "tasks"
         raise InputError(
             f"run directory {root} holds a run of a different configuration: {shown}; "
-            "allowed: the same configuration (to resume), --force to start over, or another name"
+            "allowed: the same configuration (to resume), one that adds tasks to it (more values of "
+            "a scanned list, more seeds), --force to start over, or another name"
         )
     return True
+
+
+def tasks_added(root: Path, config: RunConfig) -> list[str]:
+    """The tasks ``config`` adds to the run in ``root`` (empty for the same configuration or no
+    run); call after :func:`check_existing`."""
+    resolved = root / "config.resolved.json"
+    if not resolved.exists():
+        return []
+    old = _comparable(json.loads(resolved.read_text()))
+    return _added_tasks(old, _comparable(config.resolved())) or []
 
 
 def _task_attrs(config: RunConfig, task: Task, bundle) -> dict:
@@ -241,12 +279,14 @@ def _task_attrs(config: RunConfig, task: Task, bundle) -> dict:
     }
 
 
-def _initialise(run: RunDirectory) -> list[TaskState]:
-    """Write config files and initial bundles (once); open or rebuild results.h5."""
+def _initialise(run: RunDirectory, extended: bool = False) -> list[TaskState]:
+    """Write config files and initial bundles (once, and again when the configuration adds tasks
+    to the run: ``extended``); open or rebuild results.h5."""
     cfg = run.config
     root = run.root
-    if not (root / "config.resolved.json").exists():
-        (root / "config.toml").write_text(cfg.source_text)
+    config_attrs = {"config_toml": cfg.source_text, "config_resolved": json.dumps(cfg.resolved())}
+    if extended or not (root / "config.resolved.json").exists():
+        _write_text(root / "config.toml", cfg.source_text)
         _write_json(root / "config.resolved.json", cfg.resolved())
     rebuild = not storage.is_readable(run.results)
     if rebuild:
@@ -256,12 +296,13 @@ def _initialise(run: RunDirectory) -> list[TaskState]:
             {
                 "run_name": cfg.name,
                 "protocol": cfg.protocol.kind,
-                "config_toml": cfg.source_text,
-                "config_resolved": json.dumps(cfg.resolved()),
+                **config_attrs,
                 "versions": json.dumps(versions()),
             },
         )
         storage.install(tmp, run.results)
+    elif extended:
+        storage.set_attrs(run.results, config_attrs)
     states = []
     for task in cfg.tasks():
         d = run.task_dir(task)
@@ -670,8 +711,7 @@ def execute(config: RunConfig, root: str | Path, force: bool = False, quiet: boo
         client, where = connect() if spec.kind == "scheduler" else (None, "")
         created = not root.exists()
         run = stack.enter_context(RunDirectory(root, config))
-        if not force:
-            check_existing(root, config)
+        added = [] if force or not check_existing(root, config) else tasks_added(root, config)
         console = _console(quiet)
         log = stack.enter_context(_run_log(root / "run.log", console, quiet))
         log.info(
@@ -702,7 +742,9 @@ def execute(config: RunConfig, root: str | Path, force: bool = False, quiet: boo
             raise
         if force:
             run.clear()
-        states = _initialise(run)
+        if added:
+            log.info("the configuration adds tasks to the run: %s", ", ".join(added))
+        states = _initialise(run, extended=bool(added))
         for s in states:
             _ingest(run, s, log)
             if s.n_stored == s.n_total:
