@@ -129,6 +129,12 @@ def test_rigid_scan_extrapolates_one_state_and_leaves_out_a_length_with_two():
     np.testing.assert_allclose(x, [2.0, 4.0, 24.0])
     np.testing.assert_allclose(ys["mean_tilt"], [at0[v] for v in x], rtol=1e-12)
     assert set(mixed) == {16.0} and list(mixed[16.0]) == [0.05, 0.1, 0.2]
+    # a radius whose every length has two states stays in the scan, with no values, for the
+    # report to list
+    for l0, tilt in ((0.05, 0.3), (0.1, 0.001), (0.2, 0.3)):
+        tasks[f"R5-{l0}"] = dict(task(2.0, l0, tilt), attrs={"R": 5.0, "length_ratio": 2.0, "l0": l0})
+    x5, _, mixed5 = rigid_scan({"tasks": tasks})[5.0]
+    assert len(x5) == 0 and list(mixed5) == [2.0]
 
 
 def test_report_states_the_energy_tolerance_each_run_stopped_on(reduced_core):

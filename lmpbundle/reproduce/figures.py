@@ -315,6 +315,8 @@ def rigid_lengths(data: dict, out_dir: Path) -> list[Path]:
         axes, (("mean_tilt", r"$\langle\theta\rangle$"), ("mean_dtheta", r"$\langle\delta\theta\rangle$"))
     ):
         for k, (R, (x, ys, _)) in enumerate(scan.items()):
+            if not len(x):  # every length two states (the report lists them)
+                continue
             y = np.degrees(ys[key])
             # the untilted state (another state, as in the report): open markers, not fitted
             tilted = ~untilted(ys["mean_tilt"])

@@ -116,7 +116,7 @@ def rigid_scan(data: dict) -> dict:
     return {
         R: (np.array(x), {k: np.array(v) for k, v in y.items()}, mixed)
         for R, (x, y, mixed) in out.items()
-        if x
+        if x or mixed
     }
 
 

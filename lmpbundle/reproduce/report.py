@@ -290,11 +290,26 @@ def rigid_claims(data: dict) -> list[Claim]:
     rows = []
     for R, (x, ys, mixed) in rigid_scan(data).items():
         n_f = next(t["attrs"]["n_filaments"] for t in tasks if t["attrs"]["R"] == R)
+        scanned = ", ".join(
+            f"{v:g}" for v in sorted({t["attrs"]["length_ratio"] for t in tasks if t["attrs"]["R"] == R})
+        )
         proto = (
-            f"{data['attrs']['size']}: R = {R:g} ({n_f} filaments), L/R = {', '.join(f'{v:g}' for v in x)}, "
+            f"{data['attrs']['size']}: R = {R:g} ({n_f} filaments), L/R = {scanned}, "
             f"{how}; counter-twist, uniform-tilt and random starts, kicked, no overlapping lines"
             f"{_tolerance_text(data)}{_done_text(data)}"
         )
+        tilt_claim = (
+            "the rigid 7-fold bundle tilts (mean tilt near 20 deg at L/R ~ 1) and the tilt falls with L/R"
+        )
+        claims = [
+            (key, f"{label} ~ (L/R)^({RIGID_EXPONENTS[key]:.3g}) for long bundles")
+            for key, label in (("mean_tilt", "<theta>"), ("mean_dtheta", "<delta theta>"))
+        ]
+        if not len(x):  # no length with one state at the two smallest l0
+            none = "no L/R extrapolated" + _mixed_text(mixed)
+            for paper in [c for _, c in claims] + [tilt_claim]:
+                rows.append(Claim("sevenfold-rigid", paper, none, proto, "differs", "two states at each L/R"))
+            continue
         flat = untilted(ys["mean_tilt"])
         flat_lr = ", ".join(f"{v:g}" for v in x[flat])
         fit = (x >= RIGID_FIT_MIN_LR) & ~flat
@@ -303,7 +318,7 @@ def rigid_claims(data: dict) -> list[Claim]:
             if flat.any()
             else ""
         ) + _mixed_text(mixed)
-        for key, label in (("mean_tilt", "<theta>"), ("mean_dtheta", "<delta theta>")):
+        for key, paper in claims:
             try:
                 law = fit_power_law(x[fit], np.degrees(ys[key][fit]))
                 ours = (
@@ -326,7 +341,7 @@ def rigid_claims(data: dict) -> list[Claim]:
             rows.append(
                 Claim(
                     "sevenfold-rigid",
-                    f"{label} ~ (L/R)^({RIGID_EXPONENTS[key]:.3g}) for long bundles",
+                    paper,
                     ours,
                     proto,
                     "agrees" if agree else "differs",
@@ -334,7 +349,8 @@ def rigid_claims(data: dict) -> list[Claim]:
                 )
             )
         y = ys["mean_tilt"]
-        tilts, falls = y[0] > np.radians(5), np.all(np.diff(y[x >= RIGID_FIT_MIN_LR]) <= 0)
+        # the tilted state's tilt falls (a drop into the untilted state is another state)
+        tilts, falls = y[0] > np.radians(5), np.all(np.diff(y[fit]) <= 0)
         peak = int(np.argmax(y))
         why = [] if tilts else [f"untilted at L/R = {x[0]:g}"]
         near_one = int(np.argmin(np.abs(np.log(x))))
@@ -361,8 +377,7 @@ def rigid_claims(data: dict) -> list[Claim]:
         rows.append(
             Claim(
                 "sevenfold-rigid",
-                "the rigid 7-fold bundle tilts (mean tilt near 20 deg at L/R ~ 1) and the "
-                "tilt falls with L/R",
+                tilt_claim,
                 ", ".join(f"L/R = {v:g}: {np.degrees(w):.2f} deg" for v, w in zip(x, y)),
                 proto,
                 "agrees" if tilts and falls else "differs",
