@@ -30,7 +30,7 @@ from lmpbundle.reproduce.quantities import (
     sharpening_step,
     starts_by_rd,
 )
-from lmpbundle.reproduce.report import _mixed_text, reproduce
+from lmpbundle.reproduce.report import _coarser_text, _mixed_text, reproduce
 from lmpbundle.reproduce.run import read_compact
 
 
@@ -114,26 +114,33 @@ def test_rigid_scan_extrapolates_one_state_and_leaves_out_a_length_with_two():
         for l0 in (0.1, 0.2):
             untilted = lr == 24.0 and l0 == 0.2
             tasks[f"L{lr}-{l0}"] = task(lr, l0, 0.003 if untilted else t0 - 0.3 * l0)
-    x, ys, mixed = rigid_scan({"tasks": tasks})[7.0]
+    x, ys, mixed, coarser = rigid_scan({"tasks": tasks})[7.0]
     np.testing.assert_allclose(x, [2.0, 4.0, 8.0, 16.0])
     np.testing.assert_allclose(ys["mean_tilt"], [at0[v] for v in x], rtol=1e-12)
     assert set(mixed) == {24.0} and mixed[24.0] == pytest.approx({0.1: 0.17, 0.2: 0.003})
     assert "L/R = 24 (9.7 deg at l0 = 0.1, 0.2 deg at l0 = 0.2)" in _mixed_text(mixed)
     # a third, finer l0: the two smallest decide. L/R = 24 is one state there (extrapolated from
     # l0 = 0.05 and 0.1 exactly, the untilted l0 = 0.2 minimum aside); L/R = 16 is untilted at
-    # l0 = 0.05 and tilted at 0.1: two states; L/R = 8 without its l0 = 0.05 minimum yet: left out
+    # l0 = 0.05 and tilted at 0.1: two states; L/R = 8 without its l0 = 0.05 minimum yet (an
+    # unfinished scan): from l0 = 0.1 and 0.2, listed as such; L/R = 4 with only l0 = 0.05 and
+    # 0.2 done: from those two
     for lr, t0 in at0.items():
         if lr != 8.0:
             tasks[f"L{lr}-0.05"] = task(lr, 0.05, 0.002 if lr == 16.0 else t0 - 0.3 * 0.05)
-    x, ys, mixed = rigid_scan({"tasks": tasks})[7.0]
-    np.testing.assert_allclose(x, [2.0, 4.0, 24.0])
+    del tasks["L4.0-0.1"]
+    x, ys, mixed, coarser = rigid_scan({"tasks": tasks})[7.0]
+    np.testing.assert_allclose(x, [2.0, 4.0, 8.0, 24.0])
     np.testing.assert_allclose(ys["mean_tilt"], [at0[v] for v in x], rtol=1e-12)
     assert set(mixed) == {16.0} and list(mixed[16.0]) == [0.05, 0.1, 0.2]
+    assert coarser == {4.0: (0.05, 0.2), 8.0: (0.1, 0.2)}
+    assert "L/R = 4 from l0 = 0.05 and 0.2, L/R = 8 from l0 = 0.1 and 0.2" in _coarser_text(coarser)
+    del tasks["L8.0-0.2"]  # one l0 done: not comparable, left out
+    assert 8.0 not in rigid_scan({"tasks": tasks})[7.0].length_ratio
     # a radius whose every length has two states stays in the scan, with no values, for the
     # report to list
     for l0, tilt in ((0.05, 0.3), (0.1, 0.001), (0.2, 0.3)):
         tasks[f"R5-{l0}"] = dict(task(2.0, l0, tilt), attrs={"R": 5.0, "length_ratio": 2.0, "l0": l0})
-    x5, _, mixed5 = rigid_scan({"tasks": tasks})[5.0]
+    x5, _, mixed5, _ = rigid_scan({"tasks": tasks})[5.0]
     assert len(x5) == 0 and list(mixed5) == [2.0]
 
 

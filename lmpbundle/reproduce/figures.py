@@ -314,7 +314,7 @@ def rigid_lengths(data: dict, out_dir: Path) -> list[Path]:
     for ax, (key, label) in zip(
         axes, (("mean_tilt", r"$\langle\theta\rangle$"), ("mean_dtheta", r"$\langle\delta\theta\rangle$"))
     ):
-        for k, (R, (x, ys, _)) in enumerate(scan.items()):
+        for k, (R, (x, ys, _, _)) in enumerate(scan.items()):
             if not len(x):  # every length two states (the report lists them)
                 continue
             y = np.degrees(ys[key])
@@ -350,7 +350,7 @@ def rigid_lengths(data: dict, out_dir: Path) -> list[Path]:
         ax.set_xscale("log")
         ax.set_yscale("log")
         plain_log(ax)
-        ticks_at(ax.xaxis, np.concatenate([x for x, _, _ in scan.values()]))
+        ticks_at(ax.xaxis, np.concatenate([s.length_ratio for s in scan.values()]))
         ax.set_xlabel(r"aspect ratio $L/R$")
         ax.set_ylabel(f"{label} (degrees)")
         ax.legend(fontsize=LEGEND_FONT)

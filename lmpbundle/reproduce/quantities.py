@@ -6,6 +6,8 @@ gamma*(n), the continuum gamma_c(k_n)) and the l0 -> 0 scan of a rigid run. The 
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from ..analysis.fits import tilt_fit_record
@@ -83,39 +85,51 @@ def untilted(mean_tilt):
     return np.degrees(mean_tilt) < RIGID_TILTED_DEG
 
 
-def rigid_scan(data: dict) -> dict:
-    """``{R: (L/R values, {observable: values}, mixed)}`` of a rigid run: the last minimum of each
-    task, extrapolated to l0 -> 0 from the two smallest l0
-    (:func:`lmpbundle.workflow.protocols.richardson`) where the run scanned l0, else at its one
-    l0. Left out: in an unfinished scan of l0 an (R, L/R) with fewer l0 done than the run scans
-    (its value is not comparable), and, listed in ``mixed`` as ``{L/R: {l0: mean tilt}}``, an
-    (R, L/R) whose lowest states at the two smallest l0 are tilted at one and untilted (below
-    RIGID_TILTED_DEG) at the other: two states, no extrapolation. Angles in radians."""
+class RigidScan(NamedTuple):
+    """One radius of a rigid run (:func:`rigid_scan`). Angles in radians."""
+
+    length_ratio: np.ndarray  # the L/R with a value, ascending
+    values: dict  # {"mean_tilt": array, "mean_dtheta": array} at those L/R, at l0 -> 0
+    mixed: dict  # {L/R: {l0: mean tilt}}: two states at the two smallest l0, no value
+    coarser: dict  # {L/R: (l0, l0)}: extrapolated from other than the run's two smallest l0
+
+
+def rigid_scan(data: dict) -> dict[float, RigidScan]:
+    """``{R: RigidScan}`` of a rigid run: the last minimum of each task, extrapolated to l0 -> 0
+    from the two smallest l0 done (:func:`lmpbundle.workflow.protocols.richardson`) where the
+    run scanned l0, else at its one l0. In an unfinished scan of l0 an (R, L/R) with one l0 done
+    so far is left out (its value is not comparable), and one whose finest l0 is not done yet is
+    extrapolated from the two it has (listed in ``coarser``). An (R, L/R) whose lowest states at
+    those two l0 are tilted at one and untilted (below RIGID_TILTED_DEG) at the other is two
+    states: no value, listed in ``mixed``."""
     from ..workflow.protocols import richardson
 
     groups: dict = {}
     for t in data["tasks"].values():
         a = t["attrs"]
         groups.setdefault((a["R"], a["length_ratio"]), []).append(t)
-    n_l0 = len({t["attrs"]["l0"] for t in data["tasks"].values()})
+    l0_run = sorted({t["attrs"]["l0"] for t in data["tasks"].values()})
     out: dict = {}
     for (R, lr), ts in sorted(groups.items()):
-        xs, ys, mixed = out.setdefault(R, ([], {"mean_tilt": [], "mean_dtheta": []}, {}))
-        if len(ts) < n_l0:
+        xs, ys, mixed, coarser = out.setdefault(R, ([], {"mean_tilt": [], "mean_dtheta": []}, {}, {}))
+        if len(ts) < min(2, len(l0_run)):
             continue
         ts = sorted(ts, key=lambda t: t["attrs"]["l0"])
         tilt = {t["attrs"]["l0"]: float(t["mean_tilt"][-1]) for t in ts}
-        if len({bool(untilted(tilt[t["attrs"]["l0"]])) for t in ts[:2]}) > 1:
+        two = [t["attrs"]["l0"] for t in ts[:2]]
+        if len({bool(untilted(tilt[v])) for v in two}) > 1:
             mixed[lr] = tilt
             continue
+        if len(ts) >= 2 and two != l0_run[:2]:
+            coarser[lr] = tuple(two)
         l0 = np.array([t["attrs"]["l0"] for t in ts])
         xs.append(lr)
         for key in ys:
             v = np.array([t[key][-1] for t in ts])
             ys[key].append(richardson(l0, v) if len(ts) >= 2 else float(v[0]))
     return {
-        R: (np.array(x), {k: np.array(v) for k, v in y.items()}, mixed)
-        for R, (x, y, mixed) in out.items()
+        R: RigidScan(np.array(x), {k: np.array(v) for k, v in y.items()}, mixed, coarser)
+        for R, (x, y, mixed, coarser) in out.items()
         if x or mixed
     }
 

@@ -278,6 +278,16 @@ def _mixed_text(mixed: dict) -> str:
     )
 
 
+def _coarser_text(coarser: dict) -> str:
+    """The (R, L/R) of an unfinished l0 scan extrapolated from other l0 than the run's two
+    smallest (rigid_scan's ``coarser``)."""
+    if not coarser:
+        return ""
+    return "; not done yet at every l0, extrapolated at " + ", ".join(
+        f"L/R = {lr:g} from l0 = {a:g} and {b:g}" for lr, (a, b) in sorted(coarser.items())
+    )
+
+
 def rigid_claims(data: dict) -> list[Claim]:
     tasks = list(data["tasks"].values())
     l0s = sorted({t["attrs"]["l0"] for t in tasks})
@@ -288,14 +298,15 @@ def rigid_claims(data: dict) -> list[Claim]:
         else f"l0 = {l0s[0]:g}, not extrapolated to l0 -> 0"
     )
     rows = []
-    for R, (x, ys, mixed) in rigid_scan(data).items():
+    for R, (x, ys, mixed, coarser) in rigid_scan(data).items():
         n_f = next(t["attrs"]["n_filaments"] for t in tasks if t["attrs"]["R"] == R)
         scanned = ", ".join(
             f"{v:g}" for v in sorted({t["attrs"]["length_ratio"] for t in tasks if t["attrs"]["R"] == R})
         )
         proto = (
             f"{data['attrs']['size']}: R = {R:g} ({n_f} filaments), L/R = {scanned}, "
-            f"{how}; counter-twist, uniform-tilt and random starts, kicked, no overlapping lines"
+            f"{how}{_coarser_text(coarser)}; counter-twist, uniform-tilt and random starts, kicked, "
+            "no overlapping lines"
             f"{_tolerance_text(data)}{_done_text(data)}"
         )
         tilt_claim = (
