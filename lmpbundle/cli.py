@@ -686,15 +686,23 @@ def filvk(diameter, radius, bending, cohesion, range_, as_json):
     is_flag=True,
     help="Run nothing: panels and report from the compact data already in OUT/reproduction/data.",
 )
+@click.option(
+    "--from-runs",
+    is_flag=True,
+    help="Run nothing: reduce what the run directories in --runs hold (an unfinished campaign too), "
+    "then panels and report.",
+)
 @click.option("--quiet", is_flag=True, help="No progress bars.")
-def reproduce(figures, size, out, runs_dir, from_results, quiet):
+def reproduce(figures, size, out, runs_dir, from_results, from_runs, quiet):
     """Recompute the paper's FIGURES (fivefold, sevenfold-rigid, sevenfold, offcentre, continuum,
     materials, or all): run the protocols, reduce them to compact data, draw the panels and write
     OUT/reproduction.md with one row per claim of the paper."""
     from .reproduce.report import reproduce as run_reproduction
 
     try:
-        report = run_reproduction(list(figures), size, out, runs_dir, from_results=from_results, quiet=quiet)
+        report = run_reproduction(
+            list(figures), size, out, runs_dir, from_results=from_results, quiet=quiet, from_runs=from_runs
+        )
     except InputError as exc:
         _fail(exc)
     verdicts = [r["verdict"] for r in report["rows"]]

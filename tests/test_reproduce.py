@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from lmpbundle.analysis.observables import layer_twist_splay
+from lmpbundle.errors import InputError
 from lmpbundle.geometry.crosssection import hexagonal_disk
 from lmpbundle.reproduce.quantities import (
     counter_twist_domains,
@@ -151,6 +152,19 @@ def test_report_states_the_energy_tolerance_each_run_stopped_on(reduced_core):
         etol = tomllib.loads(config.read_text())["minimizer"]["etol"]
         rows = [r for r in report["rows"] if r["figure"] == figure and r["protocol"].startswith("reduced")]
         assert rows and all(f"; etol {etol:g}" in r["protocol"] for r in rows)
+
+
+def test_from_runs_reduces_the_run_directories_and_runs_nothing(reduced_core, tmp_path):
+    root, report = reduced_core
+    again = reproduce(
+        ["fivefold", "sevenfold-rigid"], "reduced", tmp_path / "out", root / "runs", from_runs=True
+    )
+    ran = [r for r in report["rows"] if r["figure"] in ("fivefold", "sevenfold-rigid")]
+    assert ran and [r for r in again["rows"] if r["figure"] in ("fivefold", "sevenfold-rigid")] == ran
+    with pytest.raises(InputError, match=r"--from-runs: no run of offcentre \(reduced\)"):
+        reproduce(["offcentre"], "reduced", tmp_path / "out", root / "runs", from_runs=True)
+    with pytest.raises(InputError, match="exclude each other"):
+        reproduce(["fivefold"], "reduced", tmp_path / "out", root / "runs", from_results=True, from_runs=True)
 
 
 @pytest.mark.parametrize("angle", [0.0, 0.7, -2.0])

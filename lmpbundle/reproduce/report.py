@@ -699,18 +699,39 @@ def _data_files(data_dir: Path, figure: str) -> list[Path]:
 
 
 def reproduce(
-    figures: list[str], size: str, out: Path, runs_dir: Path, from_results: bool = False, quiet: bool = False
+    figures: list[str],
+    size: str,
+    out: Path,
+    runs_dir: Path,
+    from_results: bool = False,
+    quiet: bool = False,
+    from_runs: bool = False,
 ) -> dict:
-    """Run (unless ``from_results``), reduce, draw and report ``figures``; returns the report's
-    rows and the figure files (module docstring for the layout)."""
+    """Run (unless ``from_results`` or ``from_runs``), reduce, draw and report ``figures``;
+    returns the report's rows and the figure files (module docstring for the layout).
+    ``from_runs``: reduce what the figures' run directories hold, finished or not (an unfinished
+    campaign's report says how many minima it has), and run nothing."""
     figures = list(FIGURES) if "all" in figures else list(dict.fromkeys(figures))
     for f in figures:
         require(f in FIGURES, "FIGURE", f, ", ".join(FIGURES + ("all",)))
     require(size in SIZES, "--size", size, " or ".join(SIZES))
+    if from_results and from_runs:
+        raise InputError("--from-results and --from-runs exclude each other; allowed: one of them")
     out = Path(out)
     data_dir = out / "reproduction" / "data"
     fig_dir = out / "reproduction" / "figures"
-    if not from_results:
+    if from_runs:
+        for f in figures:
+            run_dir = Path(runs_dir) / f"{f}-{size}"
+            if f in CLAIMS and not (run_dir / "results.h5").is_file():
+                raise InputError(
+                    f"--from-runs: no run of {f} ({size}) in {run_dir}; allowed: a figure whose "
+                    f"protocol has run there (`lmpbundle reproduce {f} --size {size} --runs {runs_dir}`)"
+                )
+        for f in figures:
+            if f in CLAIMS:
+                compact_run(f, size, Path(runs_dir) / f"{f}-{size}", data_dir / f"{f}-{size}.h5")
+    elif not from_results:
         for f in figures:
             if f in CLAIMS:
                 run_dir = run_figure(f, size, runs_dir, quiet=quiet)
