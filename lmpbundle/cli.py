@@ -698,6 +698,7 @@ def reproduce(figures, size, out, runs_dir, from_results, from_runs, quiet):
     materials, or all): run the protocols, reduce them to compact data, draw the panels and write
     OUT/reproduction.md with one row per claim of the paper."""
     from .reproduce.report import reproduce as run_reproduction
+    from .workflow.sweep import Interrupted
 
     try:
         report = run_reproduction(
@@ -705,6 +706,11 @@ def reproduce(figures, size, out, runs_dir, from_results, from_runs, quiet):
         )
     except InputError as exc:
         _fail(exc)
+    except Interrupted as exc:
+        click.echo(
+            f"{exc}: the same command resumes the campaign; --from-runs reports what it has so far", err=True
+        )
+        sys.exit(128 + exc.signum)
     verdicts = [r["verdict"] for r in report["rows"]]
     click.echo(
         f"{out / 'reproduction.md'}: {len(verdicts)} claims, {verdicts.count('agrees')} agree, "

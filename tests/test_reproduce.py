@@ -339,3 +339,39 @@ def test_unknown_figure_is_refused_before_anything(tmp_path):
     assert proc.returncode == 2
     assert "FIGURE = 'sixfold' is invalid: allowed fivefold, sevenfold-rigid" in proc.stderr
     assert not (tmp_path / "o").exists() and not (tmp_path / "r").exists()
+
+
+def test_an_interrupted_campaign_stops_cleanly_and_from_runs_reports_what_it_has(tmp_path):
+    import signal
+    import time
+
+    runs, out = tmp_path / "runs", tmp_path / "out"
+    cmd = [
+        sys.executable,
+        "-m",
+        "lmpbundle",
+        "reproduce",
+        "sevenfold-rigid",
+        "--runs",
+        str(runs),
+        "--out",
+        str(out),
+    ]
+    proc = subprocess.Popen(cmd + ["--quiet"], stderr=subprocess.PIPE, text=True)
+    tasks = runs / "sevenfold-rigid-reduced" / "tasks"
+    t0 = time.time()
+    while not list(tasks.glob("*/step_0000.done")):
+        assert proc.poll() is None and time.time() - t0 < 300, "no minimum before the campaign ended"
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    # stopped, or (its last minima done within the moment) finished: never a traceback
+    assert proc.returncode in (0, 130) and "Traceback" not in err
+    assert proc.returncode == 0 or "the same command resumes" in err
+    done = len(list(tasks.glob("*/step_0000.done")))
+    report = subprocess.run(cmd + ["--from-runs"], capture_output=True, text=True, timeout=300)
+    assert report.returncode == 0, report.stderr
+    rows = json.loads((out / "reproduction" / "comparison.json").read_text())["rows"]
+    rigid = [r for r in rows if r["figure"] == "sevenfold-rigid"]
+    so_far = f"; {done} of 4 minima computed so far"
+    assert rigid and all((so_far in r["protocol"]) == (done < 4) for r in rigid[:-1])
