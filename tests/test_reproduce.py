@@ -33,6 +33,7 @@ from lmpbundle.reproduce.quantities import (
 )
 from lmpbundle.reproduce.report import _coarser_text, _mixed_text, reproduce
 from lmpbundle.reproduce.run import read_compact
+from lmpbundle.workflow.storage import read_results
 
 
 # the reduced 5-fold and rigid campaigns (33 minima, a rigid scan: about a minute) run in the
@@ -368,7 +369,11 @@ def test_an_interrupted_campaign_stops_cleanly_and_from_runs_reports_what_it_has
     # stopped, or (its last minima done within the moment) finished: never a traceback
     assert proc.returncode in (0, 130) and "Traceback" not in err
     assert proc.returncode == 0 or "the same command resumes" in err
-    done = len(list(tasks.glob("*/step_0000.done")))
+    # the minima the run stored (a step that completed on disk as the driver stopped is ingested
+    # by the resumed run)
+    res = read_results(runs / "sevenfold-rigid-reduced")
+    done = sum(len(t["gamma"]) for t in res["tasks"].values())
+    assert done >= 1
     report = subprocess.run(cmd + ["--from-runs"], capture_output=True, text=True, timeout=300)
     assert report.returncode == 0, report.stderr
     rows = json.loads((out / "reproduction" / "comparison.json").read_text())["rows"]

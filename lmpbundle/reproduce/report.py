@@ -381,9 +381,18 @@ def rigid_claims(data: dict) -> list[Claim]:
         if mixed:
             why.append(_mixed_text(mixed).removeprefix("; "))
         if not falls:
+            beyond = fit & (x >= x[peak])
+            xb, yb = x[beyond], y[beyond]
+            rise = np.flatnonzero(np.diff(yb) > 0)
+            after = (
+                "falls beyond"
+                if not len(rise)
+                else f"falls beyond to {np.degrees(yb[rise[0]]):.2f} deg at L/R = {xb[rise[0]]:g}, then "
+                f"{np.degrees(yb[rise[0] + 1]):.2f} deg at L/R = {xb[rise[0] + 1]:g}"
+            )
             why.append(
                 f"the tilt rises from L/R = {RIGID_FIT_MIN_LR:g} to {np.degrees(y[peak]):.2f} deg "
-                f"at L/R = {x[peak]:g}, and falls beyond"
+                f"at L/R = {x[peak]:g}, and {after}"
             )
         rows.append(
             Claim(
