@@ -52,7 +52,7 @@ from .quantities import (
     sevenfold_branches,
     untilted,
 )
-from .run import FIGURES, SIZES, compact_run, read_compact, run_figure
+from .run import FIGURES, SIZES, compact_run, read_compact, run_directory, run_figure
 
 
 @dataclass(frozen=True)
@@ -730,16 +730,16 @@ def reproduce(
     data_dir = out / "reproduction" / "data"
     fig_dir = out / "reproduction" / "figures"
     if from_runs:
-        for f in figures:
-            run_dir = Path(runs_dir) / f"{f}-{size}"
-            if f in CLAIMS and not (run_dir / "results.h5").is_file():
+        simulated = [f for f in figures if f in CLAIMS]
+        for f in simulated:
+            if not (run_directory(f, size, runs_dir) / "results.h5").is_file():
                 raise InputError(
-                    f"--from-runs: no run of {f} ({size}) in {run_dir}; allowed: a figure whose "
-                    f"protocol has run there (`lmpbundle reproduce {f} --size {size} --runs {runs_dir}`)"
+                    f"--from-runs: no run of {f} ({size}) in {run_directory(f, size, runs_dir)}; allowed: "
+                    f"a figure whose protocol has run there (`lmpbundle reproduce {f} --size {size} "
+                    f"--runs {runs_dir}`)"
                 )
-        for f in figures:
-            if f in CLAIMS:
-                compact_run(f, size, Path(runs_dir) / f"{f}-{size}", data_dir / f"{f}-{size}.h5")
+        for f in simulated:
+            compact_run(f, size, run_directory(f, size, runs_dir), data_dir / f"{f}-{size}.h5")
     elif not from_results:
         for f in figures:
             if f in CLAIMS:

@@ -63,12 +63,17 @@ def figure_config(figure: str, size: str) -> RunConfig:
     return parse_config(tomllib.loads(text), source_text=text)
 
 
+def run_directory(figure: str, size: str, runs_dir: Path) -> Path:
+    """The run directory of ``figure``'s protocol at ``size`` under ``runs_dir``."""
+    return Path(runs_dir) / f"{figure}-{size}"
+
+
 def run_figure(figure: str, size: str, runs_dir: Path, quiet: bool = False) -> Path:
     """Run (or resume) the protocol of ``figure`` at ``size``; returns its run directory."""
     from ..workflow.sweep import execute
 
     cfg = figure_config(figure, size)
-    root = Path(runs_dir) / f"{figure}-{size}"
+    root = run_directory(figure, size, runs_dir)
     summary = execute(cfg, root, quiet=quiet)
     if summary.failed:
         raise InputError(f"{figure} ({size}): task(s) {', '.join(summary.failed)} failed; see {root}")

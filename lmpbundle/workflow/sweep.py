@@ -232,15 +232,16 @@ def _added_tasks(old: dict, new: dict) -> list[str] | None:
     return [name for name in after if name not in before]
 
 
-def check_existing(root: Path, config: RunConfig) -> bool:
-    """True if ``root`` holds a run of this configuration, or of one that this configuration
-    extends by more tasks (:func:`tasks_added`); InputError if it holds another."""
+def _existing(root: Path, config: RunConfig) -> list[str] | None:
+    """None if ``root`` holds no run; else the tasks ``config`` adds to the run it holds (empty
+    for the same configuration); InputError if it holds another configuration's run."""
     _refuse_foreign(root)
     resolved = root / "config.resolved.json"
     if not resolved.exists():
-        return False
+        return None
     old, new = _comparable(json.loads(resolved.read_text())), _comparable(config.resolved())
-    if old != new and _added_tasks(old, new) is None:
+    added = [] if old == new else _added_tasks(old, new)
+    if added is None:
         differ = [f"{k} ({a!r} in the run, {b!r} here)" for k, a, b in _differences(old, new) if k != "tasks"]
         shown = ", ".join(differ) or "tasks"
         raise InputError(
@@ -248,17 +249,13 @@ def check_existing(root: Path, config: RunConfig) -> bool:
             "allowed: the same configuration (to resume), one that adds tasks to it (more values of "
             "a scanned list, more seeds), --force to start over, or another name"
         )
-    return True
+    return added
 
 
-def tasks_added(root: Path, config: RunConfig) -> list[str]:
-    """The tasks ``config`` adds to the run in ``root`` (empty for the same configuration or no
-    run); call after :func:`check_existing`."""
-    resolved = root / "config.resolved.json"
-    if not resolved.exists():
-        return []
-    old = _comparable(json.loads(resolved.read_text()))
-    return _added_tasks(old, _comparable(config.resolved())) or []
+def check_existing(root: Path, config: RunConfig) -> bool:
+    """True if ``root`` holds a run of this configuration, or of one that this configuration
+    extends by more tasks; InputError if it holds another."""
+    return _existing(root, config) is not None
 
 
 def _task_attrs(config: RunConfig, task: Task, bundle) -> dict:
@@ -711,7 +708,7 @@ def execute(config: RunConfig, root: str | Path, force: bool = False, quiet: boo
         client, where = connect() if spec.kind == "scheduler" else (None, "")
         created = not root.exists()
         run = stack.enter_context(RunDirectory(root, config))
-        added = [] if force or not check_existing(root, config) else tasks_added(root, config)
+        added = [] if force else (_existing(root, config) or [])
         console = _console(quiet)
         log = stack.enter_context(_run_log(root / "run.log", console, quiet))
         log.info(
