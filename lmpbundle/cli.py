@@ -431,7 +431,13 @@ def analyze(path, topology, as_json, quiet):
     if as_json:
         click.echo(json.dumps(out))
     else:
-        for k in ("mean_tilt_deg", "mean_dtheta_deg", "reversals", "centreline_curvature"):
+        for k in (
+            "mean_tilt_deg",
+            "mean_dtheta_deg",
+            "centreline_tilt_deg",
+            "reversals",
+            "centreline_curvature",
+        ):
             click.echo(f"{k} = {out[k]}")
 
 

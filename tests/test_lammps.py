@@ -111,6 +111,29 @@ def test_a_kink_widens_the_windows_and_searches_only_near_it_and_stays_exact(tmp
     assert tested < 4.5, tested
 
 
+def test_a_uniform_lean_costs_only_at_the_ends(tmp_path):
+    # straight filaments all tilted by theta along e, the cross-section stretched by 1 / cos
+    # theta along e: every closest contact away from the ends is the untilted one (the distance
+    # between parallel lines), so the lean changes E_coh by an end term that does not depend on
+    # the length (docs/model.md, "The lean of a rigid bundle")
+    from lmpbundle.geometry.bundle import extrude
+    from lmpbundle.geometry.crosssection import disclination
+
+    cs = disclination(3.0, "7")
+    theta, e = np.radians(20.0), np.array([np.cos(0.3), np.sin(0.3)])
+    m = Model.from_gamma(100, 3, l0=0.2)
+    cost = {}
+    for lr in (2.0, 4.0):
+        b = extrude(cs, 3.0, lr, 0.2)
+        a = cs.positions + (1 / np.cos(theta) - 1) * (cs.positions @ e)[:, None] * e
+        lean = b.with_xy(a[:, None, :] + np.tan(theta) * b.z[None, :, None] * e)
+        flat, tilted = (lammps_energy(x, m, tmp_path / f"{lr}-{k}") for k, x in enumerate((b, lean)))
+        assert tilted["E_bend"] == pytest.approx(0.0, abs=1e-9)
+        cost[lr] = tilted["E_coh"] - flat["E_coh"]
+    assert abs(cost[2.0]) > 1e-3  # the ends feel the lean
+    assert cost[4.0] == pytest.approx(cost[2.0], rel=1e-9)
+
+
 def test_one_and_two_ranks_agree(tmp_path):
     b = wrinkled_bundle("7", R=3, length_ratio=10, seed_n=3, A=0.3, wrinkle=0.1)
     m = Model.from_gamma(100, 3, l0=b.l0)

@@ -108,6 +108,7 @@ def test_rigid_scan_extrapolates_one_state_and_leaves_out_a_length_with_two():
             "attrs": {"R": 7.0, "length_ratio": lr, "l0": l0, "n_filaments": 218},
             "mean_tilt": np.array([tilt]),
             "mean_dtheta": np.array([tilt / 10]),
+            "centreline_last": np.stack([np.tan(0.9 * tilt) * l0 * np.arange(11), np.zeros(11)], 1),
         }
 
     at0 = {2.0: 0.40, 4.0: 0.33, 8.0: 0.27, 16.0: 0.22, 24.0: 0.20}
@@ -119,6 +120,7 @@ def test_rigid_scan_extrapolates_one_state_and_leaves_out_a_length_with_two():
     x, ys, mixed, coarser = rigid_scan({"tasks": tasks})[7.0]
     np.testing.assert_allclose(x, [2.0, 4.0, 8.0, 16.0])
     np.testing.assert_allclose(ys["mean_tilt"], [at0[v] for v in x], rtol=1e-12)
+    np.testing.assert_allclose(ys["centreline_tilt"], [0.9 * at0[v] for v in x], rtol=1e-12)  # the lean
     assert set(mixed) == {24.0} and mixed[24.0] == pytest.approx({0.1: 0.17, 0.2: 0.003})
     assert "L/R = 24 (9.7 deg at l0 = 0.1, 0.2 deg at l0 = 0.2)" in _mixed_text(mixed)
     # a third, finer l0: the two smallest decide. L/R = 24 is one state there (extrapolated from

@@ -32,6 +32,13 @@ def centreline(xy: np.ndarray) -> np.ndarray:
     return xy.mean(axis=0)
 
 
+def centreline_tilt(centre: np.ndarray, l0: float) -> float:
+    """The bundle's lean: mean angle between the centreline's segments and z (radians), for a
+    centreline ``centre`` (N_v, 2) (:func:`centreline`). A straight bundle whose filaments all
+    share one tilt leans by that tilt, with <delta theta> = 0."""
+    return mean_tilt(np.asarray(centre, float)[None], l0)
+
+
 def mean_dtheta(xy: np.ndarray, l0: float) -> float:
     """<delta theta>: mean angle between each segment and the centreline's segment there."""
     T = tangents(xy, l0)
@@ -208,6 +215,7 @@ def observables(xy: np.ndarray, l0: float, layers=None) -> dict:
     return {
         "mean_tilt": mean_tilt(xy, l0),
         "mean_dtheta": mean_dtheta(xy, l0),
+        "centreline_tilt": centreline_tilt(centreline(xy), l0),
         "reversals": twist_reversals(xy, l0),
         "twist_rate": twist_rate(xy, l0),
         "radius": r,
@@ -233,6 +241,7 @@ def summary(xy: np.ndarray, l0: float) -> dict:
     return {
         "mean_tilt_deg": float(np.degrees(mean_tilt(xy, l0))),
         "mean_dtheta_deg": float(np.degrees(mean_dtheta(xy, l0))),
+        "centreline_tilt_deg": float(np.degrees(centreline_tilt(centreline(xy), l0))),
         "reversals": twist_reversals(xy, l0),
         "centreline_curvature": float(kappa.mean()),
         "centreline_curvature_max": float(kappa.max()),

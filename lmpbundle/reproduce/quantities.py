@@ -11,6 +11,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..analysis.fits import tilt_fit_record
+from ..analysis.observables import centreline_tilt
 from ..theory.continuum import gamma_c as continuum_gamma_c
 
 PAPER_N0_TILT = {"theta0_deg": 22.1, "zeta": 32.0 / 3.0, "gamma_c": 0.0}  # eq. GammaEstFit, n = 0
@@ -89,9 +90,21 @@ class RigidScan(NamedTuple):
     """One radius of a rigid run (:func:`rigid_scan`). Angles in radians."""
 
     length_ratio: np.ndarray  # the L/R with a value, ascending
-    values: dict  # {"mean_tilt": array, "mean_dtheta": array} at those L/R, at l0 -> 0
+    values: dict  # {"mean_tilt", "mean_dtheta", "centreline_tilt": array} at those L/R, at l0 -> 0
     mixed: dict  # {L/R: {l0: mean tilt}}: two states at the two smallest l0, no value
     coarser: dict  # {L/R: (l0, l0)}: extrapolated from other than the run's two smallest l0
+
+
+RIGID_VALUES = ("mean_tilt", "mean_dtheta", "centreline_tilt")
+
+
+def rigid_value(task: dict, key: str) -> float:
+    """One of RIGID_VALUES of a rigid task's last minimum (radians); the lean
+    (``centreline_tilt``, :func:`lmpbundle.analysis.observables.centreline_tilt`) from its
+    centreline."""
+    if key == "centreline_tilt":
+        return centreline_tilt(task["centreline_last"], task["attrs"]["l0"])
+    return float(task[key][-1])
 
 
 def rigid_scan(data: dict) -> dict[float, RigidScan]:
@@ -111,7 +124,7 @@ def rigid_scan(data: dict) -> dict[float, RigidScan]:
     l0_run = sorted({t["attrs"]["l0"] for t in data["tasks"].values()})
     out: dict = {}
     for (R, lr), ts in sorted(groups.items()):
-        xs, ys, mixed, coarser = out.setdefault(R, ([], {"mean_tilt": [], "mean_dtheta": []}, {}, {}))
+        xs, ys, mixed, coarser = out.setdefault(R, ([], {k: [] for k in RIGID_VALUES}, {}, {}))
         if len(ts) < min(2, len(l0_run)):
             continue
         ts = sorted(ts, key=lambda t: t["attrs"]["l0"])
@@ -125,7 +138,7 @@ def rigid_scan(data: dict) -> dict[float, RigidScan]:
         l0 = np.array([t["attrs"]["l0"] for t in ts])
         xs.append(lr)
         for key in ys:
-            v = np.array([t[key][-1] for t in ts])
+            v = np.array([rigid_value(t, key) for t in ts])
             ys[key].append(richardson(l0, v) if len(ts) >= 2 else float(v[0]))
     return {
         R: RigidScan(np.array(x), {k: np.array(v) for k, v in y.items()}, mixed, coarser)

@@ -394,6 +394,15 @@ def rigid_claims(data: dict) -> list[Claim]:
                 f"the tilt rises from L/R = {RIGID_FIT_MIN_LR:g} to {np.degrees(y[peak]):.2f} deg "
                 f"at L/R = {x[peak]:g}, and {after}"
             )
+        if fit.any():
+            longest = np.flatnonzero(fit)[-1]
+            why.append(
+                f"at L/R = {x[longest]:g} the bundle's lean (its centreline's tilt) is "
+                f"{np.degrees(ys['centreline_tilt'][longest]):.2f} of the {np.degrees(y[longest]):.2f} deg, "
+                f"<delta theta> {np.degrees(ys['mean_dtheta'][longest]):.2f} deg: a uniform lean is free in "
+                "the bulk, and the ends and the counter-twist set it (docs/model.md, 'The lean of a "
+                "rigid bundle')"
+            )
         rows.append(
             Claim(
                 "sevenfold-rigid",

@@ -69,6 +69,7 @@ UNITS = {
     # /analysis/<task> (lmpbundle.analysis.run)
     "step": "1",
     "mean_dtheta": "rad",
+    "centreline_tilt": "rad",
     "reversals": "1",
     "twist_rate": "rad / Delta0",
     "radius": "Delta0",
