@@ -700,8 +700,8 @@ def filvk(diameter, radius, bending, cohesion, range_, as_json):
 )
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 def reproduce(figures, size, out, runs_dir, from_results, from_runs, quiet):
-    """Recompute the paper's FIGURES (fivefold, sevenfold-rigid, sevenfold, offcentre, continuum,
-    materials, or all): run the protocols, reduce them to compact data, draw the panels and write
+    """Recompute the paper's FIGURES (fivefold, fivefold-l0, sevenfold-rigid, sevenfold, offcentre,
+    continuum, materials, or all): run the protocols, reduce them to compact data, draw the panels and write
     OUT/reproduction.md with one row per claim of the paper."""
     from .reproduce.report import reproduce as run_reproduction
     from .workflow.sweep import Interrupted

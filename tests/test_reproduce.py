@@ -24,6 +24,7 @@ from lmpbundle.geometry.crosssection import hexagonal_disk
 from lmpbundle.reproduce.quantities import (
     counter_twist_domains,
     fivefold_analysis,
+    l0_scan,
     offcentre_scan,
     resolved,
     rigid_scan,
@@ -97,6 +98,28 @@ def test_rigid_sevenfold_tilts_and_the_tilt_falls_with_length(reduced_core):
         assert abs(d["double_twist_upper"] + d["double_twist_lower"]) < 0.2 * abs(
             d["double_twist_upper"] - d["double_twist_lower"]
         )
+
+
+def test_l0_check_extrapolates_the_n0_tilt_of_each_gamma(reduced_root):
+    # the reduced fivefold-l0 protocol (n = 0 at l0 = 0.2 and 0.1, 6 gamma values): at every l0 the
+    # n = 0 branch is the uniform twist and its energy never falls as B grows; the l0 -> 0 tilt
+    # is 2 <theta>(0.1) - <theta>(0.2), read back from the run's own results.h5
+    root, report = _reproduce(reduced_root, ["fivefold-l0"])
+    res = read_results(root / "runs" / "fivefold-l0-reduced")
+    by_l0 = {t["attrs"]["l0"]: t for t in res["tasks"].values()}
+    assert sorted(by_l0) == [0.1, 0.2]
+    for t in by_l0.values():
+        assert len(t["gamma"]) == 6 and t["converged"].all()
+        assert np.all(np.diff(t["B"]) > 0) and np.all(np.diff(t["E_total"]) > 0)
+    scan = l0_scan(_data(root, "fivefold-l0"))
+    np.testing.assert_allclose(
+        scan.extrapolated, 2 * by_l0[0.1]["mean_tilt"] - by_l0[0.2]["mean_tilt"], rtol=1e-12
+    )
+    np.testing.assert_array_equal(_data(root, "fivefold-l0")["tasks"]["l00.1-n0"]["reversals"], 0)
+    row = next(r for r in report["rows"] if r["figure"] == "fivefold-l0" and "resolves" in r["paper"])
+    worst = np.max(np.abs(by_l0[0.2]["mean_tilt"] / scan.extrapolated - 1))
+    assert f"= {worst:.2%} at gamma" in row["ours"]
+    assert row["verdict"] == ("agrees" if worst <= 0.05 else "differs")
 
 
 def test_rigid_scan_extrapolates_one_state_and_leaves_out_a_length_with_two():
@@ -340,7 +363,7 @@ def test_unknown_figure_is_refused_before_anything(tmp_path):
         timeout=120,
     )
     assert proc.returncode == 2
-    assert "FIGURE = 'sixfold' is invalid: allowed fivefold, sevenfold-rigid" in proc.stderr
+    assert "FIGURE = 'sixfold' is invalid: allowed fivefold, fivefold-l0, sevenfold-rigid" in proc.stderr
     assert not (tmp_path / "o").exists() and not (tmp_path / "r").exists()
 
 

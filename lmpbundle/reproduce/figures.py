@@ -27,6 +27,7 @@ from .quantities import (
     RIGID_MAPS_AT,
     RIGID_SECTIONS_AT,
     fivefold_analysis,
+    l0_scan,
     lowest_start,
     offcentre_scan,
     rigid_scan,
@@ -300,6 +301,41 @@ def fivefold(data: dict, out_dir: Path) -> list[Path]:
         + fivefold_surfaces(data, out_dir)
         + fivefold_gamma_star(data, out_dir)
     )
+
+
+def fivefold_l0(data: dict, out_dir: Path) -> list[Path]:
+    """<theta>(gamma) of the n = 0 sweep at each l0 with its l0 -> 0 extrapolation (dashed), and
+    each l0's relative difference from it."""
+    scan = l0_scan(data)
+    fig = Figure(figsize=(6.4, 6.4))
+    top, bottom = fig.subplots(2, 1, sharex=True, height_ratios=(2, 1))
+    for k, l0 in enumerate(scan.l0):
+        marker = MARKERS[k % len(MARKERS)]
+        top.plot(
+            scan.gamma, np.degrees(scan.mean_tilt[k]), marker + "-", ms=3.5, lw=0.8, label=f"$l_0$ = {l0:g}"
+        )
+        bad = ~scan.converged[k]
+        if bad.any():
+            top.plot(scan.gamma[bad], np.degrees(scan.mean_tilt[k][bad]), "x", color="red", ms=7)
+        bottom.plot(
+            scan.gamma, 100 * (scan.mean_tilt[k] / scan.extrapolated - 1), marker + "-", ms=3.5, lw=0.8
+        )
+    if len(scan.l0) >= 2:
+        top.plot(scan.gamma, np.degrees(scan.extrapolated), "k--", lw=1.2, label=r"$l_0 \to 0$ (Richardson)")
+    bottom.axhline(0.0, color="k", lw=0.6)
+    top.set_xscale("log")
+    plain_log(bottom)
+    bottom.set_xlabel(r"fil-vK number $\gamma$")
+    top.set_ylabel(r"mean tilt $\langle\theta\rangle$ (degrees)")
+    bottom.set_ylabel(r"vs $l_0 \to 0$ (%)")
+    top.legend(fontsize=LEGEND_FONT, loc="upper left")
+    t = next(iter(data["tasks"].values()))["attrs"]
+    top.set_title(
+        f"$l_0$ dependence: 5-fold, R = {t['R']:g}, L/R = {t['length_ratio']:g}, n = 0 "
+        f"({data['attrs']['size']} size), sweep $\\gamma$ down",
+        fontsize=_FONT,
+    )
+    return save(fig, out_dir, "tilt_vs_gamma_l0")
 
 
 def rigid_lengths(data: dict, out_dir: Path) -> list[Path]:
@@ -658,6 +694,7 @@ def continuum(_data, out_dir: Path) -> list[Path]:
 #: the panels of each figure: (compact data, or None for the theory figures; directory) -> files
 PANELS: dict[str, Callable[..., list[Path]]] = {
     "fivefold": fivefold,
+    "fivefold-l0": fivefold_l0,
     "sevenfold-rigid": lambda d, o: rigid_lengths(d, o) + rigid_sections(d, o) + rigid_maps(d, o),
     "sevenfold": sevenfold,
     "offcentre": offcentre,

@@ -77,6 +77,41 @@ def fivefold_analysis(data: dict) -> dict:
     return out
 
 
+L0_TILT_RTOL = (
+    0.05  # the paper's l0 resolves a flexible bundle when <theta> is this close to its l0 -> 0 value
+)
+
+
+class L0Scan(NamedTuple):
+    """The n = 0 sweep of a flexible run at several l0 (:func:`l0_scan`). Angles in radians."""
+
+    gamma: np.ndarray  # (n_gamma,) the gamma values every l0 has reached, as swept
+    l0: np.ndarray  # (n_l0,) ascending
+    mean_tilt: np.ndarray  # (n_l0, n_gamma)
+    converged: np.ndarray  # (n_l0, n_gamma) bool
+    extrapolated: np.ndarray  # (n_gamma,) <theta> at l0 -> 0 from the two smallest l0
+
+
+def l0_scan(data: dict) -> L0Scan:
+    """<theta>(gamma) of a flexible run's tasks, one per l0 (one seed), on the steps every l0 has
+    done, and its Richardson extrapolation to l0 -> 0 from the two smallest l0
+    (:func:`lmpbundle.workflow.protocols.richardson`)."""
+    from ..workflow.protocols import richardson
+
+    ts = sorted(data["tasks"].values(), key=lambda t: t["attrs"]["l0"])
+    steps = min(len(t["gamma"]) for t in ts)
+    tilt = np.array([np.asarray(t["mean_tilt"][:steps], float) for t in ts])
+    l0 = np.array([t["attrs"]["l0"] for t in ts])
+    extrapolated = np.array([richardson(l0, tilt[:, k]) for k in range(steps)]) if len(ts) >= 2 else tilt[0]
+    return L0Scan(
+        np.asarray(ts[0]["gamma"][:steps], float),
+        l0,
+        tilt,
+        np.array([np.asarray(t["converged"][:steps], bool) for t in ts]),
+        extrapolated,
+    )
+
+
 RIGID_TILTED_DEG = 1.0  # the power laws describe the tilted state: minima below this mean tilt are left out
 
 

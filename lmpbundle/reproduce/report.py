@@ -33,6 +33,7 @@ from ..minimize.settings import Minimizer
 from ..theory.continuum import gamma_c as continuum_gamma_c
 from .figures import PANELS
 from .quantities import (
+    L0_TILT_RTOL,
     PAPER_N0_TILT,
     PAPER_SEVENFOLD_THRESHOLD,
     RIGID_EXPONENTS,
@@ -45,6 +46,7 @@ from .quantities import (
     counter_twist_domains,
     fivefold_analysis,
     interior_maximum,
+    l0_scan,
     offcentre_scan,
     resolved,
     rigid_scan,
@@ -513,6 +515,51 @@ def _convergence_row(figure: str, data: dict, proto: str, tasks: dict | None = N
     ]
 
 
+def l0_claims(data: dict) -> list[Claim]:
+    """How far the paper's l0 = 0.2 is from l0 -> 0 for the flexible 5-fold n = 0 sweep."""
+    scan = l0_scan(data)
+    t = next(iter(data["tasks"].values()))["attrs"]
+    proto = (
+        _size_text(data, t) + f"L/R = {t['length_ratio']:g}, l0 = {', '.join(f'{v:g}' for v in scan.l0)} "
+        f"extrapolated to l0 -> 0 (Richardson, from l0 = {scan.l0[0]:g} and {scan.l0[1]:g}), seed n = 0, "
+        f"rim seed tilt A = {t['amplitude']:g}, sweep gamma down{_tolerance_text(data)}{_done_text(data)}"
+    )
+    paper_l0 = 0.2
+    rows = []
+    if paper_l0 in scan.l0 and len(scan.l0) >= 2:
+        at = scan.mean_tilt[list(scan.l0).index(paper_l0)]
+        rel = np.abs(at - scan.extrapolated) / np.abs(scan.extrapolated)
+        worst = int(np.argmax(rel))
+        shown = sorted({0, len(scan.gamma) // 2, len(scan.gamma) - 1, worst})
+        ours = (
+            f"largest |<theta>(l0 = 0.2) / <theta>(l0 -> 0) - 1| = {rel[worst]:.2%} "
+            f"at gamma = {scan.gamma[worst]:.3g}; "
+            + "; ".join(
+                f"gamma = {scan.gamma[k]:.3g}: "
+                + ", ".join(f"{np.degrees(scan.mean_tilt[i, k]):.2f}" for i in range(len(scan.l0)))
+                + f" deg at l0 = {', '.join(f'{v:g}' for v in scan.l0)} "
+                f"-> {np.degrees(scan.extrapolated[k]):.2f}"
+                for k in shown
+            )
+        )
+        ok = bool(rel.max() <= L0_TILT_RTOL)
+        rows.append(
+            Claim(
+                "fivefold-l0",
+                "(check, not a claim of the paper) the paper's l0 = 0.2 resolves the flexible 5-fold "
+                f"bundle: its <theta> within {L0_TILT_RTOL:.0%} of the l0 -> 0 value at every gamma (the "
+                "rigid limit's tilt depends on l0 at first order: docs/model.md, 'Rigid filaments')",
+                ours,
+                proto,
+                "agrees" if ok else "differs",
+                "the l0 -> 0 value assumes an error linear in l0; the paper's tilt fits (fivefold rows) "
+                + ("stand at l0 = 0.2" if ok else "carry this l0 error"),
+            )
+        )
+    rows += _convergence_row("fivefold-l0", data, proto)
+    return rows
+
+
 def offcentre_claims(data: dict) -> list[Claim]:
     scan = offcentre_scan(data)
     proto = _scan_text(data, "r_d", "r_d")
@@ -696,6 +743,7 @@ def theory_claims(figure: str) -> list[Claim]:
 
 CLAIMS = {
     "fivefold": fivefold_claims,
+    "fivefold-l0": l0_claims,
     "sevenfold-rigid": rigid_claims,
     "sevenfold": sevenfold_claims,
     "offcentre": offcentre_claims,

@@ -28,9 +28,9 @@ from ..minimize.settings import Minimizer
 from ..workflow.config import RunConfig, parse_config
 from ..workflow.storage import read_results
 
-FIGURES = ("fivefold", "sevenfold-rigid", "sevenfold", "offcentre", "continuum", "materials")
+FIGURES = ("fivefold", "fivefold-l0", "sevenfold-rigid", "sevenfold", "offcentre", "continuum", "materials")
 SIZES = ("reduced", "paper")
-SIMULATED = ("fivefold", "sevenfold-rigid", "sevenfold", "offcentre")
+SIMULATED = ("fivefold", "fivefold-l0", "sevenfold-rigid", "sevenfold", "offcentre")
 #: figures whose panels render the last minimum in 3D: its positions are kept, every
 #: RENDER_LAYER_STRIDE-th layer (float32)
 RENDERED = ("sevenfold",)
