@@ -537,6 +537,25 @@ def test_the_largest_task_starts_first(tmp_path):
     assert started == ["LR4-n0", "LR2-n0", "LR1-n0"]
 
 
+def test_tasks_start_largest_first_over_two_run_slots(tmp_path):
+    # two run slots, six bundles: every task starts in the order of its work, also those that
+    # start as slots free up (Dask gives a task to a worker when it is submitted: submitted all
+    # at once, L/R = 2 started before L/R = 3, on the worker whose short task had ended)
+    text = TINY.replace("length_ratio = 2.0", "length_ratio = [1.0, 1.5, 2.0, 3.0, 4.0, 8.0]")
+    text = text.replace("seeds = [0, 1]", "seeds = [0]")
+    summary = execute(_config(tmp_path, text), tmp_path / "run", quiet=True)
+    assert not summary.failed
+    log = (tmp_path / "run" / "run.log").read_text()
+    started = re.findall(r"task (\S+) running on", log)
+    assert started == ["LR8-n0", "LR4-n0", "LR3-n0", "LR2-n0", "LR1.5-n0", "LR1-n0"]
+    # a task starts only once one before it is done: at most two in flight
+    events = re.findall(r"task (\S+) (running on|done)", log)
+    running = 0
+    for _, what in events:
+        running += 1 if what == "running on" else -1
+        assert running <= 2
+
+
 def test_a_configuration_with_more_tasks_extends_the_run(tmp_path):
     """More seeds (or more values of a scanned list) resume a run and compute only the new tasks,
     which then hold the numbers a run of the whole configuration from scratch gives; any other

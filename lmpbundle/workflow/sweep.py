@@ -24,10 +24,12 @@ A step is complete when its ``.done`` marker exists; the back-end writes the mar
 step's log is closed and its dump, data file and record are written (the step contract of
 :class:`lmpbundle.workflow.backends.Backend`; the files and the record: :mod:`lmpbundle.minimize.record`).
 
-The driver (the Dask client) submits every unfinished task to the cluster of ``[cluster]``
-(:mod:`lmpbundle.workflow.cluster`); a worker runs it (:func:`run_task`) from the last complete step it
-finds on disk, with the task's back-end (:func:`lmpbundle.workflow.backends.backend_for`: which one, the
-driver does not know) and its child process in the task directory. Only the driver writes
+The driver (the Dask client) submits the unfinished tasks, largest first, to the cluster of
+``[cluster]`` (:mod:`lmpbundle.workflow.cluster`; to an own local cluster as many as it has run
+slots and the next as one ends, to others all at once); a worker runs it (:func:`run_task`)
+from the last complete step it finds on disk, with the task's back-end
+(:func:`lmpbundle.workflow.backends.backend_for`: which one, the driver does not know) and its
+child process in the task directory. Only the driver writes
 ``results.h5``: it appends complete steps as they appear. A worker lost mid-task costs the
 step in progress: Dask runs the task again and it resumes after the last complete step.
 SIGINT or SIGTERM to the driver cancels the queued tasks and ends the running ones' child
@@ -50,6 +52,7 @@ import sys
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from datetime import datetime
@@ -619,6 +622,7 @@ def _follow(
     run: RunDirectory,
     pending: list[TaskState],
     futures: dict,
+    submit_next: Callable[..., None],
     run_id: str,
     display: _Display,
     states: list[TaskState],
@@ -626,7 +630,9 @@ def _follow(
     stop: _StopSignals,
     log: logging.Logger,
 ) -> None:
-    """Ingest steps and note started and finished tasks until all are finished or a stop signal."""
+    """Ingest steps and note started and finished tasks until all are finished or a stop signal;
+    ``futures`` holds the submitted tasks, and ``submit_next(future)`` submits the next as one
+    ends."""
     while not stop.stopped():
         for s in pending:
             if s.status in ("queued", "running"):
@@ -647,8 +653,10 @@ def _follow(
                         w["pid"],
                         w["start_step"],
                     )
+            f = futures.get(s.task.name)
+            if f is None:  # not submitted yet
+                continue
             _ingest(run, s, log)
-            f = futures[s.task.name]
             if f.done() and s.status in ("queued", "running"):
                 _ingest(run, s, log)
                 exc = f.exception()
@@ -664,6 +672,7 @@ def _follow(
                     )
                 else:
                     log.info("task %s done: %d steps", s.task.name, s.n_total)
+                submit_next(f)
         display.update(states)
         status.write(states, "running")
         if all(s.status in ("done", "failed") for s in pending):
@@ -755,11 +764,25 @@ def execute(config: RunConfig, root: str | Path, force: bool = False, quiet: boo
         run_id = uuid.uuid4().hex[:8]
         status = _Status(root / "status.json", run_id, where, link)
         status.write(states, "running")
-        futures = {}
+        futures: dict = {}
         if pending and not stop.stopped():
             assert client is not None, "connected above: a pending task has a step to compute"
-            futures = {
-                s.task.name: client.submit(
+            # Dask gives a task to a worker when it is submitted, so "largest first" would hold per
+            # worker only, and it may pick a busy worker whose task has outlived the mean duration
+            # over an idle one. An own cluster's slots are known: the next task is submitted as
+            # one ends, to the worker that ran it. A batch-system cluster sizes itself on the
+            # tasks waiting, so it gets them all at once.
+            unsubmitted = list(pending)
+            window = res.parallel_runs if spec.kind == "local" else len(pending)
+
+            def submit_next(freed=None) -> None:
+                if not unsubmitted:
+                    return
+                s = unsubmitted.pop(0)
+                where = list(client.who_has(freed).get(freed.key, ())) if freed is not None else []
+                # on the freed worker if it holds the ended task's (None) result, else anywhere
+                placement = {"workers": where, "allow_other_workers": True} if where else {}
+                futures[s.task.name] = client.submit(
                     run_task,
                     str(root.resolve()),
                     config,
@@ -769,13 +792,15 @@ def execute(config: RunConfig, root: str | Path, force: bool = False, quiet: boo
                     resources={cluster.RESOURCE: res.ranks_per_run},
                     pure=False,
                     priority=work[s.task.name],
+                    **placement,
                 )
-                for s in pending
-            }
+
+            for _ in range(window):
+                submit_next()
             for s in pending:
                 s.status = "queued"
             with display.progress:
-                _follow(run, pending, futures, run_id, display, states, status, stop, log)
+                _follow(run, pending, futures, submit_next, run_id, display, states, status, stop, log)
         if stop.stopped():
             if futures:
                 assert client is not None  # they were submitted to it
