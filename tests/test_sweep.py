@@ -359,10 +359,11 @@ def test_richardson_removes_a_linear_error():
 
 def test_every_example_config_is_valid():
     examples = sorted((Path(__file__).parent.parent / "examples").glob("*.toml"))
-    assert len(examples) == 8
+    assert len(examples) == 9
     tasks = {p.stem: len(load_config(p).tasks()) for p in examples}
     assert tasks["fivefold-sweeps-paper"] == 7 and tasks["sevenfold-sweeps-paper"] == 5
     assert tasks["sevenfold-rigid-paper"] == 2 * 7 * 6 and tasks["fivefold-offcentre-paper"] == 10
+    assert tasks["sevenfold-rigid-lean"] == 1
     five = load_config(Path(__file__).parent.parent / "examples" / "fivefold-sweeps-paper.toml")
     g = five.protocol.gamma.values
     assert len(g) == 51 and g[0] == 25000.0 and g[-1] == pytest.approx(0.25, rel=1e-12)
