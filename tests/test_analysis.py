@@ -30,6 +30,8 @@ def test_rigid_uniform_tilt_gives_its_angle_and_zero_keff():
     xy = b.xy + b.z[None, :, None] * slope[None, None, :]
     assert mean_tilt(xy, 0.2) == pytest.approx(np.arctan(np.hypot(*slope)), rel=1e-13)
     assert an.mean_dtheta(xy, 0.2) == pytest.approx(0.0, abs=1e-7)
+    # the whole bundle leans by that angle: its centreline tilts with every filament
+    assert an.centreline_tilt(an.centreline(xy), 0.2) == pytest.approx(np.arctan(np.hypot(*slope)), rel=1e-13)
     K, totals = an.keff(xy, 0.2)
     # the projection along a common tangent is an affine map of the (flat) layer: K_eff = 0
     np.testing.assert_allclose(K[~np.isnan(K)], 0.0, atol=1e-9)

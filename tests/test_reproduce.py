@@ -32,7 +32,7 @@ from lmpbundle.reproduce.quantities import (
     sharpening_step,
     starts_by_rd,
 )
-from lmpbundle.reproduce.report import _coarser_text, _mixed_text, reproduce
+from lmpbundle.reproduce.report import _coarser_text, _mixed_text, l0_claims, reproduce
 from lmpbundle.reproduce.run import read_compact
 from lmpbundle.workflow.storage import read_results
 
@@ -115,11 +115,41 @@ def test_l0_check_extrapolates_the_n0_tilt_of_each_gamma(reduced_root):
     np.testing.assert_allclose(
         scan.extrapolated, 2 * by_l0[0.1]["mean_tilt"] - by_l0[0.2]["mean_tilt"], rtol=1e-12
     )
-    np.testing.assert_array_equal(_data(root, "fivefold-l0")["tasks"]["l00.1-n0"]["reversals"], 0)
+    for t in _data(root, "fivefold-l0")["tasks"].values():
+        np.testing.assert_array_equal(t["reversals"], 0)  # the uniform twist at every l0
+    # the l0 = 0.2 tilt is that of l0 -> 0 to a few per cent at this size (2.4 % at gamma = 0.25)
     row = next(r for r in report["rows"] if r["figure"] == "fivefold-l0" and "resolves" in r["paper"])
-    worst = np.max(np.abs(by_l0[0.2]["mean_tilt"] / scan.extrapolated - 1))
-    assert f"= {worst:.2%} at gamma" in row["ours"]
-    assert row["verdict"] == ("agrees" if worst <= 0.05 else "differs")
+    assert row["verdict"] == "agrees"
+
+
+def test_l0_check_of_an_unfinished_or_mixed_run():
+    # one l0 done so far (an unfinished campaign reduced with --from-runs): no comparison row yet,
+    # the convergence row only; two tasks at one l0 (two seeds): refused by name
+    def task(l0, seed=0):
+        return {
+            "attrs": {
+                "R": 4.0,
+                "length_ratio": 4.0,
+                "l0": l0,
+                "n_filaments": 51,
+                "amplitude": 1.0,
+                "seed": seed,
+            },
+            "gamma": np.array([100.0, 10.0]),
+            "mean_tilt": np.array([0.4, 0.3]),
+            "converged": np.array([True, True]),
+        }
+
+    data = {
+        "attrs": {"size": "reduced", "config_toml": "", "minima_planned": 4, "minima_computed": 2},
+        "tasks": {"l00.2-n0": task(0.2)},
+    }
+    rows = l0_claims(data)
+    assert [r.paper for r in rows] == ["(check) every minimisation converged"]
+    assert "l0 = 0.2, not extrapolated" in rows[0].protocol and "2 of 4 minima" in rows[0].protocol
+    data["tasks"]["l00.2-n1"] = task(0.2, seed=1)
+    with pytest.raises(InputError, match="one task \\(one seed\\) per l0"):
+        l0_scan(data)
 
 
 def test_rigid_scan_extrapolates_one_state_and_leaves_out_a_length_with_two():

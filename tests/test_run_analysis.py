@@ -159,6 +159,15 @@ def test_analyze_run_is_complete_and_resumes_where_it_stopped(sweep_run, tmp_pat
     for k in ("mean_dtheta", "keff_layer_total", "double_twist_maps", "theta_r"):
         np.testing.assert_array_equal(again["n1"][k], full["n1"][k])
     assert analyze_run(sweep_run, quiet=True).analysed_steps == 0
+    # rows of an earlier analysis version (without centreline_tilt) are analysed again, not
+    # extended with a column whose earlier rows would read 0
+    with h5py.File(sweep_run / "results.h5", "a") as f:
+        del f["analysis/n1/centreline_tilt"]
+        f["analysis/n1"].attrs["analysis_version"] = 1
+    assert analyze_run(sweep_run, quiet=True).analysed_steps == len(res["tasks"]["n1"]["gamma"])
+    redone = read_analysis(sweep_run)["n1"]
+    np.testing.assert_array_equal(redone["centreline_tilt"], full["n1"]["centreline_tilt"])
+    assert np.all(redone["centreline_tilt"] > 0)
 
 
 def _cli_plot(run, *args):

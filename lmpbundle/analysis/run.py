@@ -33,7 +33,7 @@ from . import observables as an
 from .fits import tilt_fit_record
 from .surface import Surface, equivalent_surface, write_mesh
 
-ANALYSIS_VERSION = 1
+ANALYSIS_VERSION = 2  # 2: centreline_tilt added; a run analysed by another version is analysed again
 
 
 @dataclass(frozen=True)
@@ -86,7 +86,7 @@ def analyze_run(root: str | Path, quiet: bool = False) -> AnalysisSummary:
         res = storage.read_results(results)
         todo = {}
         for name, t in res["tasks"].items():
-            todo[name] = (storage.analysed_steps(results, name), len(t["gamma"]))
+            todo[name] = (storage.analysed_steps(results, name, ANALYSIS_VERSION), len(t["gamma"]))
         total = sum(n - done for done, n in todo.values())
         console = Console(stderr=True, quiet=quiet)
         progress = Progress(

@@ -1,7 +1,7 @@
 """What the report compares, read off the compact data (:func:`lmpbundle.reproduce.run.read_compact`),
 and the paper's own numbers: the branches of a 5-fold sweep (ranking, reversals, tilt fits,
-gamma*(n), the continuum gamma_c(k_n)) and the l0 -> 0 scan of a rigid run. The panels
-(:mod:`lmpbundle.reproduce.figures`) and the claims (:mod:`lmpbundle.reproduce.report`) share them.
+gamma*(n), the continuum gamma_c(k_n)), the l0 -> 0 scans of a rigid run and of a flexible one.
+The panels (:mod:`lmpbundle.reproduce.figures`) and the claims (:mod:`lmpbundle.reproduce.report`) share them.
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ import numpy as np
 
 from ..analysis.fits import tilt_fit_record
 from ..analysis.observables import centreline_tilt
+from ..errors import require
 from ..theory.continuum import gamma_c as continuum_gamma_c
 
 PAPER_N0_TILT = {"theta0_deg": 22.1, "zeta": 32.0 / 3.0, "gamma_c": 0.0}  # eq. GammaEstFit, n = 0
@@ -77,9 +78,8 @@ def fivefold_analysis(data: dict) -> dict:
     return out
 
 
-L0_TILT_RTOL = (
-    0.05  # the paper's l0 resolves a flexible bundle when <theta> is this close to its l0 -> 0 value
-)
+# the paper's l0 resolves a flexible bundle when <theta> is this close to its l0 -> 0 value
+L0_TILT_RTOL = 0.05
 
 
 class L0Scan(NamedTuple):
@@ -99,6 +99,8 @@ def l0_scan(data: dict) -> L0Scan:
     from ..workflow.protocols import richardson
 
     ts = sorted(data["tasks"].values(), key=lambda t: t["attrs"]["l0"])
+    l0s = [t["attrs"]["l0"] for t in ts]
+    require(len(set(l0s)) == len(l0s), "tasks", ", ".join(data["tasks"]), "one task (one seed) per l0")
     steps = min(len(t["gamma"]) for t in ts)
     tilt = np.array([np.asarray(t["mean_tilt"][:steps], float) for t in ts])
     l0 = np.array([t["attrs"]["l0"] for t in ts])

@@ -290,15 +290,20 @@ def _coarser_text(coarser: dict) -> str:
     )
 
 
+def _l0_text(l0s: list) -> str:
+    """How a run's l0 values (ascending) enter its numbers: extrapolated to l0 -> 0 from the two
+    smallest (:func:`lmpbundle.workflow.protocols.richardson`), or the one l0."""
+    if len(l0s) == 1:
+        return f"l0 = {l0s[0]:g}, not extrapolated to l0 -> 0"
+    return f"l0 = {', '.join(f'{v:g}' for v in l0s)} extrapolated to l0 -> 0 (Richardson" + (
+        f", from l0 = {l0s[0]:g} and {l0s[1]:g})" if len(l0s) > 2 else ")"
+    )
+
+
 def rigid_claims(data: dict) -> list[Claim]:
     tasks = list(data["tasks"].values())
     l0s = sorted({t["attrs"]["l0"] for t in tasks})
-    how = (
-        f"l0 = {', '.join(f'{v:g}' for v in l0s)} extrapolated to l0 -> 0 (Richardson"
-        + (f", from l0 = {l0s[0]:g} and {l0s[1]:g})" if len(l0s) > 2 else ")")
-        if len(l0s) > 1
-        else f"l0 = {l0s[0]:g}, not extrapolated to l0 -> 0"
-    )
+    how = _l0_text(l0s)
     rows = []
     for R, (x, ys, mixed, coarser) in rigid_scan(data).items():
         n_f = next(t["attrs"]["n_filaments"] for t in tasks if t["attrs"]["R"] == R)
@@ -400,7 +405,8 @@ def rigid_claims(data: dict) -> list[Claim]:
             longest = np.flatnonzero(fit)[-1]
             why.append(
                 f"at L/R = {x[longest]:g} the bundle's lean (its centreline's tilt) is "
-                f"{np.degrees(ys['centreline_tilt'][longest]):.2f} of the {np.degrees(y[longest]):.2f} deg, "
+                f"{np.degrees(ys['centreline_tilt'][longest]):.2f} deg of the "
+                f"{np.degrees(y[longest]):.2f} deg, "
                 f"<delta theta> {np.degrees(ys['mean_dtheta'][longest]):.2f} deg: a uniform lean is free in "
                 "the bulk, and the ends and the counter-twist set it (docs/model.md, 'The lean of a "
                 "rigid bundle')"
@@ -520,8 +526,7 @@ def l0_claims(data: dict) -> list[Claim]:
     scan = l0_scan(data)
     t = next(iter(data["tasks"].values()))["attrs"]
     proto = (
-        _size_text(data, t) + f"L/R = {t['length_ratio']:g}, l0 = {', '.join(f'{v:g}' for v in scan.l0)} "
-        f"extrapolated to l0 -> 0 (Richardson, from l0 = {scan.l0[0]:g} and {scan.l0[1]:g}), seed n = 0, "
+        _size_text(data, t) + f"L/R = {t['length_ratio']:g}, {_l0_text(list(scan.l0))}, seed n = 0, "
         f"rim seed tilt A = {t['amplitude']:g}, sweep gamma down{_tolerance_text(data)}{_done_text(data)}"
     )
     paper_l0 = 0.2
@@ -529,31 +534,39 @@ def l0_claims(data: dict) -> list[Claim]:
     if paper_l0 in scan.l0 and len(scan.l0) >= 2:
         at = scan.mean_tilt[list(scan.l0).index(paper_l0)]
         rel = np.abs(at - scan.extrapolated) / np.abs(scan.extrapolated)
+        ok_steps = scan.converged.all(axis=0)  # a step enters where every l0 converged
+        rel = np.where(ok_steps, rel, 0.0)
         worst = int(np.argmax(rel))
         shown = sorted({0, len(scan.gamma) // 2, len(scan.gamma) - 1, worst})
         ours = (
             f"largest |<theta>(l0 = 0.2) / <theta>(l0 -> 0) - 1| = {rel[worst]:.2%} "
-            f"at gamma = {scan.gamma[worst]:.3g}; "
+            f"at gamma = {scan.gamma[worst]:.3g}"
+            + (
+                f" ({int((~ok_steps).sum())} gamma left out: not converged at every l0)"
+                if not ok_steps.all()
+                else ""
+            )
+            + "; "
             + "; ".join(
                 f"gamma = {scan.gamma[k]:.3g}: "
                 + ", ".join(f"{np.degrees(scan.mean_tilt[i, k]):.2f}" for i in range(len(scan.l0)))
                 + f" deg at l0 = {', '.join(f'{v:g}' for v in scan.l0)} "
-                f"-> {np.degrees(scan.extrapolated[k]):.2f}"
+                f"-> {np.degrees(scan.extrapolated[k]):.2f} deg"
                 for k in shown
             )
         )
-        ok = bool(rel.max() <= L0_TILT_RTOL)
+        ok = bool(ok_steps.any() and rel.max() <= L0_TILT_RTOL)
         rows.append(
             Claim(
                 "fivefold-l0",
                 "(check, not a claim of the paper) the paper's l0 = 0.2 resolves the flexible 5-fold "
-                f"bundle: its <theta> within {L0_TILT_RTOL:.0%} of the l0 -> 0 value at every gamma (the "
-                "rigid limit's tilt depends on l0 at first order: docs/model.md, 'Rigid filaments')",
+                f"bundle: its n = 0 <theta> within {L0_TILT_RTOL:.0%} of the l0 -> 0 value at every gamma "
+                "(the rigid limit's tilt depends on l0 at first order: docs/model.md, 'Rigid filaments')",
                 ours,
                 proto,
                 "agrees" if ok else "differs",
-                "the l0 -> 0 value assumes an error linear in l0; the paper's tilt fits (fivefold rows) "
-                + ("stand at l0 = 0.2" if ok else "carry this l0 error"),
+                "the l0 -> 0 value assumes an error linear in l0; the n = 0 tilt fit (fivefold rows) "
+                + ("stands at l0 = 0.2" if ok else "carries this l0 error"),
             )
         )
     rows += _convergence_row("fivefold-l0", data, proto)
@@ -749,6 +762,8 @@ CLAIMS = {
     "offcentre": offcentre_claims,
 }
 NOT_RUN = {  # the claim a figure's row states while it has no compact data
+    "fivefold-l0": "(check, not a claim of the paper) the paper's l0 = 0.2 resolves the flexible "
+    "5-fold bundle",
     "sevenfold": "<delta theta>(gamma) sharpens near gamma ~ 2,000 (R = 10, L/R up to 17.6), "
     "~1,500 for L -> infinity",
     "offcentre": "kappa_c is non-monotone in r_d and grows with gamma (R = 10, gamma = 1,580); "

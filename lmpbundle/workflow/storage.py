@@ -275,11 +275,18 @@ def read_results(path: str | Path, positions: bool = False) -> dict:
     return {"attrs": attrs, "tasks": tasks}
 
 
-def analysed_steps(path: Path, task: str) -> int:
-    """Rows stored under /analysis/<task> (0 if none)."""
+def analysed_steps(path: Path, task: str, version: int) -> int:
+    """Rows stored under /analysis/<task> by analysis ``version`` (0 if none). Rows of another
+    version are removed, to be analysed again: their fields are not this version's."""
     with h5py.File(path, "r") as f:
         g = f.get(f"analysis/{task}")
-        return 0 if g is None or "step" not in g else int(g["step"].shape[0])
+        if g is None or "step" not in g:
+            return 0
+        if g.attrs.get("analysis_version") == version:
+            return int(g["step"].shape[0])
+    with _writing(path) as f:
+        del f[f"analysis/{task}"]
+    return 0
 
 
 def append_analysis(path: Path, task: str, index: int, record: dict) -> None:

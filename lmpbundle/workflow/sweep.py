@@ -631,8 +631,8 @@ def _follow(
     log: logging.Logger,
 ) -> None:
     """Ingest steps and note started and finished tasks until all are finished or a stop signal;
-    ``futures`` holds the submitted tasks, and ``submit_next(future)`` submits the next as one
-    ends."""
+    ``futures`` holds the submitted tasks' futures (None once ended), and ``submit_next(future)``
+    submits the next as one ends."""
     while not stop.stopped():
         for s in pending:
             if s.status in ("queued", "running"):
@@ -654,7 +654,7 @@ def _follow(
                         w["start_step"],
                     )
             f = futures.get(s.task.name)
-            if f is None:  # not submitted yet
+            if f is None:  # not submitted yet, or ended and released
                 continue
             _ingest(run, s, log)
             if f.done() and s.status in ("queued", "running"):
@@ -673,6 +673,7 @@ def _follow(
                 else:
                     log.info("task %s done: %d steps", s.task.name, s.n_total)
                 submit_next(f)
+                futures[s.task.name] = None  # its (None) result is released
         display.update(states)
         status.write(states, "running")
         if all(s.status in ("done", "failed") for s in pending):
@@ -776,12 +777,14 @@ def execute(config: RunConfig, root: str | Path, force: bool = False, quiet: boo
             window = res.parallel_runs if spec.kind == "local" else len(pending)
 
             def submit_next(freed=None) -> None:
-                if not unsubmitted:
+                if not unsubmitted or stop.stopped():
                     return
                 s = unsubmitted.pop(0)
-                where = list(client.who_has(freed).get(freed.key, ())) if freed is not None else []
-                # on the freed worker if it holds the ended task's (None) result, else anywhere
-                placement = {"workers": where, "allow_other_workers": True} if where else {}
+                placement = {}
+                if freed is not None:  # on the worker that ran the ended task, if it is idle
+                    busy = client.processing()
+                    idle = [w for w in client.who_has(freed).get(freed.key, ()) if not busy.get(w)]
+                    placement = {"workers": idle, "allow_other_workers": True} if idle else {}
                 futures[s.task.name] = client.submit(
                     run_task,
                     str(root.resolve()),
@@ -804,7 +807,7 @@ def execute(config: RunConfig, root: str | Path, force: bool = False, quiet: boo
         if stop.stopped():
             if futures:
                 assert client is not None  # they were submitted to it
-                client.cancel(list(futures.values()), force=True)
+                client.cancel([f for f in futures.values() if f is not None], force=True)
                 Event(_stop_name(run_id), client=client).set()
             for s in pending:
                 if s.status not in ("done", "failed"):
