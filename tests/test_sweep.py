@@ -23,7 +23,7 @@ from lmpbundle.geometry.crosssection import disclination
 from lmpbundle.lammps.datafiles import read_bundle
 from lmpbundle.minimize.settings import Minimizer
 from lmpbundle.workflow.config import load_config, parse_config
-from lmpbundle.workflow.protocols import OVERLAP, richardson
+from lmpbundle.workflow.protocols import OVERLAP, minimize_rigid_checked, reference_cohesion, richardson
 from lmpbundle.workflow.storage import read_results
 from lmpbundle.workflow.sweep import check_existing, execute
 
@@ -357,6 +357,40 @@ def test_richardson_removes_a_linear_error():
     assert richardson(h, 3.0 + 2.5 * h) == pytest.approx(3.0, rel=1e-14)
 
 
+def test_an_interrupted_rigid_step_resumes_after_its_last_start(tmp_path):
+    # every start's and kick's minimum is stored as found: a rerun after losing the later ones
+    # recomputes only those and repeats the uninterrupted step bit for bit (and so does a run
+    # with no checkpoint at all)
+    b = extrude(disclination(3.0, "7"), 3.0, 1.0, 0.2)
+    calls = {"n": 0}
+    ref = reference_cohesion(b, 1.0)
+
+    def counted(xy):
+        calls["n"] += 1
+        return ref(xy)
+
+    args = (b, 3.0, counted, Minimizer(etol=1e-10), 1, 0.3, 0.5)
+    full, record = minimize_rigid_checked(*args, seed=0, checkpoint=tmp_path)
+    n_full = calls["n"]
+    stored = sorted(p.name for p in tmp_path.glob("rigid_*.npz"))
+    assert stored[:4] == ["rigid_kick0.npz", "rigid_kick1.npz", "rigid_start0.npz", "rigid_start1.npz"]
+    for p in tmp_path.glob("rigid_*.npz"):
+        if p.name not in ("rigid_start0.npz", "rigid_start1.npz"):
+            p.unlink()  # the interruption: lost during the third start
+    calls["n"] = 0
+    resumed, record2 = minimize_rigid_checked(*args, seed=0, checkpoint=tmp_path)
+    assert 0 < calls["n"] < n_full
+    assert np.array_equal(resumed.xy, full.xy) and _scalars(resumed) == _scalars(full)
+    assert record2 == record
+    plain, record3 = minimize_rigid_checked(*args, seed=0)
+    assert np.array_equal(plain.xy, full.xy) and record3 == record
+
+
+def _scalars(result) -> dict:
+    """A rigid result's fields but its positions."""
+    return {k: v for k, v in vars(result).items() if k != "xy"}
+
+
 def test_every_example_config_is_valid():
     examples = sorted((Path(__file__).parent.parent / "examples").glob("*.toml"))
     assert len(examples) == 9
@@ -400,6 +434,7 @@ etol = 1e-10
 """
     summary = execute(_config(tmp_path, text), tmp_path / "run", quiet=True)
     assert not summary.failed
+    assert not list((tmp_path / "run" / "tasks" / "n0").glob("rigid_*.npz"))  # checkpoints cleared
     t = read_results(tmp_path / "run", positions=True)["tasks"]["n0"]
     xy = t["positions"][0]
     straight = reference.energy(

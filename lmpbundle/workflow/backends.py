@@ -45,7 +45,13 @@ from ..minimize.precondition import BundlePreconditioner
 from ..minimize.record import StepFiles, StepRecord
 from ..minimize.settings import LAMMPS_MIN_STYLES, Minimizer
 from .config import RunConfig, Task
-from .protocols import SADDLE_RTOL, bending_values, initial_bundle, minimize_rigid_checked
+from .protocols import (
+    SADDLE_RTOL,
+    bending_values,
+    clear_checkpoints,
+    initial_bundle,
+    minimize_rigid_checked,
+)
 
 StopCheck = Callable[[], bool] | None
 
@@ -308,6 +314,7 @@ class RigidBackend(Backend):
                 task.amplitude,
                 p.counter_amplitude,
                 seed=task.seed,
+                checkpoint=d,
             )
         files = StepFiles(d, 0)
         out = seed.with_xy(res.xy)
@@ -323,3 +330,4 @@ class RigidBackend(Backend):
             extra={"checks": checks},
         ).write(files)  # 6.
         files.mark_done()  # 7.
+        clear_checkpoints(d)

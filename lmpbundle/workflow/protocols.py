@@ -16,7 +16,9 @@ tilt depend on l0 at first order; scan l0 (a list in ``bundle.l0``) and extrapol
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+import os
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
 
 import numpy as np
 from scipy.optimize import minimize
@@ -161,6 +163,32 @@ def minimize_rigid(bundle: Bundle, energy_gradient, minimizer: Minimizer) -> Rig
     )
 
 
+def _checkpointed(checkpoint: Path | None, label: str, compute) -> RigidResult:
+    """``compute()``, or the result stored as ``checkpoint/rigid_<label>.npz`` by an earlier,
+    interrupted run of the same step (float64, so the resumed step repeats the uninterrupted one
+    bit for bit); a new result is stored there before it is returned (None: nothing stored)."""
+    if checkpoint is None:
+        return compute()
+    path = Path(checkpoint) / f"rigid_{label}.npz"
+    if path.is_file():
+        with np.load(path) as f:
+            fields = {k: f[k][()] for k in f.files}
+        return RigidResult(
+            **{k: (v if k == "xy" else v.item() if hasattr(v, "item") else v) for k, v in fields.items()}
+        )
+    res = compute()
+    tmp = path.with_name(path.stem + ".tmp.npz")
+    np.savez(tmp, **asdict(res))
+    os.replace(tmp, path)
+    return res
+
+
+def clear_checkpoints(checkpoint: Path) -> None:
+    """Remove the stored minimisations of :func:`minimize_rigid_checked` (once its step is done)."""
+    for p in Path(checkpoint).glob("rigid_*.npz"):
+        p.unlink()
+
+
 OVERLAP = 0.5  # Delta0: two filaments closer than this in one layer pass through each other
 # a kicked minimisation found a distinct, lower state when its energy is lower by more than this
 # (relative): above the scatter of converged minimisations of one state
@@ -180,6 +208,7 @@ def minimize_rigid_checked(
     kick: float = 0.02,
     rtol: float = SADDLE_RTOL,
     overlap: float = OVERLAP,
+    checkpoint: Path | None = None,
 ) -> tuple[RigidResult, dict]:
     """The lowest of several rigid minimisations, checked to be a minimum, not a saddle.
 
@@ -200,7 +229,9 @@ def minimize_rigid_checked(
     cohesion does not forbid (R = 7, L/R = 8: 9 % below every other state, two lines 0.03 apart);
     it is never kept while another start gives a state without overlap, and if none does, the
     result is flagged not converged. Returns the result and a record of the starts and checks
-    (JSON-serialisable)."""
+    (JSON-serialisable). ``checkpoint``: a directory where every start's and kick's minimum is
+    stored as it is found, so that an interrupted call resumes after the last one
+    (:func:`_checkpointed`)."""
     rng = np.random.default_rng(seed)
     sites, _ = fit_lines(bundle)  # the lines' mid-height points: the cross-section of the start
     starts = [
@@ -213,7 +244,10 @@ def minimize_rigid_checked(
         )
         starts.append(bundle.with_xy(lines_to_xy(sites, slopes, bundle)))
     starts.append(bundle.with_xy(lines_to_xy(sites, kick * rng.standard_normal(sites.shape), bundle)))
-    results = [minimize_rigid(b, energy_gradient, minimizer) for b in starts]
+    results = [
+        _checkpointed(checkpoint, f"start{k}", lambda b=b: minimize_rigid(b, energy_gradient, minimizer))
+        for k, b in enumerate(starts)
+    ]
     closest = [closest_approach(r.xy) for r in results]
     apart = [r for r, c in zip(results, closest) if c >= overlap]
     best = min(apart or results, key=lambda r: r.E_coh)
@@ -224,7 +258,9 @@ def minimize_rigid_checked(
     while tries < checks:
         a, b = fit_lines(bundle.with_xy(best.xy))
         kicked = bundle.with_xy(lines_to_xy(a, b + kick * rng.standard_normal(b.shape), bundle))
-        again = minimize_rigid(kicked, energy_gradient, minimizer)
+        again = _checkpointed(
+            checkpoint, f"kick{len(kicks)}", lambda k=kicked: minimize_rigid(k, energy_gradient, minimizer)
+        )
         kicks.append(again.E_coh)
         lower = again.E_coh < best.E_coh and (closest_approach(again.xy) >= overlap or not apart)
         significant = lower and again.E_coh < best.E_coh - rtol * abs(best.E_coh)

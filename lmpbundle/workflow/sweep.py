@@ -19,6 +19,7 @@ Run directory ``<dir>/``::
                             restart_KKKK.data        the start of a resumed deck (step K-1)
                             step_KKKK.{log,dump,data,topology,done}   one per minimum
                             step_KKKK.json           its record (lbfgs and rigid)
+                            rigid_*.npz              a running rigid step's minima so far
 
 A step is complete when its ``.done`` marker exists; the back-end writes the marker after the
 step's log is closed and its dump, data file and record are written (the step contract of
