@@ -79,14 +79,23 @@ def plain_log(ax) -> None:
             axis.set_minor_formatter(_TidyLogFormatter(labelOnlyBase=False))
 
 
+TICK_LABEL_GAP = 0.1  # log10: on a log axis a tick closer than this to the last labelled one is unlabelled
+
+
 def ticks_at(axis, values) -> None:
     """Major ticks of ``axis`` (ax.xaxis, ax.yaxis) at ``values`` (the scanned L/R, say),
-    labelled with :func:`tidy`, and no minor labels."""
+    labelled with :func:`tidy` (on a log axis only those at least TICK_LABEL_GAP decades from the
+    last labelled, so that labels do not run together), and no minor labels."""
     from matplotlib.ticker import FixedFormatter, FixedLocator, NullFormatter
 
     v = np.unique(np.asarray(values, float))
+    labels, last = [], None
+    for x in v:
+        crowded = axis.get_scale() == "log" and last is not None and np.log10(x / last) < TICK_LABEL_GAP
+        labels.append("" if crowded else tidy(x))
+        last = last if crowded else x
     axis.set_major_locator(FixedLocator(v.tolist()))
-    axis.set_major_formatter(FixedFormatter([tidy(x) for x in v]))
+    axis.set_major_formatter(FixedFormatter(labels))
     axis.set_minor_formatter(NullFormatter())
 
 

@@ -379,3 +379,15 @@ def test_a_figure_drawn_twice_is_the_same_file(tmp_path):
     for a, b in zip(*files):
         assert a.read_bytes() == b.read_bytes(), a.suffix
     assert b"/CreationDate" not in files[0][1].read_bytes()  # (two draws in one second would agree anyway)
+
+
+def test_log_axis_ticks_at_scanned_values_do_not_run_together():
+    from matplotlib.figure import Figure
+
+    from lmpbundle.plots import ticks_at
+
+    ax = Figure().subplots()
+    ax.set_xscale("log")
+    ticks_at(ax.xaxis, [0.4, 0.7, 1.0, 1.2, 1.5, 2.0, 12.0, 16.0])
+    labels = [ax.xaxis.get_major_formatter()(v, k) for k, v in enumerate(ax.xaxis.get_majorticklocs())]
+    assert labels == ["0.4", "0.7", "1", "", "1.5", "2", "12", "16"]  # 1.2 is 0.08 decades from 1
