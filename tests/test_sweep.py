@@ -23,7 +23,13 @@ from lmpbundle.geometry.crosssection import disclination
 from lmpbundle.lammps.datafiles import read_bundle
 from lmpbundle.minimize.settings import Minimizer
 from lmpbundle.workflow.config import load_config, parse_config
-from lmpbundle.workflow.protocols import OVERLAP, minimize_rigid_checked, reference_cohesion, richardson
+from lmpbundle.workflow.protocols import (
+    KICK_END,
+    OVERLAP,
+    minimize_rigid_checked,
+    reference_cohesion,
+    richardson,
+)
 from lmpbundle.workflow.storage import read_results
 from lmpbundle.workflow.sweep import check_existing, execute
 
@@ -373,9 +379,9 @@ def test_an_interrupted_rigid_step_resumes_after_its_last_start(tmp_path):
     full, record = minimize_rigid_checked(*args, seed=0, checkpoint=tmp_path)
     n_full = calls["n"]
     stored = sorted(p.name for p in tmp_path.glob("rigid_*.npz"))
-    assert stored[:4] == ["rigid_kick0.npz", "rigid_kick1.npz", "rigid_start0.npz", "rigid_start1.npz"]
+    assert stored[:2] == ["rigid_kick0-kick0.02.npz", "rigid_kick1-kick0.02.npz"]  # L / 2 = 1.5: uncapped
     for p in tmp_path.glob("rigid_*.npz"):
-        if p.name not in ("rigid_start0.npz", "rigid_start1.npz"):
+        if not p.name.startswith(("rigid_start0-", "rigid_start1-")):
             p.unlink()  # the interruption: lost during the third start
     calls["n"] = 0
     resumed, record2 = minimize_rigid_checked(*args, seed=0, checkpoint=tmp_path)
@@ -384,6 +390,20 @@ def test_an_interrupted_rigid_step_resumes_after_its_last_start(tmp_path):
     assert record2 == record
     plain, record3 = minimize_rigid_checked(*args, seed=0)
     assert np.array_equal(plain.xy, full.xy) and record3 == record
+
+
+def test_rigid_kicks_move_a_long_bundles_ends_by_at_most_kick_end(tmp_path):
+    # slopes of rms 0.02 would move the ends of this L = 24 bundle by 0.24 rms; the kick is
+    # capped so that they move by KICK_END: 0.2 / 12 in slope, and no kicked state crosses
+    b = extrude(disclination(3.0, "7"), 3.0, 8.0, 0.4)
+    _, record = minimize_rigid_checked(
+        b, 3.0, reference_cohesion(b, 1.0), Minimizer(etol=1e-10), 0, 0.3, 0.5, seed=0, checkpoint=tmp_path
+    )
+    kicks = sorted(tmp_path.glob("rigid_kick*.npz"))
+    assert kicks and all(p.name.endswith(f"-kick{KICK_END / 12:.6g}.npz") for p in kicks)
+    for p in kicks:
+        with np.load(p) as f:
+            assert closest_approach(f["xy"]) >= OVERLAP
 
 
 def _scalars(result) -> dict:

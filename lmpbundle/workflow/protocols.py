@@ -190,6 +190,11 @@ def clear_checkpoints(checkpoint: Path) -> None:
 
 
 OVERLAP = 0.5  # Delta0: two filaments closer than this in one layer pass through each other
+# the rigid kicks move a bundle's ends by at most this (Delta0, rms): slopes of rms ``kick`` would
+# move the ends of a long bundle by kick L / 2 (1.2 Delta0 at R = 5, L/R = 24), so far that
+# neighbours cross and the kicked minimisation crawls through thousands of evaluations in a state
+# that cannot be kept (lines that crossed stay crossed)
+KICK_END = 0.2
 # a kicked minimisation found a distinct, lower state when its energy is lower by more than this
 # (relative): above the scatter of converged minimisations of one state
 SADDLE_RTOL = 1e-6
@@ -216,12 +221,13 @@ def minimize_rigid_checked(
     with dtheta = 0), ``restarts`` counter-twist patterns (:func:`counter_twist_slopes`) with a
     random direction, mean tilt uniform in [0, 2 theta_m] and counter-twist in [0, 2 dtheta]
     (numpy generator seeded with ``seed``: reproducible), and the straight bundle kicked (random
-    slopes of rms ``kick``). In a long bundle a counter-twist start makes neighbours cross
-    (rigid lines that crossed stay crossed, at several times the straight bundle's energy); the
+    slopes of rms ``kick``, at most KICK_END / (L / 2): the ends move at most KICK_END). In a
+    long bundle a counter-twist start makes neighbours cross (rigid lines that crossed stay
+    crossed, at several times the straight bundle's energy); the
     parallel lines of the uniform tilt cannot cross, and reach the tilted state where the
     untilted one is a local minimum too (R = 5, L/R = 12: 12.5 degrees; the kicked straight
     bundle stays untilted, 2.7e-4 higher in energy). The lowest minimum is
-    then kicked (random slopes of rms ``kick``) and minimised again, up to ``checks`` times: if
+    then kicked (random slopes of that rms) and minimised again, up to ``checks`` times: if
     that lands lower (by more than ``rtol`` relative: a distinct state, not the scatter of
     imperfectly converged minimisations), the kicks start again; the lowest state found is kept.
     A state in which two filaments come closer than ``overlap`` (Delta0, in one layer:
@@ -233,6 +239,7 @@ def minimize_rigid_checked(
     stored as it is found, so that an interrupted call resumes after the last one
     (:func:`_checkpointed`)."""
     rng = np.random.default_rng(seed)
+    kick = min(kick, KICK_END / max(0.5 * bundle.length, bundle.l0))
     sites, _ = fit_lines(bundle)  # the lines' mid-height points: the cross-section of the start
     starts = [
         bundle,
@@ -244,8 +251,11 @@ def minimize_rigid_checked(
         )
         starts.append(bundle.with_xy(lines_to_xy(sites, slopes, bundle)))
     starts.append(bundle.with_xy(lines_to_xy(sites, kick * rng.standard_normal(sites.shape), bundle)))
+    # the labels carry the kick, which the kicked start and the kicks were made with
     results = [
-        _checkpointed(checkpoint, f"start{k}", lambda b=b: minimize_rigid(b, energy_gradient, minimizer))
+        _checkpointed(
+            checkpoint, f"start{k}-kick{kick:.6g}", lambda b=b: minimize_rigid(b, energy_gradient, minimizer)
+        )
         for k, b in enumerate(starts)
     ]
     closest = [closest_approach(r.xy) for r in results]
@@ -259,7 +269,9 @@ def minimize_rigid_checked(
         a, b = fit_lines(bundle.with_xy(best.xy))
         kicked = bundle.with_xy(lines_to_xy(a, b + kick * rng.standard_normal(b.shape), bundle))
         again = _checkpointed(
-            checkpoint, f"kick{len(kicks)}", lambda k=kicked: minimize_rigid(k, energy_gradient, minimizer)
+            checkpoint,
+            f"kick{len(kicks)}-kick{kick:.6g}",
+            lambda k=kicked: minimize_rigid(k, energy_gradient, minimizer),
         )
         kicks.append(again.E_coh)
         lower = again.E_coh < best.E_coh and (closest_approach(again.xy) >= overlap or not apart)
