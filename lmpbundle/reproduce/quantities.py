@@ -103,7 +103,7 @@ def l0_scan(data: dict) -> L0Scan:
     require(len(set(l0s)) == len(l0s), "tasks", ", ".join(data["tasks"]), "one task (one seed) per l0")
     steps = min(len(t["gamma"]) for t in ts)
     tilt = np.array([np.asarray(t["mean_tilt"][:steps], float) for t in ts])
-    l0 = np.array([t["attrs"]["l0"] for t in ts])
+    l0 = np.array(l0s, float)
     extrapolated = np.array([richardson(l0, tilt[:, k]) for k in range(steps)]) if len(ts) >= 2 else tilt[0]
     return L0Scan(
         np.asarray(ts[0]["gamma"][:steps], float),

@@ -171,11 +171,8 @@ def _checkpointed(checkpoint: Path | None, label: str, compute) -> RigidResult:
         return compute()
     path = Path(checkpoint) / f"rigid_{label}.npz"
     if path.is_file():
-        with np.load(path) as f:
-            fields = {k: f[k][()] for k in f.files}
-        return RigidResult(
-            **{k: (v if k == "xy" else v.item() if hasattr(v, "item") else v) for k, v in fields.items()}
-        )
+        with np.load(path) as f:  # xy an array, every other field a 0-d one
+            return RigidResult(**{k: f[k] if k == "xy" else f[k].item() for k in f.files})
     res = compute()
     tmp = path.with_name(path.stem + ".tmp.npz")
     np.savez(tmp, **asdict(res))
