@@ -371,7 +371,8 @@ def _bundle_minimum(b: Bundle, m: Model, workdir: Path, minimizer: Minimizer, ra
         f"benchmark: time to minimum, bundle/lbfgs on {ranks} ranks",
         "thermo 1\nreset_timestep 0\n"
         f"bundle/minimize {minimizer.etol!r} {minimizer.ftol!r} {minimizer.maxiter} {minimizer.maxeval} "
-        f"memory {minimizer.memory} maxrun {minimizer.max_run!r} patience {minimizer.max_run_patience}\n",
+        f"memory {minimizer.memory} coarse {'none' if minimizer.coarse is None else minimizer.coarse} "
+        f"maxrun {minimizer.max_run!r} patience {minimizer.max_run_patience}\n",
     )
     cmd = lammps_command(ranks) + ["-in", "min.in", "-log", "min.log", "-screen", "none", "-nocite"]
     t = time.perf_counter()

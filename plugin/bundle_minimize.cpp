@@ -148,6 +148,15 @@ constexpr int kWolfeSteps = 20, kZoomSteps = 10, kHalvings = 30;
 // REBUILD_CHANGE of lmpbundle/minimize/precondition.py
 constexpr int kRefreshEvery = 25;
 constexpr double kRefreshChange = 0.25;
+// the coarse correction (bundle_precondition.h) is measured at the first of those checks that
+// keeps P (from the start, or the second after a rebuild of P: while P is still following a
+// state that twists up, the correction would be dropped at the next check): forward differences along
+// each direction scaled to move a vertex by at most kCoarseStep (Delta0); curvatures below
+// kCoarseFloor times the shift (1e-6 eps by default) are left out. The soft modes it is for lie
+// at 1e-6 .. 1e-4 eps (7-fold R = 10, L/R = 8, gamma = 1,990: 4e-6, 1.7e-5, ...), the
+// symmetries at ~1e-7 eps
+constexpr double kCoarseStep = 1e-3;
+constexpr double kCoarseFloor = 1e-4;
 
 /* ---------------------------------------------------------------------- */
 // Layer blocks and the atoms of this rank: which block entry each local atom is, on which rank.
@@ -305,6 +314,7 @@ class Lbfgs : protected Pointers {
     double shift;    // <= 0: the default
     double maxrun;    // a segment's largest in-plane run over one layer (Delta0) allowed; <= 0: any
     bigint patience;    // stop when maxrun is exceeded at this many checks in a row
+    int coarse;    // the coarse correction's Legendre order along z; < 0: none
   };
 
   Lbfgs(LAMMPS *lmp, FixBundleContact *fix, const Settings &s) : Pointers(lmp), fix(fix), set(s) {}
@@ -316,6 +326,9 @@ class Lbfgs : protected Pointers {
   LayerBlocks blocks;
   std::unique_ptr<AtomMap> map;
   std::unique_ptr<StraightBundlePreconditioner> pre;
+  std::unique_ptr<CoarseCorrection> coarse;
+  int coarse_builds = 0;
+  bigint coarse_evaluations = 0;
   Compute *pe = nullptr;
   size_t n = 0;
   bigint neval = 0;
@@ -339,6 +352,7 @@ class Lbfgs : protected Pointers {
   std::vector<double> tilt_weights(double &slope);
   void build_preconditioner(const std::vector<double> &weight, double B, double shift);
   bool refresh_preconditioner(double B, double shift);
+  bool build_coarse(bigint it, double floor);
   int refreshes = 0;
 
   void setup_blocks();
@@ -492,6 +506,7 @@ void Lbfgs::precondition(const std::vector<double> &v, std::vector<double> &out)
   if (pre) {
     const double t = platform::walltime();
     pre->apply(v.data(), out.data());
+    if (coarse) coarse->add(v.data(), out.data());
     time_preconditioner += platform::walltime() - t;
   } else {
     std::copy(v.begin(), v.begin() + n, out.begin());
@@ -755,10 +770,53 @@ bool Lbfgs::refresh_preconditioner(double B, double shift)
   const std::vector<double> weight = tilt_weights(fresh);
   if (std::fabs(fresh - omega) <= kRefreshChange * std::max(omega, shift)) return false;
   omega = fresh;
+  if (comm->me == 0)
+    utils::logmesg(lmp, "  bundle/minimize: preconditioner rebuilt, slope stiffness {:.8g}\n", omega);
   build_preconditioner(weight, B, shift);
   ++refreshes;
   stored = 0;
+  coarse.reset();    // measured with the old P's state; built again at a later check
   precondition(g, pg);
+  return true;
+}
+
+// The coarse correction at the current point x (gradient g): Z^T H Z from one evaluation per
+// direction, H z_j ~ (grad E(x + h z_j) - g) / h. False (and nothing changed) if the evaluations
+// left would not cover it; else the stored pairs are cleared (they fit the P^-1 before it) and
+// the atoms hold the last of those evaluations
+bool Lbfgs::build_coarse(bigint it, double floor)
+{
+  auto c = std::make_unique<CoarseCorrection>(world, blocks, x.data(), set.coarse);
+  const int k = c->size();
+  if (neval + k >= set.maxeval) return false;
+  std::vector<double> zj(n), zhz((size_t) k * k, 0.0);
+  for (int j = 0; j < k; ++j) {
+    c->column(j, zj.data());
+    double loc[2], top = 0.0;
+    kernel_norms(zj.data(), n, loc);
+    MPI_Allreduce(&loc[1], &top, 1, MPI_DOUBLE, MPI_MAX, world);
+    if (!(top > 0.0)) continue;    // no such direction (a dependent one: Z^T Z drops it)
+    const double h = kCoarseStep / top;
+    kernel_step(x.data(), zj.data(), h, xt.data(), n);
+    evaluate(xt, gt);
+    for (size_t q = 0; q < n; ++q) gt[q] = (gt[q] - g[q]) / h;
+    const std::vector<double> hz = c->project(gt.data());
+    for (int i = 0; i < k; ++i) zhz[(size_t) i * k + j] = hz[i];
+  }
+  double range[2];
+  try {
+    c->set_curvature(zhz, floor, range);
+  } catch (std::exception &e) {
+    error->all(FLERR, "bundle/minimize: {}", e.what());
+  }
+  coarse = std::move(c);
+  ++coarse_builds;
+  coarse_evaluations += k;
+  stored = 0;
+  precondition(g, pg);
+  if (comm->me == 0)
+    utils::logmesg(lmp, "  bundle/minimize: coarse correction at iteration {}: {} directions, curvatures {:.6g} .. "
+                   "{:.6g}\n", it, k, range[0], range[1]);
   return true;
 }
 
@@ -796,6 +854,7 @@ void Lbfgs::run()
     build_preconditioner(set.tilted ? tilt_weights(omega) : std::vector<double>(blocks.nfil, 1.0), B, shift);
   }
   const double omega_start = omega;
+  bigint last_refresh = -kRefreshEvery;    // the iteration P was last rebuilt at (the start: as if one check before)
   const int m = set.memory;
   S.assign(m + 1, std::vector<double>(n));
   Z.assign(m + 1, std::vector<double>(n));
@@ -878,7 +937,16 @@ void Lbfgs::run()
     ++it;
     ++update->ntimestep;
     // (the energy test waits for a step with the new P: the first after clearing is a short one)
-    const bool rebuilt = pre && set.tilted && it % kRefreshEvery == 0 && refresh_preconditioner(B, shift);
+    bool rebuilt = false;
+    if (pre && it % kRefreshEvery == 0) {
+      rebuilt = set.tilted && refresh_preconditioner(B, shift);
+      if (rebuilt) last_refresh = it;
+      if (!rebuilt && set.coarse >= 0 && !coarse && it - last_refresh >= 2 * kRefreshEvery &&
+          build_coarse(it, kCoarseFloor * shift)) {
+        rebuilt = true;
+        atoms_at_x = false;
+      }
+    }
     if (every > 0 && it % every == 0) {
       utils::logmesg(lmp, "  bundle/minimize: iteration {} E {:.17g} fnorm {:.6g} evaluations {} time {:.6f}\n", it, E,
                      fn[0], neval, platform::walltime() - t0);
@@ -911,6 +979,7 @@ void Lbfgs::run()
                    "  Energy initial, next-to-last, final = \n"
                    "    {:25.17g} {:25.17g} {:25.17g}\n"
                    "  Search direction = preconditioned L-BFGS (bundle/minimize, memory {}, precondition {})\n"
+                   "  Coarse correction = {}\n"
                    "  Iterations, force evaluations = {} {}\n\n"
                    "  Force two-norm initial, final = {:.17g} {:.17g}\n"
                    "  Force max component initial, final = {:.17g} {:.17g}\n"
@@ -918,7 +987,11 @@ void Lbfgs::run()
                    "  Time in force evaluations, preconditioner, the rest (s) = {:.6g} {:.6g} {:.6g}\n\n"
                    "  Neighbor list builds = {}\n\n"
                    "Loop time of {:.6g} on {} procs for {} steps with {} atoms\n\n",
-                   stop, E0, Eprev, E, set.memory, preconditioner, it, neval,
+                   stop, E0, Eprev, E, set.memory, preconditioner,
+                   set.coarse < 0 || !pre ? std::string("none")
+                                          : fmt::format("order {}, built {} times, {} evaluations", set.coarse,
+                                                        coarse_builds, coarse_evaluations),
+                   it, neval,
                    fnorm0, fn[0], fmax0,
                    fn[1], alpha, time_forces, time_preconditioner,
                    platform::walltime() - t0 - time_forces - time_preconditioner, neighbor->ncalls,
@@ -933,7 +1006,7 @@ void BundleMinimize::command(int narg, char **arg)
 {
   if (narg < 4)
     error->all(FLERR, "Illegal bundle/minimize command: bundle/minimize etol ftol maxiter maxeval "
-               "[memory M] [precondition tilted|straight|none] [shift S] [maxrun R] [patience N]");
+               "[memory M] [precondition tilted|straight|none] [coarse K|none] [shift S] [maxrun R] [patience N]");
   if (domain->box_exist == 0) error->all(FLERR, "bundle/minimize command before simulation box is defined");
   Lbfgs::Settings s;
   s.etol = utils::numeric(FLERR, arg[0], false, lmp);
@@ -946,6 +1019,7 @@ void BundleMinimize::command(int narg, char **arg)
   s.shift = 0.0;
   s.maxrun = 0.0;
   s.patience = 1;
+  s.coarse = 4;
   if (!(s.etol >= 0.0 && s.etol < 1.0)) error->all(FLERR, "bundle/minimize: etol = {} (allowed: 0 <= etol < 1)", s.etol);
   if (!(s.ftol >= 0.0)) error->all(FLERR, "bundle/minimize: ftol = {} (allowed: ftol >= 0)", s.ftol);
   if (s.maxiter < 0) error->all(FLERR, "bundle/minimize: maxiter = {} (allowed: >= 0)", s.maxiter);
@@ -963,6 +1037,15 @@ void BundleMinimize::command(int narg, char **arg)
         error->all(FLERR, "bundle/minimize: precondition = {} (allowed: tilted, straight, none)", v);
       s.precondition = v != "none";
       s.tilted = v == "tilted";
+    } else if (key == "coarse") {
+      const std::string v = arg[iarg + 1];
+      if (v == "none") {
+        s.coarse = -1;
+      } else {
+        s.coarse = utils::is_integer(v) && v[0] != '-' && v.size() <= 2 ? std::stoi(v) : -1;
+        if (s.coarse < 0 || s.coarse > 16)
+          error->all(FLERR, "bundle/minimize: coarse = {} (allowed: none or an integer 0 .. 16)", v);
+      }
     } else if (key == "shift") {
       s.shift = utils::numeric(FLERR, arg[iarg + 1], false, lmp);
       if (!(s.shift > 0.0)) error->all(FLERR, "bundle/minimize: shift = {} (allowed: > 0)", s.shift);
@@ -973,8 +1056,8 @@ void BundleMinimize::command(int narg, char **arg)
       s.patience = utils::bnumeric(FLERR, arg[iarg + 1], false, lmp);
       if (s.patience < 1) error->all(FLERR, "bundle/minimize: patience = {} (allowed: an integer >= 1)", s.patience);
     } else {
-      error->all(FLERR, "bundle/minimize: unknown keyword {} (allowed: memory, precondition, shift, maxrun, "
-                 "patience)", key);
+      error->all(FLERR, "bundle/minimize: unknown keyword {} (allowed: memory, precondition, coarse, shift, "
+                 "maxrun, patience)", key);
     }
   }
   auto fixes = modify->get_fix_by_style("^bundle/contact$");

@@ -248,3 +248,158 @@ void StraightBundlePreconditioner::apply(const double *g, double *out)
     for (int j = 0; j < n2; ++j) o[j] = (double) (row[j] * sf);
   }
 }
+
+/* ---------------------------------------------------------------------- */
+
+CoarseCorrection::CoarseCorrection(MPI_Comm world_, const LayerBlocks &blocks_, const double *x, int order_) :
+    world(world_), blocks(blocks_), order(order_), k(6 * (order_ + 1))
+{
+  const int nf = blocks.nfil, nl = blocks.count();
+  std::vector<double> cx(nl, 0.0), cy(nl, 0.0);
+  for (int f = 0; f < nf; ++f)
+    for (int l = 0; l < nl; ++l) {
+      cx[l] += x[(size_t) f * 2 * nl + 2 * l] / nf;
+      cy[l] += x[(size_t) f * 2 * nl + 2 * l + 1] / nf;
+    }
+  rel.resize(blocks.size());
+  for (int f = 0; f < nf; ++f)
+    for (int l = 0; l < nl; ++l) {
+      const size_t q = (size_t) f * 2 * nl + 2 * l;
+      rel[q] = x[q] - cx[l];
+      rel[q + 1] = x[q + 1] - cy[l];
+    }
+  legendre.assign((size_t) (order + 1) * nl, 0.0);
+  const int nv = blocks.nlayer;
+  for (int l = 0; l < nl; ++l) {
+    const double z = nv > 1 ? 2.0 * (blocks.first() + l) / (nv - 1) - 1.0 : 0.0;
+    double prev = 1.0, cur = z;
+    legendre[l] = 1.0;
+    if (order >= 1) legendre[(size_t) nl + l] = z;
+    for (int p = 1; p < order; ++p) {
+      const double next = ((2 * p + 1) * z * cur - p * prev) / (p + 1);
+      legendre[(size_t) (p + 1) * nl + l] = next;
+      prev = cur;
+      cur = next;
+    }
+  }
+  gram.assign((size_t) k * k, 0.0);
+  std::vector<double> zj(blocks.size());
+  for (int j = 0; j < k; ++j) {
+    column(j, zj.data());
+    const std::vector<double> c = project(zj.data());
+    for (int i = 0; i < k; ++i) gram[(size_t) i * k + j] = c[i];
+  }
+}
+
+void CoarseCorrection::column(int j, double *out) const
+{
+  const int nf = blocks.nfil, nl = blocks.count(), a = j % 6;
+  const double *p = &legendre[(size_t) (j / 6) * nl];
+  for (int f = 0; f < nf; ++f)
+    for (int l = 0; l < nl; ++l) {
+      const size_t q = (size_t) f * 2 * nl + 2 * l;
+      const double rx = rel[q], ry = rel[q + 1];
+      // fields 0, 1: translation in x, y; 2, 3: x moved by rx, ry; 4, 5: y moved by rx, ry
+      const double fx[6] = {1.0, 0.0, rx, ry, 0.0, 0.0}, fy[6] = {0.0, 1.0, 0.0, 0.0, rx, ry};
+      out[q] = fx[a] * p[l];
+      out[q + 1] = fy[a] * p[l];
+    }
+}
+
+// per layer of this block the six field sums of v (6 x layers, field-major)
+std::vector<double> CoarseCorrection::field_sums(const double *v) const
+{
+  const int nf = blocks.nfil, nl = blocks.count();
+  std::vector<double> s((size_t) 6 * nl, 0.0);
+  for (int f = 0; f < nf; ++f)
+    for (int l = 0; l < nl; ++l) {
+      const size_t q = (size_t) f * 2 * nl + 2 * l;
+      const double rx = rel[q], ry = rel[q + 1], vx = v[q], vy = v[q + 1];
+      s[l] += vx;
+      s[(size_t) nl + l] += vy;
+      s[(size_t) 2 * nl + l] += rx * vx;
+      s[(size_t) 3 * nl + l] += ry * vx;
+      s[(size_t) 4 * nl + l] += rx * vy;
+      s[(size_t) 5 * nl + l] += ry * vy;
+    }
+  return s;
+}
+
+std::vector<double> CoarseCorrection::project(const double *v) const
+{
+  const int nl = blocks.count();
+  const std::vector<double> s = field_sums(v);
+  std::vector<double> loc(k, 0.0), all(k, 0.0);
+  for (int j = 0; j < k; ++j) {
+    const double *p = &legendre[(size_t) (j / 6) * nl], *sa = &s[(size_t) (j % 6) * nl];
+    for (int l = 0; l < nl; ++l) loc[j] += p[l] * sa[l];
+  }
+  MPI_Allreduce(loc.data(), all.data(), k, MPI_DOUBLE, MPI_SUM, world);
+  return all;
+}
+
+void CoarseCorrection::set_curvature(const std::vector<double> &zhz, double floor, double range[2])
+{
+  // an orthonormal basis of span Z: W = V_r Lambda_r^(-1/2) from Z^T Z = V Lambda V^T (the
+  // directions with Lambda below 1e-12 of its largest are dependent and dropped)
+  std::vector<double> V(gram), lam(k);
+  if (scipy_LAPACKE_dsyevd(LAPACK_ROW_MAJOR, 'V', 'U', k, V.data(), k, lam.data()) != 0)
+    throw std::runtime_error("eigendecomposition of the coarse directions' Gram matrix failed");
+  std::vector<int> kept;
+  for (int i = 0; i < k; ++i)
+    if (lam[i] > 1e-12 * lam[k - 1]) kept.push_back(i);
+  const int r = (int) kept.size();
+  std::vector<double> W((size_t) k * r);
+  for (int i = 0; i < k; ++i)
+    for (int c = 0; c < r; ++c) W[(size_t) i * r + c] = V[(size_t) i * k + kept[c]] / std::sqrt(lam[kept[c]]);
+  // H in that basis, W^T (Z^T H Z) W, symmetrised
+  std::vector<double> E((size_t) r * r, 0.0), mu(r);
+  for (int a = 0; a < r; ++a)
+    for (int b = 0; b < r; ++b) {
+      double e = 0.0;
+      for (int i = 0; i < k; ++i)
+        for (int j = 0; j < k; ++j)
+          e += W[(size_t) i * r + a] * 0.5 * (zhz[(size_t) i * k + j] + zhz[(size_t) j * k + i]) * W[(size_t) j * r + b];
+      E[(size_t) a * r + b] = e;
+    }
+  if (r > 0 && scipy_LAPACKE_dsyevd(LAPACK_ROW_MAJOR, 'V', 'U', r, E.data(), r, mu.data()) != 0)
+    throw std::runtime_error("eigendecomposition of the coarse curvature failed");
+  range[0] = r ? mu[0] : 0.0;
+  range[1] = r ? mu[r - 1] : 0.0;
+  // (Z^T H Z)^-1 in the basis Z: W Y diag(1 / |mu|) Y^T W^T over the |mu| above floor, Y the
+  // eigenvectors of E
+  std::vector<double> WY((size_t) k * r, 0.0);
+  for (int i = 0; i < k; ++i)
+    for (int c = 0; c < r; ++c)
+      for (int a = 0; a < r; ++a) WY[(size_t) i * r + c] += W[(size_t) i * r + a] * E[(size_t) a * r + c];
+  inverse.assign((size_t) k * k, 0.0);
+  for (int c = 0; c < r; ++c) {
+    if (!(std::fabs(mu[c]) > floor)) continue;    // a symmetry of E, or the differences' noise
+    const double w = 1.0 / std::fabs(mu[c]);
+    for (int i = 0; i < k; ++i)
+      for (int j = 0; j < k; ++j) inverse[(size_t) i * k + j] += WY[(size_t) i * r + c] * w * WY[(size_t) j * r + c];
+  }
+}
+
+void CoarseCorrection::add(const double *v, double *out) const
+{
+  const int nf = blocks.nfil, nl = blocks.count();
+  const std::vector<double> zv = project(v);
+  std::vector<double> coef(k, 0.0);
+  for (int i = 0; i < k; ++i)
+    for (int j = 0; j < k; ++j) coef[i] += inverse[(size_t) i * k + j] * zv[j];
+  // per layer the six fields' amplitudes, sum_p P_p(z_l) coef[a + 6 p]
+  std::vector<double> c((size_t) 6 * nl, 0.0);
+  for (int j = 0; j < k; ++j) {
+    const double *p = &legendre[(size_t) (j / 6) * nl];
+    double *ca = &c[(size_t) (j % 6) * nl];
+    for (int l = 0; l < nl; ++l) ca[l] += p[l] * coef[j];
+  }
+  for (int f = 0; f < nf; ++f)
+    for (int l = 0; l < nl; ++l) {
+      const size_t q = (size_t) f * 2 * nl + 2 * l;
+      const double rx = rel[q], ry = rel[q + 1];
+      out[q] += c[l] + c[(size_t) 2 * nl + l] * rx + c[(size_t) 3 * nl + l] * ry;
+      out[q + 1] += c[(size_t) nl + l] + c[(size_t) 4 * nl + l] * rx + c[(size_t) 5 * nl + l] * ry;
+    }
+}

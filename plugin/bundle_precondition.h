@@ -70,6 +70,46 @@ class StraightBundlePreconditioner {
   void from_pencils();
 };
 
+/* The coarse correction of P^-1 for bundle/minimize (docs/minimizers.md, "The coarse correction").
+   P misses the soft global modes of a leaned, twisted bundle: a change of lean together with the
+   stretch of the cross-section it needs costs almost nothing, while P charges the lean its slope
+   stiffness and the stretch its springs, and L-BFGS crawls along such modes for hundreds of
+   evaluations. The correction adds Z (Z^T H Z)^-1 Z^T to P^-1: Z the per-layer affine displacements
+   (the translation in x and y, and the four entries of a linear map of the positions about the
+   layer's centroid) times the Legendre polynomials P_0 .. P_order of z, 6 (order + 1) directions;
+   Z^T H Z the Hessian in them, measured by the caller (forward differences of the gradient). In
+   an orthonormal basis of span Z its eigenvalues are taken by magnitude (positive semidefinite also
+   where the state is not a minimum), and those below `floor` are left out: the symmetries of E (a
+   rigid translation or rotation of the whole bundle), which the differences give as ~1e-7 eps,
+   would otherwise be inverted into huge steps. Vectors live
+   in the layer blocks of StraightBundlePreconditioner. */
+class CoarseCorrection {
+ public:
+  // the directions at the positions x (this rank's layer block)
+  CoarseCorrection(MPI_Comm world, const LayerBlocks &blocks, const double *x, int order);
+  int size() const { return k; }
+  // direction j (field j % 6 times P_(j / 6)) on this rank's block
+  void column(int j, double *out) const;
+  // Z^T v, summed over the ranks (k entries)
+  std::vector<double> project(const double *v) const;
+  // the correction from Z^T H Z (k x k, entry (i, j) = z_i . H z_j, symmetrised here), its
+  // eigenvalues of magnitude below floor left out; the smallest and largest eigenvalue of H in
+  // span Z into range
+  void set_curvature(const std::vector<double> &zhz, double floor, double range[2]);
+  // out += Z (Z^T H Z)^-1 Z^T v
+  void add(const double *v, double *out) const;
+
+ private:
+  MPI_Comm world;
+  LayerBlocks blocks;
+  int order = 0, k = 0;
+  std::vector<double> rel;         // the positions about their layer's centroid, laid out as the vectors
+  std::vector<double> legendre;    // (order + 1) x this block's layers: P_p(z_l), z from -1 to 1
+  std::vector<double> gram;        // Z^T Z (k x k)
+  std::vector<double> inverse;     // (Z^T H Z)^-1 in the basis Z, as used by add (k x k)
+  std::vector<double> field_sums(const double *v) const;
+};
+
 }    // namespace LAMMPS_NS
 
 #endif

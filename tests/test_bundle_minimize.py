@@ -145,8 +145,9 @@ def test_stop_criteria_caps_and_the_preconditioner(tmp_path):
         stop, it, ev = _minimize_in_session(s, tmp_path, "1e-12 1e-8 1000 5")
         assert stop == "max force evaluations" and ev >= 5
     # the straight bundle's Hessian as preconditioner: the condition number ~ (L / l0)^4 is gone
+    # (without the coarse correction, which takes this bundle to a lower state: the next test)
     with LammpsSession(b, m, tmp_path) as s:
-        stop, _, with_p = _minimize_in_session(s, tmp_path, "1e-10 1e-8 20000 20000")
+        stop, _, with_p = _minimize_in_session(s, tmp_path, "1e-10 1e-8 20000 20000 coarse none")
         E_p = s.lmp.get_thermo("pe")
     with LammpsSession(b, m, tmp_path) as s:
         stop_none, _, without = _minimize_in_session(
@@ -158,6 +159,25 @@ def test_stop_criteria_caps_and_the_preconditioner(tmp_path):
     assert E_none == pytest.approx(E_p, rel=1e-6) or stop_none != "energy tolerance"
 
 
+def test_the_coarse_correction_takes_a_stalled_minimisation_to_a_lower_minimum(tmp_path):
+    # From this seed the L-BFGS on P alone stops on the energy test on a plateau 2e-5 (relative)
+    # above a lower state, and stays there also without tolerances; with the coarse correction
+    # (built once, at the first check that kept P) it goes on to the lower state, on 1 and 2
+    # ranks alike, and the Python reference L-BFGS started there finds nothing lower: a minimum
+    b, m = _seeded(length_ratio=4.0)
+    plain = lammps_minimize(b, m, tmp_path / "plain", Minimizer(coarse="none"))
+    runs = {r: lammps_minimize(b, m, tmp_path / f"np{r}", Minimizer(), np_ranks=r) for r in (1, 2)}
+    assert plain.converged and all(r.converged for r in runs.values())
+    assert runs[1].E_total < plain.E_total * (1 - 1e-5)
+    assert runs[2].E_total == pytest.approx(runs[1].E_total, rel=1e-9)
+    log = "".join(p.read_text() for p in (tmp_path / "np1").glob("*log*"))
+    assert re.search(r"Coarse correction = order 4, built 1 times, 30 evaluations", log)
+    low = read_bundle(tmp_path / "np1" / "minimum.data")
+    assert reference.energy(low.xy, low.pairs, m).E_total == pytest.approx(runs[1].E_total, rel=1e-10)
+    ref = lammps_minimize(low, m, tmp_path / "ref", Minimizer("lbfgs", etol=1e-12))
+    assert ref.E_total >= runs[1].E_total * (1 - 1e-9)
+
+
 @pytest.mark.parametrize(
     "args, message",
     [
@@ -165,6 +185,9 @@ def test_stop_criteria_caps_and_the_preconditioner(tmp_path):
         ("1e-10 1e-8 100 100 memory -3", "memory = -3"),
         ("1e-10 1e-8 100 100 precondition diagonal", "precondition = diagonal"),
         ("1e-10 1e-8 100 100 shift 0", "shift = 0"),
+        ("1e-10 1e-8 100 100 coarse -1", "coarse = -1"),
+        ("1e-10 1e-8 100 100 coarse two", "coarse = two"),
+        ("1e-10 1e-8 100 100 coarse 17", "coarse = 17"),
         ("1e-10 1e-8 100 100 maxrun -1", "maxrun = -1"),
         ("1e-10 1e-8 100 100 maxrun 1 patience 0", "patience = 0"),
         ("1.5 1e-8 100 100", "etol = 1.5"),

@@ -68,6 +68,7 @@ def _minimizer_vars(minimizer: Minimizer) -> dict:
         memory=int(minimizer.memory),
         max_run=minimizer.max_run,
         max_run_patience=int(minimizer.max_run_patience),
+        coarse="none" if minimizer.coarse is None else int(minimizer.coarse),
     )
 
 

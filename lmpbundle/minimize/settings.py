@@ -35,6 +35,11 @@ class Minimizer:
 
     ``memory``: the (s, y) pairs the two L-BFGS styles keep (LAMMPS's styles have none).
 
+    ``coarse``: bundle/lbfgs's coarse correction of its preconditioner, the Legendre order K
+    along z of its 6 (K + 1) global directions (docs/minimizers.md, "The coarse correction");
+    ``"none"`` or None: off. The Python ``lbfgs`` has none (it is the reference for the
+    minimum, not for the path).
+
     ``max_run`` (Delta0): the largest in-plane run of a segment over one layer that a minimum
     may have (docs/model.md, "Resolution"); a minimum beyond it is not converged. The two
     L-BFGS styles stop with ``max run`` once their state has exceeded it for
@@ -54,6 +59,7 @@ class Minimizer:
     memory: int = 8
     max_run: float = 1.0
     max_run_patience: int = 250
+    coarse: int | None = 4
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731
@@ -80,6 +86,10 @@ class Minimizer:
         set_("maxeval", integer("minimizer.maxeval", self.maxeval, "integer >= 1", lambda x: x >= 1))
         set_("memory", integer("minimizer.memory", self.memory, "integer 1 .. 100", lambda x: 1 <= x <= 100))
         set_("max_run", number("minimizer.max_run", self.max_run, "max_run > 0 (Delta0)", lambda x: x > 0))
+        if self.coarse is not None and self.coarse != "none":
+            set_("coarse", integer("minimizer.coarse", self.coarse, 'none or an integer 0 .. 16', lambda x: 0 <= x <= 16))
+        else:
+            set_("coarse", None)
         set_(
             "max_run_patience",
             integer("minimizer.max_run_patience", self.max_run_patience, "integer >= 1", lambda x: x >= 1),

@@ -212,6 +212,7 @@ _SCHEMA = {
         "memory",
         "max_run",
         "max_run_patience",
+        "coarse",
     },
     "resources": {"ranks_per_run", "parallel_runs"},
     "cluster": {
