@@ -136,6 +136,16 @@ def test_tiny_sweep_end_to_end(tmp_path, style):
     (out / "config.resolved.json").write_text(json.dumps(resolved))
     with pytest.raises(InputError, match=r"minimizer.max_run \(None in the run, 1.0 here\)"):
         execute(cfg, out, quiet=True)
+    # one written before minimizer.coarse existed: bundle/lbfgs ran without the coarse correction
+    # (resumed with coarse = "none", refused by name with the default); the other styles have none
+    resolved["minimizer"]["max_run"] = 1.0
+    del resolved["minimizer"]["coarse"]
+    (out / "config.resolved.json").write_text(json.dumps(resolved))
+    if style == "bundle/lbfgs":
+        with pytest.raises(InputError, match=r"minimizer.coarse \(None in the run, 4 here\)"):
+            execute(cfg, out, quiet=True)
+        cfg = _config(tmp_path, TINY.replace("[minimizer]", '[minimizer]\ncoarse = "none"'), "plain.toml")
+    assert execute(cfg, out, quiet=True).computed_steps == 0
 
 
 def test_lbfgs_minima_are_at_or_below_the_decks_cg(tmp_path):
@@ -292,6 +302,8 @@ def test_lbfgs_runs_on_one_rank_without_polish():
         ({"max_run": 0.0}, "minimizer.max_run"),
         ({"max_run": "far"}, "minimizer.max_run"),
         ({"max_run_patience": 0}, "minimizer.max_run_patience"),
+        ({"coarse": 17}, "minimizer.coarse"),
+        ({"coarse": "all"}, "minimizer.coarse"),
         ({"style": "bfgs"}, "minimizer.style"),
         ({"style": "cg", "polish": "cg2"}, "minimizer.polish"),
     ],

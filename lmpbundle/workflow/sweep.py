@@ -180,6 +180,9 @@ def _comparable(resolved: dict) -> dict:
     d["minimizer"].setdefault("memory", 8)
     d["minimizer"].setdefault("max_run", None)  # no limit
     d["minimizer"].setdefault("max_run_patience", 250)  # (without a limit, no matter)
+    d["minimizer"].setdefault("coarse", None)  # bundle/lbfgs had no coarse correction
+    if d["minimizer"].get("style", "bundle/lbfgs") != "bundle/lbfgs":
+        d["minimizer"].pop("coarse")  # the other styles have none
     return d
 
 
