@@ -152,7 +152,8 @@ constexpr double kRefreshChange = 0.25;
 // keeps P (from the start, or the second after a rebuild of P: while P is still following a
 // state that twists up, the correction would be dropped at the next check): forward differences along
 // each direction scaled to move a vertex by at most kCoarseStep (Delta0); curvatures below
-// kCoarseFloor times the shift (1e-6 eps by default) are left out. The soft modes it is for lie
+// kCoarseFloor times the default shift (1e-6 eps; whatever `shift` a deck sets) are left out.
+// The soft modes it is for lie
 // at 1e-6 .. 1e-4 eps (7-fold R = 10, L/R = 8, gamma = 1,990: 4e-6, 1.7e-5, ...), the
 // symmetries at ~1e-7 eps
 constexpr double kCoarseStep = 1e-3;
@@ -329,6 +330,7 @@ class Lbfgs : protected Pointers {
   std::unique_ptr<CoarseCorrection> coarse;
   int coarse_builds = 0;
   bigint coarse_evaluations = 0;
+  double coarse_floor = 0.0;
   Compute *pe = nullptr;
   size_t n = 0;
   bigint neval = 0;
@@ -352,7 +354,7 @@ class Lbfgs : protected Pointers {
   std::vector<double> tilt_weights(double &slope);
   void build_preconditioner(const std::vector<double> &weight, double B, double shift);
   bool refresh_preconditioner(double B, double shift);
-  bool build_coarse(bigint it, double floor);
+  bool build_coarse(bigint it);
   int refreshes = 0;
 
   void setup_blocks();
@@ -784,7 +786,7 @@ bool Lbfgs::refresh_preconditioner(double B, double shift)
 // direction, H z_j ~ (grad E(x + h z_j) - g) / h. False (and nothing changed) if the evaluations
 // left would not cover it; else the stored pairs are cleared (they fit the P^-1 before it) and
 // the atoms hold the last of those evaluations
-bool Lbfgs::build_coarse(bigint it, double floor)
+bool Lbfgs::build_coarse(bigint it)
 {
   auto c = std::make_unique<CoarseCorrection>(world, blocks, x.data(), set.coarse);
   const int k = c->size();
@@ -799,24 +801,25 @@ bool Lbfgs::build_coarse(bigint it, double floor)
     const double h = kCoarseStep / top;
     kernel_step(x.data(), zj.data(), h, xt.data(), n);
     evaluate(xt, gt);
+    ++coarse_evaluations;
     for (size_t q = 0; q < n; ++q) gt[q] = (gt[q] - g[q]) / h;
     const std::vector<double> hz = c->project(gt.data());
     for (int i = 0; i < k; ++i) zhz[(size_t) i * k + j] = hz[i];
   }
   double range[2];
+  int kept = 0;
   try {
-    c->set_curvature(zhz, floor, range);
+    kept = c->set_curvature(zhz, coarse_floor, range);
   } catch (std::exception &e) {
     error->all(FLERR, "bundle/minimize: {}", e.what());
   }
   coarse = std::move(c);
   ++coarse_builds;
-  coarse_evaluations += k;
   stored = 0;
   precondition(g, pg);
   if (comm->me == 0)
-    utils::logmesg(lmp, "  bundle/minimize: coarse correction at iteration {}: {} directions, curvatures {:.6g} .. "
-                   "{:.6g}\n", it, k, range[0], range[1]);
+    utils::logmesg(lmp, "  bundle/minimize: coarse correction at iteration {}: {} directions, {} kept, curvatures "
+                   "{:.9g} .. {:.9g}\n", it, k, kept, range[0], range[1]);
   return true;
 }
 
@@ -847,7 +850,9 @@ void Lbfgs::run()
       error->all(FLERR, "bundle/minimize precondition: {} angle types (allowed: 1)", atom->nangletypes);
     // bundle/bend: K = B; cosine: K = B / l0 (lmpbundle's two bending variants)
     B = utils::strmatch(force->angle_style, "^bundle/bend") ? k[1] : k[1] * l0;
-    shift = set.shift > 0.0 ? set.shift : (eps > 0.0 ? 0.01 * eps : 0.01 * B / (l0 * l0 * l0));
+    const double default_shift = eps > 0.0 ? 0.01 * eps : 0.01 * B / (l0 * l0 * l0);
+    shift = set.shift > 0.0 ? set.shift : default_shift;
+    coarse_floor = kCoarseFloor * default_shift;
     if (!(shift > 0.0))
       error->all(FLERR, "bundle/minimize: preconditioner shift = {} (allowed: > 0; set shift, or eps > 0)", shift);
     map->positions(x.data());
@@ -885,7 +890,8 @@ void Lbfgs::run()
   bigint it = 0;
   double Eprev = E, alpha = 0.0;
   bool atoms_at_x = true;
-  // the fix's largest run is that of the last evaluation: the start here, the accepted step below;
+  // the fix's largest run is that of the last evaluation: the start here, the accepted step below
+  // (after a coarse correction was measured, its last difference, within kCoarseStep of x);
   // a run beyond maxrun stops the minimisation only once it has lasted `patience` checks (the
   // first steps from a strained start may cross it on their way)
   bigint beyond = 0;
@@ -942,7 +948,7 @@ void Lbfgs::run()
       rebuilt = set.tilted && refresh_preconditioner(B, shift);
       if (rebuilt) last_refresh = it;
       if (!rebuilt && set.coarse >= 0 && !coarse && it - last_refresh >= 2 * kRefreshEvery &&
-          build_coarse(it, kCoarseFloor * shift)) {
+          build_coarse(it)) {
         rebuilt = true;
         atoms_at_x = false;
       }
@@ -979,22 +985,22 @@ void Lbfgs::run()
                    "  Energy initial, next-to-last, final = \n"
                    "    {:25.17g} {:25.17g} {:25.17g}\n"
                    "  Search direction = preconditioned L-BFGS (bundle/minimize, memory {}, precondition {})\n"
-                   "  Coarse correction = {}\n"
                    "  Iterations, force evaluations = {} {}\n\n"
                    "  Force two-norm initial, final = {:.17g} {:.17g}\n"
                    "  Force max component initial, final = {:.17g} {:.17g}\n"
                    "  Final line search alpha = {:.17g}\n"
-                   "  Time in force evaluations, preconditioner, the rest (s) = {:.6g} {:.6g} {:.6g}\n\n"
+                   "  Time in force evaluations, preconditioner, the rest (s) = {:.6g} {:.6g} {:.6g}\n"
+                   "  Coarse correction = {}\n\n"
                    "  Neighbor list builds = {}\n\n"
                    "Loop time of {:.6g} on {} procs for {} steps with {} atoms\n\n",
-                   stop, E0, Eprev, E, set.memory, preconditioner,
+                   stop, E0, Eprev, E, set.memory, preconditioner, it, neval,
+                   fnorm0, fn[0], fmax0,
+                   fn[1], alpha, time_forces, time_preconditioner,
+                   platform::walltime() - t0 - time_forces - time_preconditioner,
                    set.coarse < 0 || !pre ? std::string("none")
                                           : fmt::format("order {}, built {} times, {} evaluations", set.coarse,
                                                         coarse_builds, coarse_evaluations),
-                   it, neval,
-                   fnorm0, fn[0], fmax0,
-                   fn[1], alpha, time_forces, time_preconditioner,
-                   platform::walltime() - t0 - time_forces - time_preconditioner, neighbor->ncalls,
+                   neighbor->ncalls,
                    platform::walltime() - t0, comm->nprocs, it, atom->natoms);
 }
 

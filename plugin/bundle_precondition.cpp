@@ -294,7 +294,7 @@ CoarseCorrection::CoarseCorrection(MPI_Comm world_, const LayerBlocks &blocks_, 
 void CoarseCorrection::column(int j, double *out) const
 {
   const int nf = blocks.nfil, nl = blocks.count(), a = j % 6;
-  const double *p = &legendre[(size_t) (j / 6) * nl];
+  const double *p = legendre.data() + (size_t) (j / 6) * nl;
   for (int f = 0; f < nf; ++f)
     for (int l = 0; l < nl; ++l) {
       const size_t q = (size_t) f * 2 * nl + 2 * l;
@@ -331,14 +331,14 @@ std::vector<double> CoarseCorrection::project(const double *v) const
   const std::vector<double> s = field_sums(v);
   std::vector<double> loc(k, 0.0), all(k, 0.0);
   for (int j = 0; j < k; ++j) {
-    const double *p = &legendre[(size_t) (j / 6) * nl], *sa = &s[(size_t) (j % 6) * nl];
+    const double *p = legendre.data() + (size_t) (j / 6) * nl, *sa = s.data() + (size_t) (j % 6) * nl;
     for (int l = 0; l < nl; ++l) loc[j] += p[l] * sa[l];
   }
   MPI_Allreduce(loc.data(), all.data(), k, MPI_DOUBLE, MPI_SUM, world);
   return all;
 }
 
-void CoarseCorrection::set_curvature(const std::vector<double> &zhz, double floor, double range[2])
+int CoarseCorrection::set_curvature(const std::vector<double> &zhz, double floor, double range[2])
 {
   // an orthonormal basis of span Z: W = V_r Lambda_r^(-1/2) from Z^T Z = V Lambda V^T (the
   // directions with Lambda below 1e-12 of its largest are dependent and dropped)
@@ -373,12 +373,15 @@ void CoarseCorrection::set_curvature(const std::vector<double> &zhz, double floo
     for (int c = 0; c < r; ++c)
       for (int a = 0; a < r; ++a) WY[(size_t) i * r + c] += W[(size_t) i * r + a] * E[(size_t) a * r + c];
   inverse.assign((size_t) k * k, 0.0);
+  int used = 0;
   for (int c = 0; c < r; ++c) {
     if (!(std::fabs(mu[c]) > floor)) continue;    // a symmetry of E, or the differences' noise
+    ++used;
     const double w = 1.0 / std::fabs(mu[c]);
     for (int i = 0; i < k; ++i)
       for (int j = 0; j < k; ++j) inverse[(size_t) i * k + j] += WY[(size_t) i * r + c] * w * WY[(size_t) j * r + c];
   }
+  return used;
 }
 
 void CoarseCorrection::add(const double *v, double *out) const
@@ -391,8 +394,8 @@ void CoarseCorrection::add(const double *v, double *out) const
   // per layer the six fields' amplitudes, sum_p P_p(z_l) coef[a + 6 p]
   std::vector<double> c((size_t) 6 * nl, 0.0);
   for (int j = 0; j < k; ++j) {
-    const double *p = &legendre[(size_t) (j / 6) * nl];
-    double *ca = &c[(size_t) (j % 6) * nl];
+    const double *p = legendre.data() + (size_t) (j / 6) * nl;
+    double *ca = c.data() + (size_t) (j % 6) * nl;
     for (int l = 0; l < nl; ++l) ca[l] += p[l] * coef[j];
   }
   for (int f = 0; f < nf; ++f)

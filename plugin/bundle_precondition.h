@@ -94,8 +94,8 @@ class CoarseCorrection {
   std::vector<double> project(const double *v) const;
   // the correction from Z^T H Z (k x k, entry (i, j) = z_i . H z_j, symmetrised here), its
   // eigenvalues of magnitude below floor left out; the smallest and largest eigenvalue of H in
-  // span Z into range
-  void set_curvature(const std::vector<double> &zhz, double floor, double range[2]);
+  // span Z into range; returns how many eigenvalues it keeps
+  int set_curvature(const std::vector<double> &zhz, double floor, double range[2]);
   // out += Z (Z^T H Z)^-1 Z^T v
   void add(const double *v, double *out) const;
 

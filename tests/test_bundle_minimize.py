@@ -86,7 +86,8 @@ def test_max_run_stops_both_l_bfgs_and_flags_a_lammps_style(tmp_path):
     stopped = {}
     for style in ("lbfgs", "bundle/lbfgs"):
         d = tmp_path / style.replace("/", "-")
-        rec = lammps_minimize(b, m, d, Minimizer(style, max_run=limit, max_run_patience=5))
+        # (bundle/lbfgs without its coarse correction, which the Python L-BFGS does not have)
+        rec = lammps_minimize(b, m, d, Minimizer(style, max_run=limit, max_run_patience=5, coarse=None))
         xy = read_bundle(d / "minimum.data").xy
         assert rec.stop_criterion == "max run" and not rec.converged
         assert rec.max_run == pytest.approx(largest_run(xy), rel=1e-9) and limit < rec.max_run < free.max_run
@@ -157,6 +158,49 @@ def test_stop_criteria_caps_and_the_preconditioner(tmp_path):
     assert stop == "energy tolerance" and with_p < 500
     assert without > 5 * with_p, (with_p, without)
     assert E_none == pytest.approx(E_p, rel=1e-6) or stop_none != "energy tolerance"
+
+
+def _coarse_curvatures(xy, bundle, model, order=4, step=1e-3, floor=1e-6):
+    """numpy's Z^T H Z of the coarse correction (docs/bundle-minimize.md) at ``xy``, from the
+    reference gradient: the eigenvalues of H in an orthonormal basis of span Z, and how many
+    have a magnitude above ``floor``."""
+    nf, nv, _ = xy.shape
+    r = xy - xy.mean(axis=0, keepdims=True)
+    one, zero = np.ones((nf, nv)), np.zeros((nf, nv))
+    fields = [(one, zero), (zero, one), (r[..., 0], zero), (r[..., 1], zero), (zero, r[..., 0]), (zero, r[..., 1])]
+    legendre = np.polynomial.legendre.legvander(np.linspace(-1.0, 1.0, nv), order).T
+    Z = np.array([(np.stack(f, -1) * p[None, :, None]).ravel() for p in legendre for f in fields]).T
+    g0 = reference.energy(xy, bundle.pairs, model).gradient.ravel()
+    HZ = np.empty_like(Z)
+    for j in range(Z.shape[1]):
+        h = step / np.abs(Z[:, j]).max()
+        HZ[:, j] = (reference.energy((xy.ravel() + h * Z[:, j]).reshape(xy.shape), bundle.pairs, model).gradient.ravel() - g0) / h
+    Q, _ = np.linalg.qr(Z)
+    C = np.linalg.lstsq(Z, Q, rcond=None)[0]  # Q = Z C
+    E = C.T @ (Z.T @ HZ) @ C
+    mu = np.linalg.eigvalsh(0.5 * (E + E.T))
+    return mu, int(np.sum(np.abs(mu) > floor))
+
+
+def test_the_coarse_correction_measures_the_hessian_in_its_directions(tmp_path):
+    # from a minimum without the correction P is not rebuilt, so the correction is measured at
+    # iteration 25, and 25 iterations without tolerances end there: the saved state is where it
+    # was measured, and numpy's forward differences of the reference gradient give the same
+    # largest curvature and the same count above the floor (1e-6 eps), on 1 and 2 ranks
+    b, m = _seeded(length_ratio=4.0)
+    lammps_minimize(b, m, tmp_path / "plain", Minimizer(coarse="none"))
+    plain = read_bundle(tmp_path / "plain" / "minimum.data")
+    for ranks in (1, 2):
+        d = tmp_path / f"np{ranks}"
+        lammps_minimize(plain, m, d, Minimizer(etol=0.0, ftol=0.0, maxiter=25), np_ranks=ranks)
+        log = "".join(p.read_text() for p in d.glob("*log*"))
+        it, total, kept, hi = re.search(
+            r"coarse correction at iteration (\d+): (\d+) directions, (\d+) kept, curvatures \S+ \.\. (\S+)", log
+        ).groups()
+        assert (int(it), int(total)) == (25, 30)
+        mu, above = _coarse_curvatures(read_bundle(d / "minimum.data").xy, b, m)
+        assert int(kept) == above and 3 <= above < 30  # the symmetries left out
+        assert float(hi) == pytest.approx(mu[-1], rel=1e-6)
 
 
 def test_the_coarse_correction_takes_a_stalled_minimisation_to_a_lower_minimum(tmp_path):

@@ -25,7 +25,7 @@ class Minimizer:
 
     * ``bundle/lbfgs`` (the default): the plugin's ``bundle/minimize`` command in a deck, the
       preconditioned L-BFGS inside LAMMPS, on any number of ranks (docs/bundle-minimize.md);
-    * ``lbfgs``: the same algorithm in Python (:mod:`lmpbundle.minimize.lbfgs`) on an in-process LAMMPS,
+    * ``lbfgs``: the same L-BFGS in Python, without the coarse correction (:mod:`lmpbundle.minimize.lbfgs`) on an in-process LAMMPS,
       one rank: the reference that ``bundle/lbfgs`` is tested against;
     * a LAMMPS ``min_style`` (cg, fire, hftn, ...): ``minimize etol ftol maxiter maxeval`` in a
       deck.
