@@ -167,14 +167,19 @@ def _coarse_curvatures(xy, bundle, model, order=4, step=1e-3, floor=1e-6):
     nf, nv, _ = xy.shape
     r = xy - xy.mean(axis=0, keepdims=True)
     one, zero = np.ones((nf, nv)), np.zeros((nf, nv))
-    fields = [(one, zero), (zero, one), (r[..., 0], zero), (r[..., 1], zero), (zero, r[..., 0]), (zero, r[..., 1])]
+    rx, ry = r[..., 0], r[..., 1]
+    fields = [(one, zero), (zero, one), (rx, zero), (ry, zero), (zero, rx), (zero, ry)]
     legendre = np.polynomial.legendre.legvander(np.linspace(-1.0, 1.0, nv), order).T
     Z = np.array([(np.stack(f, -1) * p[None, :, None]).ravel() for p in legendre for f in fields]).T
-    g0 = reference.energy(xy, bundle.pairs, model).gradient.ravel()
+
+    def gradient(flat):
+        return reference.energy(flat.reshape(xy.shape), bundle.pairs, model).gradient.ravel()
+
+    g0 = gradient(xy.ravel())
     HZ = np.empty_like(Z)
     for j in range(Z.shape[1]):
         h = step / np.abs(Z[:, j]).max()
-        HZ[:, j] = (reference.energy((xy.ravel() + h * Z[:, j]).reshape(xy.shape), bundle.pairs, model).gradient.ravel() - g0) / h
+        HZ[:, j] = (gradient(xy.ravel() + h * Z[:, j]) - g0) / h
     Q, _ = np.linalg.qr(Z)
     C = np.linalg.lstsq(Z, Q, rcond=None)[0]  # Q = Z C
     E = C.T @ (Z.T @ HZ) @ C
@@ -195,7 +200,8 @@ def test_the_coarse_correction_measures_the_hessian_in_its_directions(tmp_path):
         lammps_minimize(plain, m, d, Minimizer(etol=0.0, ftol=0.0, maxiter=25), np_ranks=ranks)
         log = "".join(p.read_text() for p in d.glob("*log*"))
         it, total, kept, hi = re.search(
-            r"coarse correction at iteration (\d+): (\d+) directions, (\d+) kept, curvatures \S+ \.\. (\S+)", log
+            r"coarse correction at iteration (\d+): (\d+) directions, (\d+) kept, curvatures \S+ \.\. (\S+)",
+            log,
         ).groups()
         assert (int(it), int(total)) == (25, 30)
         mu, above = _coarse_curvatures(read_bundle(d / "minimum.data").xy, b, m)

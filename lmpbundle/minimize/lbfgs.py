@@ -1,8 +1,9 @@
 """Preconditioned L-BFGS (Nocedal & Wright, algorithm 7.4 with H0 = gamma P^-1).
 
 The minimiser of ``minimizer.style = "lbfgs"``, the reference implementation of the default
-``bundle/lbfgs`` (the plugin's ``bundle/minimize``: the same algorithm, plus a coarse correction of P^-1): energies and forces from LAMMPS
-with the plugin (:class:`lmpbundle.lammps.session.LammpsSession`) or from the numpy reference, the
+``bundle/lbfgs`` (the plugin's ``bundle/minimize``: the same algorithm, plus a coarse correction
+of P^-1): energies and forces from LAMMPS with the plugin
+(:class:`lmpbundle.lammps.session.LammpsSession`) or from the numpy reference, the
 preconditioner of :mod:`lmpbundle.minimize.precondition`. Written here rather than taken from scipy:
 ``scipy.optimize.minimize(method="L-BFGS-B")`` has no preconditioner, and its own work per
 iteration on the paper-size bundle exceeds a force evaluation several times over (docs/benchmarks.md);

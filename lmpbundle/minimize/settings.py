@@ -25,8 +25,9 @@ class Minimizer:
 
     * ``bundle/lbfgs`` (the default): the plugin's ``bundle/minimize`` command in a deck, the
       preconditioned L-BFGS inside LAMMPS, on any number of ranks (docs/bundle-minimize.md);
-    * ``lbfgs``: the same L-BFGS in Python, without the coarse correction (:mod:`lmpbundle.minimize.lbfgs`) on an in-process LAMMPS,
-      one rank: the reference that ``bundle/lbfgs`` is tested against;
+    * ``lbfgs``: the same L-BFGS in Python, without the coarse correction
+      (:mod:`lmpbundle.minimize.lbfgs`), on an in-process LAMMPS, one rank: the reference that
+      ``bundle/lbfgs`` is tested against;
     * a LAMMPS ``min_style`` (cg, fire, hftn, ...): ``minimize etol ftol maxiter maxeval`` in a
       deck.
 
@@ -87,7 +88,8 @@ class Minimizer:
         set_("memory", integer("minimizer.memory", self.memory, "integer 1 .. 100", lambda x: 1 <= x <= 100))
         set_("max_run", number("minimizer.max_run", self.max_run, "max_run > 0 (Delta0)", lambda x: x > 0))
         if self.coarse is not None and self.coarse != "none":
-            set_("coarse", integer("minimizer.coarse", self.coarse, 'none or an integer 0 .. 16', lambda x: 0 <= x <= 16))
+            allowed = "none or an integer 0 .. 16"
+            set_("coarse", integer("minimizer.coarse", self.coarse, allowed, lambda x: 0 <= x <= 16))
         else:
             set_("coarse", None)
         set_(
