@@ -153,9 +153,8 @@ constexpr double kRefreshChange = 0.25;
 // state that twists up, the correction would be dropped at the next check): forward differences along
 // each direction scaled to move a vertex by at most kCoarseStep (Delta0); curvatures below
 // kCoarseFloor times the default shift (1e-6 eps; whatever `shift` a deck sets) are left out.
-// The soft modes it is for lie
-// at 1e-6 .. 1e-4 eps (7-fold R = 10, L/R = 8, gamma = 1,990: 4e-6, 1.7e-5, ...), the
-// symmetries at ~1e-7 eps
+// The soft modes it is for lie at 1e-6 .. 1e-4 eps (7-fold R = 10, L/R = 8, gamma = 1,990:
+// 4e-6, 1.7e-5, ...), the symmetries at ~1e-7 eps
 constexpr double kCoarseStep = 1e-3;
 constexpr double kCoarseFloor = 1e-4;
 
@@ -788,9 +787,9 @@ bool Lbfgs::refresh_preconditioner(double B, double shift)
 // the atoms hold the last of those evaluations
 bool Lbfgs::build_coarse(bigint it)
 {
-  auto c = std::make_unique<CoarseCorrection>(world, blocks, x.data(), set.coarse);
-  const int k = c->size();
+  const int k = CoarseCorrection::directions(set.coarse);
   if (neval + k >= set.maxeval) return false;
+  auto c = std::make_unique<CoarseCorrection>(world, blocks, x.data(), set.coarse);
   std::vector<double> zj(n), zhz((size_t) k * k, 0.0);
   for (int j = 0; j < k; ++j) {
     c->column(j, zj.data());

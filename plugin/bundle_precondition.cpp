@@ -252,7 +252,7 @@ void StraightBundlePreconditioner::apply(const double *g, double *out)
 /* ---------------------------------------------------------------------- */
 
 CoarseCorrection::CoarseCorrection(MPI_Comm world_, const LayerBlocks &blocks_, const double *x, int order_) :
-    world(world_), blocks(blocks_), order(order_), k(6 * (order_ + 1))
+    world(world_), blocks(blocks_), order(order_), k(directions(order_))
 {
   const int nf = blocks.nfil, nl = blocks.count();
   std::vector<double> cx(nl, 0.0), cy(nl, 0.0);
@@ -293,17 +293,10 @@ CoarseCorrection::CoarseCorrection(MPI_Comm world_, const LayerBlocks &blocks_, 
 
 void CoarseCorrection::column(int j, double *out) const
 {
-  const int nf = blocks.nfil, nl = blocks.count(), a = j % 6;
-  const double *p = legendre.data() + (size_t) (j / 6) * nl;
-  for (int f = 0; f < nf; ++f)
-    for (int l = 0; l < nl; ++l) {
-      const size_t q = (size_t) f * 2 * nl + 2 * l;
-      const double rx = rel[q], ry = rel[q + 1];
-      // fields 0, 1: translation in x, y; 2, 3: x moved by rx, ry; 4, 5: y moved by rx, ry
-      const double fx[6] = {1.0, 0.0, rx, ry, 0.0, 0.0}, fy[6] = {0.0, 1.0, 0.0, 0.0, rx, ry};
-      out[q] = fx[a] * p[l];
-      out[q + 1] = fy[a] * p[l];
-    }
+  std::vector<double> unit(k, 0.0);
+  unit[j] = 1.0;
+  std::fill(out, out + blocks.size(), 0.0);
+  expand(unit, out);
 }
 
 // per layer of this block the six field sums of v (6 x layers, field-major)
@@ -386,11 +379,18 @@ int CoarseCorrection::set_curvature(const std::vector<double> &zhz, double floor
 
 void CoarseCorrection::add(const double *v, double *out) const
 {
-  const int nf = blocks.nfil, nl = blocks.count();
   const std::vector<double> zv = project(v);
   std::vector<double> coef(k, 0.0);
   for (int i = 0; i < k; ++i)
     for (int j = 0; j < k; ++j) coef[i] += inverse[(size_t) i * k + j] * zv[j];
+  expand(coef, out);
+}
+
+// out += Z coef. The fields, as in field_sums: 0, 1 the translation in x, y; 2, 3 x moved by
+// rx, ry; 4, 5 y moved by rx, ry (r the position about the layer's centroid)
+void CoarseCorrection::expand(const std::vector<double> &coef, double *out) const
+{
+  const int nf = blocks.nfil, nl = blocks.count();
   // per layer the six fields' amplitudes, sum_p P_p(z_l) coef[a + 6 p]
   std::vector<double> c((size_t) 6 * nl, 0.0);
   for (int j = 0; j < k; ++j) {

@@ -87,6 +87,7 @@ class CoarseCorrection {
  public:
   // the directions at the positions x (this rank's layer block)
   CoarseCorrection(MPI_Comm world, const LayerBlocks &blocks, const double *x, int order);
+  static int directions(int order) { return 6 * (order + 1); }
   int size() const { return k; }
   // direction j (field j % 6 times P_(j / 6)) on this rank's block
   void column(int j, double *out) const;
@@ -108,6 +109,7 @@ class CoarseCorrection {
   std::vector<double> gram;        // Z^T Z (k x k)
   std::vector<double> inverse;     // (Z^T H Z)^-1 in the basis Z, as used by add (k x k)
   std::vector<double> field_sums(const double *v) const;
+  void expand(const std::vector<double> &coef, double *out) const;
 };
 
 }    // namespace LAMMPS_NS
