@@ -37,7 +37,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import click
@@ -51,7 +51,12 @@ from lmpbundle.errors import LammpsError
 from lmpbundle.geometry.bundle import Bundle, apply_seed, extrude, mean_tilt
 from lmpbundle.geometry.crosssection import disclination
 from lmpbundle.lammps.datafiles import read_bundle, read_dump_positions, write_bundle
-from lmpbundle.lammps.decks import communication_cutoff, render_deck, render_external_deck
+from lmpbundle.lammps.decks import (
+    communication_cutoff,
+    render_deck,
+    render_external_deck,
+    render_minimization,
+)
 from lmpbundle.lammps.environment import lammps_environment
 from lmpbundle.lammps.processes import lammps_command
 from lmpbundle.lammps.session import LammpsSession, minimize_function
@@ -369,10 +374,7 @@ def _bundle_minimum(b: Bundle, m: Model, workdir: Path, minimizer: Minimizer, ra
         m,
         workdir,
         f"benchmark: time to minimum, bundle/lbfgs on {ranks} ranks",
-        "thermo 1\nreset_timestep 0\n"
-        f"bundle/minimize {minimizer.etol!r} {minimizer.ftol!r} {minimizer.maxiter} {minimizer.maxeval} "
-        f"memory {minimizer.memory} coarse {'none' if minimizer.coarse is None else minimizer.coarse} "
-        f"maxrun {minimizer.max_run!r} patience {minimizer.max_run_patience}\n",
+        "thermo 1\nreset_timestep 0\n" + render_minimization(replace(minimizer, style="bundle/lbfgs")),
     )
     cmd = lammps_command(ranks) + ["-in", "min.in", "-log", "min.log", "-screen", "none", "-nocite"]
     t = time.perf_counter()

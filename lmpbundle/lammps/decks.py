@@ -72,6 +72,12 @@ def _minimizer_vars(minimizer: Minimizer) -> dict:
     )
 
 
+def render_minimization(minimizer: Minimizer) -> str:
+    """The lines of one minimisation under ``minimizer`` (its style's command, then the optional
+    polish stage), as every deck writes them; for a deck put together by hand (benchmarks)."""
+    return _environment().get_template("_minimize.in.j2").render(**_minimizer_vars(minimizer))
+
+
 #: Neighbour skin (Delta0) of every deck. LAMMPS rebuilds its lists when an atom has moved more
 #: than half of it. The atoms move only in x and y, and the ranks' domains are slabs in z
 #: (``processors 1 1 *``), so the ghosts never change and a rebuild only re-sorts the same atoms
