@@ -23,7 +23,7 @@ from matplotlib.ticker import LogFormatter, MaxNLocator
 from matplotlib.tri import Triangulation
 
 from .analysis import observables as an
-from .analysis.fits import fit_power_law, tilt_fit_record, tilt_model
+from .analysis.fits import fit_power_law, lowest_at_each_gamma, tilt_fit_record, tilt_model
 from .errors import InputError, require
 
 FONT = 9  # pt: panel titles and axis labels
@@ -134,14 +134,16 @@ def _stored(results: dict) -> dict:
 
 
 def _protocol_text(results: dict) -> str:
-    """ "sweep gamma down", "sweep gamma up", "gamma = 1,600" or "rigid filaments"."""
+    """ "sweep gamma down", "sweep gamma up", "... and back" (a return leg), "gamma = 1,600" or
+    "rigid filaments"."""
     tasks = list(_stored(results).values())
     if tasks and tasks[0]["attrs"].get("protocol", results["attrs"].get("protocol")) == "rigid":
         return "rigid filaments"
     g = next((t["gamma"] for t in tasks if len(np.unique(t["gamma"])) > 1), None)
     if g is None:
         return f"$\\gamma$ = {tidy(tasks[0]['gamma'][0])}" if tasks else ""
-    return f"sweep $\\gamma$ {'down' if g[-1] < g[0] else 'up'}"
+    back = " and back" if len(_legs(g)) > 1 else ""
+    return f"sweep $\\gamma$ {'down' if g[1] < g[0] else 'up'}{back}"
 
 
 def bundle_labels(results: dict) -> tuple[str, dict[str, str]]:
@@ -200,14 +202,16 @@ def energy_tilt_figure(results: dict) -> Figure | None:
     ax_e, ax_t = fig.subplots(1, 2)
     handles = []
     for k, (name, t) in enumerate(tasks.items()):
-        order = np.argsort(t["gamma"])
-        g = t["gamma"][order]
         style = series_style(k)
-        (line,) = ax_e.plot(g, t["E_total"][order], "-", lw=1, **style)
-        colour = line.get_color()
-        ax_e.plot(g, t["E_coh"][order], "--", lw=1, color=colour, **style)
-        ax_e.plot(g, t["E_bend"][order], ":", lw=1.2, color=colour, **style)
-        ax_t.plot(g, np.degrees(t["mean_tilt"][order]), "-", lw=1, color=colour, **style)
+        colour = None
+        for leg in _legs(t["gamma"]):  # a return leg drawn as its own line, same style
+            leg = leg[np.argsort(t["gamma"][leg])]
+            g = t["gamma"][leg]
+            (line,) = ax_e.plot(g, t["E_total"][leg], "-", lw=1, color=colour, **style)
+            colour = line.get_color()
+            ax_e.plot(g, t["E_coh"][leg], "--", lw=1, color=colour, **style)
+            ax_e.plot(g, t["E_bend"][leg], ":", lw=1.2, color=colour, **style)
+            ax_t.plot(g, np.degrees(t["mean_tilt"][leg]), "-", lw=1, color=colour, **style)
         handles.append(Line2D([], [], ls="-", color=colour, label=labels[name], **style))
         bad = ~t["converged"].astype(bool)
         for ax, y in ((ax_e, t["E_total"]), (ax_t, np.degrees(t["mean_tilt"]))):
@@ -235,10 +239,26 @@ def energy_tilt_figure(results: dict) -> Figure | None:
     return fig
 
 
+def _legs(gamma: np.ndarray) -> list[np.ndarray]:
+    """A path's step indices split where it turns (``protocol.gamma.return_to``), each leg from
+    the turning step on; one leg without a turn."""
+    turns = np.flatnonzero(np.diff(np.sign(np.diff(gamma))) != 0) + 1
+    ends = [0, *turns.tolist(), len(gamma) - 1]
+    return (
+        [np.arange(a, b + 1) for a, b in zip(ends[:-1], ends[1:])]
+        if len(gamma) > 1
+        else [np.arange(len(gamma))]
+    )
+
+
 def tilt_fits(results: dict) -> dict[str, dict]:
     """The <theta>(gamma) fit record of each sweep task (:class:`lmpbundle.analysis.fits.TiltFit` as a dict,
-    or ``{"ok": False, "reason"}`` when there is no fit)."""
-    return {name: tilt_fit_record(t["gamma"], t["mean_tilt"]) for name, t in _sweep_tasks(results).items()}
+    or ``{"ok": False, "reason"}`` when there is no fit), over the lowest minimum at each gamma."""
+    fits = {}
+    for name, t in _sweep_tasks(results).items():
+        keep = lowest_at_each_gamma(t["gamma"], t["E_total"])
+        fits[name] = tilt_fit_record(t["gamma"][keep], t["mean_tilt"][keep])
+    return fits
 
 
 def tilt_fit_notes(results: dict, fits: dict) -> list[str]:
@@ -264,7 +284,8 @@ def tilt_fit_figure(results: dict, fits: dict) -> Figure | None:
     fig = Figure(figsize=(6.8, 4.8), layout="constrained")
     ax = fig.subplots()
     for k, (name, t) in enumerate(tasks.items()):
-        order = np.argsort(t["gamma"])
+        keep = lowest_at_each_gamma(t["gamma"], t["E_total"])  # the fitted points
+        order = keep[np.argsort(t["gamma"][keep])]
         g, th = t["gamma"][order], np.degrees(t["mean_tilt"][order])
         fit = fits.get(name, {"ok": False})
         (pts,) = ax.plot(

@@ -330,6 +330,30 @@ def test_unknown_keys_and_core_budget(tmp_path):
     assert not (tmp_path / "no").exists()
 
 
+def test_a_return_leg_comes_back_through_the_same_values_onto_the_same_minima(tmp_path):
+    # the tiny bundle's uniform twist is its only minimum at these gamma: down to 100 and back up
+    # to 1000 from the last minimum, each value's two minima agree within what the energy test
+    # leaves (a few 1e-8 at etol 1e-10; another branch would differ by 1e-3 and more)
+    text = TINY.replace("seeds = [0, 1]", "seeds = [0]").replace(
+        'spacing = "log"', 'spacing = "log"\nreturn_to = 1000.0'
+    )
+    out = tmp_path / "run"
+    summary = execute(_config(tmp_path, text), out, quiet=True)
+    assert not summary.failed and summary.computed_steps == 5
+    t = read_results(out)["tasks"]["n0"]
+    np.testing.assert_allclose(t["gamma"], [1000.0, np.sqrt(1e5), 100.0, np.sqrt(1e5), 1000.0], rtol=1e-12)
+    assert t["converged"].all()
+    np.testing.assert_allclose(t["E_total"][3:], t["E_total"][1::-1], rtol=1e-6)
+    np.testing.assert_allclose(t["mean_tilt"][3:], t["mean_tilt"][1::-1], rtol=1e-3)
+    # the analyses take the lower minimum of each value once: three points, too few for a fit
+    assert "got 3 points" in analyze_run(out, quiet=True).fits["n0"]["reason"]
+    for bad, allowed in ((100.0, "before its last"), (500.0, "one of the path's values")):
+        with pytest.raises(InputError, match=f"protocol.gamma.return_to = {bad}.*{allowed}"):
+            parse_config(
+                {"protocol": {"gamma": {"start": 1000.0, "stop": 100.0, "steps": 2, "return_to": bad}}}
+            )
+
+
 def test_non_converged_step_is_flagged_and_the_sweep_goes_on(tmp_path):
     text = TINY.replace("etol = 1e-10", 'etol = 0.0\nftol = 0.0\nmaxeval = 5\npolish = "none"')
     text = text.replace("seeds = [0, 1]", "seeds = [1]")

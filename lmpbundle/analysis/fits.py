@@ -103,6 +103,16 @@ def fit_tilt(gamma, theta, sigma=None) -> TiltFit:
     )
 
 
+def lowest_at_each_gamma(gamma: np.ndarray, E_total: np.ndarray) -> np.ndarray:
+    """Step indices of a task, one per distinct gamma in the order first visited: the step with
+    the lowest E_total there (the first of equals). A path with a return leg
+    (``protocol.gamma.return_to``) minimises those values twice, once on each branch."""
+    gamma, E_total = np.asarray(gamma), np.asarray(E_total)
+    values, first = np.unique(gamma, return_index=True)
+    best = [int(np.flatnonzero(gamma == g)[np.argmin(E_total[gamma == g])]) for g in values]
+    return np.array(best, dtype=np.int64)[np.argsort(first)]
+
+
 def tilt_fit_record(gamma, theta) -> dict:
     """The tilt fit as a record (:meth:`TiltFit.as_dict`: parameters, errors, ``ok``, ``reason``),
     or ``{"ok": False, "reason"}`` when there is no fit (too few points, no convergence)."""

@@ -6,7 +6,9 @@ surface of the middle layer (:mod:`lmpbundle.analysis.surface`, also written as
 ``analysis/<task>/surface_KKKK.ply`` in the run directory), flushing after each row: an
 interrupted analysis keeps its rows and the next call continues after them. Then the
 <theta>(gamma) fit of each sweep task (its seed mode n) goes into the task's ``tilt_fit``
-attribute (JSON). Holds the run directory's lock (:class:`lmpbundle.workflow.storage.RunLock`).
+attribute (JSON), over the lowest minimum at each gamma (a path with a return leg visits some
+twice: :func:`lmpbundle.analysis.fits.lowest_at_each_gamma`). Holds the run directory's lock
+(:class:`lmpbundle.workflow.storage.RunLock`).
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from rich.progress import (
 from ..errors import InputError
 from ..workflow import storage
 from . import observables as an
-from .fits import tilt_fit_record
+from .fits import lowest_at_each_gamma, tilt_fit_record
 from .surface import Surface, equivalent_surface, write_mesh
 
 ANALYSIS_VERSION = 2  # 2: centreline_tilt added; a run analysed by another version is analysed again
@@ -130,6 +132,7 @@ def analyze_run(root: str | Path, quiet: bool = False) -> AnalysisSummary:
         for name, t in res["tasks"].items():
             if t["attrs"].get("protocol", res["attrs"].get("protocol")) != "sweep" or len(t["gamma"]) == 0:
                 continue
-            fits[name] = tilt_fit_record(t["gamma"], t["mean_tilt"])
+            keep = lowest_at_each_gamma(t["gamma"], t["E_total"])
+            fits[name] = tilt_fit_record(t["gamma"][keep], t["mean_tilt"][keep])
             storage.set_analysis_attrs(results, name, {"tilt_fit": json.dumps(fits[name])})
     return AnalysisSummary(root, count, fits)

@@ -74,15 +74,17 @@ class ModelSpec:
 
 @dataclass(frozen=True)
 class GammaPath:
-    """gamma values of a continuation path, in the order they are visited."""
+    """gamma values of a continuation path, in the order they are visited; with a return leg
+    (``protocol.gamma.return_to``) the values after the turn are those before it, in reverse."""
 
     values: tuple[float, ...]
 
     @property
     def direction(self) -> str:
+        """The first leg's: "up", "down" or "single" (one value)."""
         if len(self.values) < 2:
             return "single"
-        return "down" if self.values[-1] < self.values[0] else "up"
+        return "down" if self.values[1] < self.values[0] else "up"
 
 
 @dataclass(frozen=True)
@@ -201,7 +203,7 @@ _SCHEMA = {
     "bundle": {"defects", "R", "length_ratio", "l0", "r_d"},
     "model": {"eps", "bending"},
     "protocol": {"kind", "seeds", "amplitude", "gamma", "pattern", "counter_amplitude", "restarts", "kick"},
-    "protocol.gamma": {"start", "stop", "steps", "spacing", "direction", "values"},
+    "protocol.gamma": {"start", "stop", "steps", "spacing", "direction", "values", "return_to"},
     "minimizer": {
         "style",
         "polish",
@@ -313,6 +315,18 @@ def _gamma_path(t: dict) -> GammaPath:
             t["direction"],
             f"'{path.direction}' for a path from {vals[0]:g} to {vals[-1]:g}",
         )
+    if "return_to" in t:
+        turn = t["return_to"]
+        require(
+            isinstance(turn, (int, float)) and not isinstance(turn, bool) and float(turn) in vals[:-1],
+            "protocol.gamma.return_to",
+            turn,
+            f"one of the path's values before its last ({', '.join(f'{g:g}' for g in vals[:-1])})"
+            if len(vals) > 1
+            else "absent for a path of one value",
+        )
+        back = vals[vals.index(float(turn)) : -1][::-1]
+        path = GammaPath(vals + back)
     return path
 
 
