@@ -665,12 +665,13 @@ def run(
     minimizer: Minimizer | None = None,
     scipy_wall_s: float | None = None,
     all_methods: bool = False,
+    rounds: int = 3,
 ) -> dict:
     """The benchmarks of one call of this script: force evaluation at ``size``, optionally the
     time-to-minimum cases (5-fold at gamma = 100 of that size, a 7-fold R = size, L/R = 2 at
-    gamma = 3000: the default minimiser on 1 and 2 ranks and the Python L-BFGS; with
-    ``all_methods`` also LAMMPS cg, fire, hftn, scipy and the numpy reference arms) and the
-    scaling series."""
+    gamma = 3000: the default minimiser on 1 and 2 ranks, ``rounds`` rounds each, and the Python
+    L-BFGS; with ``all_methods`` also LAMMPS cg, fire, hftn, scipy and the numpy reference arms)
+    and the scaling series."""
     with tempfile.TemporaryDirectory(prefix="lmpbundle-bench-") as tmp:
         w = Path(workdir) if workdir is not None else Path(tmp)
         out = force_benchmark(size, w / f"force_{size}")
@@ -679,7 +680,13 @@ def run(
             out["scaling"] = scaling(w / "scaling")
         if minimize:
             out["time_to_minimum"] = [
-                time_to_minimum(c, w / f"ttm_{name}_{size}", minimizer=minimizer, scipy_wall_s=scipy_wall_s)
+                time_to_minimum(
+                    c,
+                    w / f"ttm_{name}_{size}",
+                    minimizer=minimizer,
+                    scipy_wall_s=scipy_wall_s,
+                    bundle_repeats=rounds,
+                )
                 if all_methods
                 else time_to_minimum(
                     c,
@@ -689,6 +696,7 @@ def run(
                     scipy_plugin=False,
                     minimizer=minimizer,
                     reference_arms=False,
+                    bundle_repeats=rounds,
                 )
                 for name, c in ttm_cases(size).items()
             ]
@@ -847,6 +855,13 @@ def ttm_markdown(t: dict) -> str:
     default=None,
     help="With --minimize: wall-time cap of the scipy arm in seconds.",
 )
+@click.option(
+    "--rounds",
+    type=click.IntRange(min=1),
+    default=3,
+    show_default=True,
+    help="With --minimize: rounds of bundle/lbfgs per rank count, taken in turn; the fastest counts.",
+)
 @click.option("--scaling", is_flag=True, help="Also measure cost against vertex count (R = 3 ... 10).")
 @click.option(
     "--workdir", type=click.Path(path_type=Path), default=None, help="Keep the benchmark's files here."
@@ -855,7 +870,9 @@ def ttm_markdown(t: dict) -> str:
     "--markdown", "md_path", type=click.Path(path_type=Path), default=None, help="Also write the table here."
 )
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
-def main(size, with_minimize, all_methods, maxiter, maxeval, scipy_wall, scaling, workdir, md_path, as_json):
+def main(
+    size, with_minimize, all_methods, maxiter, maxeval, scipy_wall, rounds, scaling, workdir, md_path, as_json
+):
     """Force evaluation (plugin, fix external + numpy, numpy reference), MPI 1 vs 2 ranks, peak
     memory; optionally time to a minimum and scaling. All measured in this one call."""
     result = run(
@@ -866,6 +883,7 @@ def main(size, with_minimize, all_methods, maxiter, maxeval, scipy_wall, scaling
         minimizer=ttm_minimizer(maxiter, maxeval),
         scipy_wall_s=scipy_wall,
         all_methods=all_methods,
+        rounds=rounds,
     )
     if md_path is not None:
         md_path.write_text(markdown(result))

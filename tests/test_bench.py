@@ -122,7 +122,9 @@ def test_bench_script_json_has_every_engine(tmp_path):
     assert "| numpy reference alone |" in (tmp_path / "t.md").read_text()
 
 
-@pytest.mark.parametrize("option, value", [("--maxeval", "0"), ("--maxiter", "-3"), ("--scipy-wall", "0")])
+@pytest.mark.parametrize(
+    "option, value", [("--maxeval", "0"), ("--maxiter", "-3"), ("--scipy-wall", "0"), ("--rounds", "0")]
+)
 def test_bench_script_rejects_bad_caps_before_running(tmp_path, option, value):
     proc = subprocess.run(
         [
