@@ -354,6 +354,32 @@ def test_a_return_leg_comes_back_through_the_same_values_onto_the_same_minima(tm
             )
 
 
+def test_a_longer_path_extends_a_finished_run_bit_for_bit(tmp_path):
+    # a return leg added to a finished sweep goes on from its last minimum, as one run would have
+    text = TINY.replace("seeds = [0, 1]", "seeds = [0]")
+    longer = text.replace('spacing = "log"', 'spacing = "log"\nreturn_to = 1000.0')
+    out = tmp_path / "run"
+    assert execute(_config(tmp_path, text), out, quiet=True).computed_steps == 3
+    assert execute(_config(tmp_path, longer, "longer.toml"), out, quiet=True).computed_steps == 2
+    assert "lengthens the gamma path: 3 -> 5 steps" in (out / "run.log").read_text()
+    fresh = tmp_path / "fresh"
+    assert execute(_config(tmp_path, longer, "fresh.toml"), fresh, quiet=True).computed_steps == 5
+    a, b = (
+        read_results(out, positions=True)["tasks"]["n0"],
+        read_results(fresh, positions=True)["tasks"]["n0"],
+    )
+    assert a["attrs"]["n_steps_planned"] == 5
+    for k in ("gamma", "E_total", "E_coh", "evaluations", "positions"):
+        assert np.array_equal(a[k], b[k]), k
+    # a path whose first values differ is another configuration
+    with pytest.raises(InputError, match="different configuration: protocol.gamma"):
+        execute(
+            _config(tmp_path, longer.replace("stop = 100.0", "stop = 90.0"), "other.toml"),
+            out,
+            quiet=True,
+        )
+
+
 def test_non_converged_step_is_flagged_and_the_sweep_goes_on(tmp_path):
     text = TINY.replace("etol = 1e-10", 'etol = 0.0\nftol = 0.0\nmaxeval = 5\npolish = "none"')
     text = text.replace("seeds = [0, 1]", "seeds = [1]")

@@ -208,6 +208,13 @@ def add_task(path: Path, name: str, attrs: dict, pairs: np.ndarray, initial_xy: 
             d.attrs["units"] = UNITS[k]
 
 
+def set_task_attrs(path: Path, name: str, attrs: dict) -> None:
+    """Set attributes of an existing task's group."""
+    with _writing(path) as f:
+        for k, v in attrs.items():
+            f["tasks"][name].attrs[k] = v
+
+
 def task_progress(path: Path, name: str) -> tuple[int, dict, list[int]]:
     """Steps stored, the last step's record and the indices of non-converged steps."""
     with h5py.File(path, "r") as f:

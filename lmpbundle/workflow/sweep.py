@@ -226,11 +226,21 @@ _EXTENDABLE = {f"bundle.{k}" for k in ("R", "length_ratio", "l0", "r_d")} | {
 }
 
 
+def _lengthened(old: dict, new: dict) -> bool:
+    """True if ``new`` continues the gamma path of ``old`` (resolved, comparable forms): the
+    same values first, then more (a return leg, ``protocol.gamma.return_to``, or values beyond
+    the last), so that every task goes on from its last minimum."""
+    a, b = old["protocol"]["gamma"], new["protocol"]["gamma"]
+    return len(b) > len(a) and b[: len(a)] == a
+
+
 def _added_tasks(old: dict, new: dict) -> list[str] | None:
     """Names of the tasks a configuration ``new`` adds to a run of ``old`` (resolved, comparable
-    forms) when it only adds tasks: the same settings, every task of ``old`` kept as it was
-    (name and parameters) and more scanned values; None when it changes anything else."""
-    if any(k not in _EXTENDABLE for k, _, _ in _differences(old, new)):
+    forms) when it only adds tasks or lengthens the path (:func:`_lengthened`): the same
+    settings, every task of ``old`` kept as it was (name and parameters) and more scanned values;
+    None when it changes anything else."""
+    allowed = _EXTENDABLE | ({"protocol.gamma"} if _lengthened(old, new) else set())
+    if any(k not in allowed for k, _, _ in _differences(old, new)):
         return None
     before = {t["name"]: t for t in old["tasks"]}
     after = {t["name"]: t for t in new["tasks"]}
@@ -241,7 +251,8 @@ def _added_tasks(old: dict, new: dict) -> list[str] | None:
 
 def _existing(root: Path, config: RunConfig) -> list[str] | None:
     """None if ``root`` holds no run; else the tasks ``config`` adds to the run it holds (empty
-    for the same configuration); InputError if it holds another configuration's run."""
+    for the same configuration, or one that only lengthens its path); InputError if it holds
+    another configuration's run."""
     _refuse_foreign(root)
     resolved = root / "config.resolved.json"
     if not resolved.exists():
@@ -254,14 +265,15 @@ def _existing(root: Path, config: RunConfig) -> list[str] | None:
         raise InputError(
             f"run directory {root} holds a run of a different configuration: {shown}; "
             "allowed: the same configuration (to resume), one that adds tasks to it (more values of "
-            "a scanned list, more seeds), --force to start over, or another name"
+            "a scanned list, more seeds) or lengthens its gamma path (the same values first), "
+            "--force to start over, or another name"
         )
     return added
 
 
 def check_existing(root: Path, config: RunConfig) -> bool:
     """True if ``root`` holds a run of this configuration, or of one that this configuration
-    extends by more tasks; InputError if it holds another."""
+    extends by more tasks or a longer path; InputError if it holds another."""
     return _existing(root, config) is not None
 
 
@@ -316,7 +328,10 @@ def _initialise(run: RunDirectory, extended: bool = False) -> list[TaskState]:
             write_bundle(bundle, d / "initial.tmp.data", title=f"lmpbundle {cfg.name} {task.name} seed")
             os.replace(d / "initial.tmp.topology", d / "initial.topology")
             os.replace(d / "initial.tmp.data", d / "initial.data")
-        storage.add_task(run.results, task.name, _task_attrs(cfg, task, bundle), bundle.pairs, bundle.xy)
+        attrs = _task_attrs(cfg, task, bundle)
+        storage.add_task(run.results, task.name, attrs, bundle.pairs, bundle.xy)
+        if extended:  # a longer path: more steps planned
+            storage.set_task_attrs(run.results, task.name, {"n_steps_planned": attrs["n_steps_planned"]})
         st = TaskState(task, d, len(cfg.protocol.gamma.values))
         st.n_stored, st.last, st.non_converged = storage.task_progress(run.results, task.name)
         states.append(st)
@@ -722,7 +737,13 @@ def execute(config: RunConfig, root: str | Path, force: bool = False, quiet: boo
         client, where = connect() if spec.kind == "scheduler" else (None, "")
         created = not root.exists()
         run = stack.enter_context(RunDirectory(root, config))
+        previous = (
+            None
+            if force or not (root / "config.resolved.json").exists()
+            else _comparable(json.loads((root / "config.resolved.json").read_text()))
+        )
         added = [] if force else (_existing(root, config) or [])
+        lengthened = previous is not None and _lengthened(previous, _comparable(config.resolved()))
         console = _console(quiet)
         log = stack.enter_context(_run_log(root / "run.log", console, quiet))
         log.info(
@@ -755,7 +776,13 @@ def execute(config: RunConfig, root: str | Path, force: bool = False, quiet: boo
             run.clear()
         if added:
             log.info("the configuration adds tasks to the run: %s", ", ".join(added))
-        states = _initialise(run, extended=bool(added))
+        if lengthened:
+            log.info(
+                "the configuration lengthens the gamma path: %d -> %d steps",
+                len(previous["protocol"]["gamma"]),
+                n_total,
+            )
+        states = _initialise(run, extended=bool(added) or lengthened)
         for s in states:
             _ingest(run, s, log)
             if s.n_stored == s.n_total:
