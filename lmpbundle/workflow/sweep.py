@@ -737,13 +737,13 @@ def execute(config: RunConfig, root: str | Path, force: bool = False, quiet: boo
         client, where = connect() if spec.kind == "scheduler" else (None, "")
         created = not root.exists()
         run = stack.enter_context(RunDirectory(root, config))
-        previous = (
-            None
-            if force or not (root / "config.resolved.json").exists()
-            else _comparable(json.loads((root / "config.resolved.json").read_text()))
-        )
         added = [] if force else (_existing(root, config) or [])
-        lengthened = previous is not None and _lengthened(previous, _comparable(config.resolved()))
+        # the path's length in the run when this configuration lengthens it, else None
+        steps_before = None
+        if not force and (root / "config.resolved.json").exists():
+            previous = _comparable(json.loads((root / "config.resolved.json").read_text()))
+            if _lengthened(previous, _comparable(config.resolved())):
+                steps_before = len(previous["protocol"]["gamma"])
         console = _console(quiet)
         log = stack.enter_context(_run_log(root / "run.log", console, quiet))
         log.info(
@@ -776,13 +776,9 @@ def execute(config: RunConfig, root: str | Path, force: bool = False, quiet: boo
             run.clear()
         if added:
             log.info("the configuration adds tasks to the run: %s", ", ".join(added))
-        if lengthened:
-            log.info(
-                "the configuration lengthens the gamma path: %d -> %d steps",
-                len(previous["protocol"]["gamma"]),
-                n_total,
-            )
-        states = _initialise(run, extended=bool(added) or lengthened)
+        if steps_before is not None:
+            log.info("the configuration lengthens the gamma path: %d -> %d steps", steps_before, n_total)
+        states = _initialise(run, extended=bool(added) or steps_before is not None)
         for s in states:
             _ingest(run, s, log)
             if s.n_stored == s.n_total:
