@@ -256,7 +256,7 @@ def tilt_fits(results: dict) -> dict[str, dict]:
     or ``{"ok": False, "reason"}`` when there is no fit), over the lowest minimum at each gamma."""
     fits = {}
     for name, t in _sweep_tasks(results).items():
-        keep = lowest_at_each_gamma(t["gamma"], t["E_total"])
+        keep = lowest_at_each_gamma(t["gamma"], t["E_total"], t["converged"])
         fits[name] = tilt_fit_record(t["gamma"][keep], t["mean_tilt"][keep])
     return fits
 
@@ -284,7 +284,7 @@ def tilt_fit_figure(results: dict, fits: dict) -> Figure | None:
     fig = Figure(figsize=(6.8, 4.8), layout="constrained")
     ax = fig.subplots()
     for k, (name, t) in enumerate(tasks.items()):
-        keep = lowest_at_each_gamma(t["gamma"], t["E_total"])  # the fitted points
+        keep = lowest_at_each_gamma(t["gamma"], t["E_total"], t["converged"])  # the fitted points
         order = keep[np.argsort(t["gamma"][keep])]
         g, th = t["gamma"][order], np.degrees(t["mean_tilt"][order])
         fit = fits.get(name, {"ok": False})

@@ -14,6 +14,7 @@ import h5py
 import numpy as np
 import pytest
 
+from lmpbundle.analysis.fits import lowest_at_each_gamma
 from lmpbundle.analysis.run import analyze_run
 from lmpbundle.energy import reference
 from lmpbundle.energy.model import Model, metastable_previous
@@ -345,8 +346,18 @@ def test_a_return_leg_comes_back_through_the_same_values_onto_the_same_minima(tm
     assert t["converged"].all()
     np.testing.assert_allclose(t["E_total"][3:], t["E_total"][1::-1], rtol=1e-6)
     np.testing.assert_allclose(t["mean_tilt"][3:], t["mean_tilt"][1::-1], rtol=1e-3)
-    # the analyses take the lower minimum of each value once: three points, too few for a fit
+    # the analyses take the lower minimum of each value once: three points, too few for a fit;
+    # a converged minimum before a lower one that is not
     assert "got 3 points" in analyze_run(out, quiet=True).fits["n0"]["reason"]
+    low = int(np.argmin(t["E_total"][[1, 3]])) * 2 + 1
+    assert lowest_at_each_gamma(t["gamma"], t["E_total"], t["converged"]).tolist() == [
+        0 if t["E_total"][0] <= t["E_total"][4] else 4,
+        low,
+        2,
+    ]
+    unresolved = t["converged"].copy()
+    unresolved[low] = False
+    assert lowest_at_each_gamma(t["gamma"], t["E_total"], unresolved)[1] == 4 - low
     for bad, allowed in ((100.0, "before its last"), (500.0, "one of the path's values")):
         with pytest.raises(InputError, match=f"protocol.gamma.return_to = {bad}.*{allowed}"):
             parse_config(

@@ -103,13 +103,19 @@ def fit_tilt(gamma, theta, sigma=None) -> TiltFit:
     )
 
 
-def lowest_at_each_gamma(gamma: np.ndarray, E_total: np.ndarray) -> np.ndarray:
+def lowest_at_each_gamma(gamma: np.ndarray, E_total: np.ndarray, converged: np.ndarray) -> np.ndarray:
     """Step indices of a task, one per distinct gamma in the order first visited: the step with
-    the lowest E_total there (the first of equals). A path with a return leg
-    (``protocol.gamma.return_to``) minimises those values twice, once on each branch."""
-    gamma, E_total = np.asarray(gamma), np.asarray(E_total)
+    the lowest E_total among the converged ones there (the first of equals), or among all when
+    none converged (a minimum beyond ``max_run`` can lie lower without being resolved). A path
+    with a return leg (``protocol.gamma.return_to``) minimises those values twice, once on each
+    branch."""
+    gamma, E_total, ok = np.asarray(gamma), np.asarray(E_total), np.asarray(converged, dtype=bool)
     values, first = np.unique(gamma, return_index=True)
-    best = [int(np.flatnonzero(gamma == g)[np.argmin(E_total[gamma == g])]) for g in values]
+    best = []
+    for g in values:
+        at = np.flatnonzero(gamma == g)
+        pool = at[ok[at]] if ok[at].any() else at
+        best.append(int(pool[np.argmin(E_total[pool])]))
     return np.array(best, dtype=np.int64)[np.argsort(first)]
 
 

@@ -132,7 +132,7 @@ def analyze_run(root: str | Path, quiet: bool = False) -> AnalysisSummary:
         for name, t in res["tasks"].items():
             if t["attrs"].get("protocol", res["attrs"].get("protocol")) != "sweep" or len(t["gamma"]) == 0:
                 continue
-            keep = lowest_at_each_gamma(t["gamma"], t["E_total"])
+            keep = lowest_at_each_gamma(t["gamma"], t["E_total"], t["converged"])
             fits[name] = tilt_fit_record(t["gamma"][keep], t["mean_tilt"][keep])
             storage.set_analysis_attrs(results, name, {"tilt_fit": json.dumps(fits[name])})
     return AnalysisSummary(root, count, fits)
