@@ -315,6 +315,7 @@ class Lbfgs : protected Pointers {
     double maxrun;    // a segment's largest in-plane run over one layer (Delta0) allowed; <= 0: any
     bigint patience;    // stop when maxrun is exceeded at this many checks in a row
     int coarse;    // the coarse correction's Legendre order along z; < 0: none
+    double dmax;    // the largest change of a coordinate in one step (Delta0); <= 0: no cap
   };
 
   Lbfgs(LAMMPS *lmp, FixBundleContact *fix, const Settings &s) : Pointers(lmp), fix(fix), set(s) {}
@@ -355,6 +356,7 @@ class Lbfgs : protected Pointers {
   bool refresh_preconditioner(double B, double shift);
   bool build_coarse(bigint it);
   int refreshes = 0;
+  bigint capped = 0;    // steps the dmax cap shortened
 
   void setup_blocks();
   void setup_system();
@@ -370,9 +372,10 @@ class Lbfgs : protected Pointers {
   int slot(int k) const;
   void direction();
   void update_products(double gnorm[2]);
-  bool wolfe(double dphi0, double &alpha);
+  double longest_step();
+  bool wolfe(double dphi0, double amax, double &alpha);
   bool zoom(double dphi0, double alo, double plo, double dlo, double ahi, double phi_hi, double dhi, double &alpha);
-  bool backtrack(double dphi0, double &alpha);
+  bool backtrack(double dphi0, double amax, double &alpha);
   double trial(double alpha);
 };
 
@@ -614,10 +617,22 @@ double Lbfgs::trial(double alpha)
   return dot(gt, dir);
 }
 
-// A step with the strong Wolfe conditions (Nocedal & Wright, algorithm 3.5), evaluated last
-bool Lbfgs::wolfe(double dphi0, double &alpha)
+// The longest step along dir that dmax allows (as LAMMPS's min_modify dmax: dmax / max_q |dir_q|);
+// infinite without a cap
+double Lbfgs::longest_step()
 {
-  double aprev = 0.0, pprev = E, dprev = dphi0, a = 1.0;
+  if (!(set.dmax > 0.0)) return HUGE_VAL;
+  double loc[2], big = 0.0;
+  kernel_norms(dir.data(), n, loc);
+  MPI_Allreduce(&loc[1], &big, 1, MPI_DOUBLE, MPI_MAX, world);
+  return big > 0.0 ? set.dmax / big : HUGE_VAL;
+}
+
+// A step with the strong Wolfe conditions (Nocedal & Wright, algorithm 3.5), evaluated last, of
+// at most amax: where the energy still falls at amax with sufficient decrease, amax is the step
+bool Lbfgs::wolfe(double dphi0, double amax, double &alpha)
+{
+  double aprev = 0.0, pprev = E, dprev = dphi0, a = std::min(1.0, amax);
   for (int it = 0; it < kWolfeSteps; ++it) {
     const double dphi = trial(a), phi = Et;
     if (!std::isfinite(phi)) return false;
@@ -627,10 +642,15 @@ bool Lbfgs::wolfe(double dphi0, double &alpha)
       return true;
     }
     if (dphi >= 0.0) return zoom(dphi0, a, phi, dphi, aprev, pprev, dprev, alpha);
+    if (a >= amax) {
+      alpha = a;
+      ++capped;
+      return true;
+    }
     aprev = a;
     pprev = phi;
     dprev = dphi;
-    a *= 2.0;
+    a = std::min(2.0 * a, amax);
   }
   return false;
 }
@@ -679,9 +699,9 @@ bool Lbfgs::zoom(double dphi0, double alo, double plo, double dlo, double ahi, d
 
 // The first of 1, 1/2, 1/4, ... with sufficient decrease: at a kink of E_coh the curvature
 // condition can fail for every step while the energy still decreases
-bool Lbfgs::backtrack(double dphi0, double &alpha)
+bool Lbfgs::backtrack(double dphi0, double amax, double &alpha)
 {
-  double a = 1.0;
+  double a = std::min(1.0, amax);
   for (int it = 0; it < kHalvings; ++it) {
     trial(a);
     if (Et <= E + kC1 * a * dphi0) {
@@ -915,7 +935,8 @@ void Lbfgs::run()
       const double dphi0 = dot(g, dir);
       if (attempt > 0) steepest = std::max(0.0, -dphi0);
       if (!(dphi0 < 0.0)) continue;    // lost descent in the last bits
-      ok = attempt < 2 ? wolfe(dphi0, alpha) : backtrack(dphi0, alpha);
+      const double amax = longest_step();
+      ok = attempt < 2 ? wolfe(dphi0, amax, alpha) : backtrack(dphi0, amax, alpha);
       atoms_at_x = false;
     }
     if (!ok) {
@@ -989,7 +1010,8 @@ void Lbfgs::run()
                    "  Force max component initial, final = {:.17g} {:.17g}\n"
                    "  Final line search alpha = {:.17g}\n"
                    "  Time in force evaluations, preconditioner, the rest (s) = {:.6g} {:.6g} {:.6g}\n"
-                   "  Coarse correction = {}\n\n"
+                   "  Coarse correction = {}\n"
+                   "  Step cap dmax = {}\n\n"
                    "  Neighbor list builds = {}\n\n"
                    "Loop time of {:.6g} on {} procs for {} steps with {} atoms\n\n",
                    stop, E0, Eprev, E, set.memory, preconditioner, it, neval,
@@ -999,6 +1021,7 @@ void Lbfgs::run()
                    set.coarse < 0 || !pre ? std::string("none")
                                           : fmt::format("order {}, built {} times, {} evaluations", set.coarse,
                                                         coarse_builds, coarse_evaluations),
+                   set.dmax > 0.0 ? fmt::format("{:.8g}, {} steps capped", set.dmax, capped) : std::string("none"),
                    neighbor->ncalls,
                    platform::walltime() - t0, comm->nprocs, it, atom->natoms);
 }
@@ -1011,7 +1034,7 @@ void BundleMinimize::command(int narg, char **arg)
 {
   if (narg < 4)
     error->all(FLERR, "Illegal bundle/minimize command: bundle/minimize etol ftol maxiter maxeval "
-               "[memory M] [precondition tilted|straight|none] [coarse K|none] [shift S] [maxrun R] [patience N]");
+               "[memory M] [precondition tilted|straight|none] [coarse K|none] [shift S] [maxrun R] [patience N] [dmax D]");
   if (domain->box_exist == 0) error->all(FLERR, "bundle/minimize command before simulation box is defined");
   Lbfgs::Settings s;
   s.etol = utils::numeric(FLERR, arg[0], false, lmp);
@@ -1025,6 +1048,7 @@ void BundleMinimize::command(int narg, char **arg)
   s.maxrun = 0.0;
   s.patience = 1;
   s.coarse = 4;
+  s.dmax = 0.0;
   if (!(s.etol >= 0.0 && s.etol < 1.0)) error->all(FLERR, "bundle/minimize: etol = {} (allowed: 0 <= etol < 1)", s.etol);
   if (!(s.ftol >= 0.0)) error->all(FLERR, "bundle/minimize: ftol = {} (allowed: ftol >= 0)", s.ftol);
   if (s.maxiter < 0) error->all(FLERR, "bundle/minimize: maxiter = {} (allowed: >= 0)", s.maxiter);
@@ -1057,12 +1081,15 @@ void BundleMinimize::command(int narg, char **arg)
     } else if (key == "maxrun") {
       s.maxrun = utils::numeric(FLERR, arg[iarg + 1], false, lmp);
       if (!(s.maxrun > 0.0)) error->all(FLERR, "bundle/minimize: maxrun = {} (allowed: > 0, in Delta0)", s.maxrun);
+    } else if (key == "dmax") {
+      s.dmax = utils::numeric(FLERR, arg[iarg + 1], false, lmp);
+      if (!(s.dmax > 0.0)) error->all(FLERR, "bundle/minimize: dmax = {} (allowed: > 0, in Delta0)", s.dmax);
     } else if (key == "patience") {
       s.patience = utils::bnumeric(FLERR, arg[iarg + 1], false, lmp);
       if (s.patience < 1) error->all(FLERR, "bundle/minimize: patience = {} (allowed: an integer >= 1)", s.patience);
     } else {
       error->all(FLERR, "bundle/minimize: unknown keyword {} (allowed: memory, precondition, coarse, shift, "
-                 "maxrun, patience)", key);
+                 "maxrun, patience, dmax)", key);
     }
   }
   auto fixes = modify->get_fix_by_style("^bundle/contact$");

@@ -228,6 +228,33 @@ def test_the_coarse_correction_takes_a_stalled_minimisation_to_a_lower_minimum(t
     assert ref.E_total >= runs[1].E_total * (1 - 1e-9)
 
 
+@pytest.mark.parametrize("style", ["bundle/lbfgs", "cg"])
+def test_dmax_caps_every_coordinate_change_of_a_step_and_keeps_the_minimum(tmp_path, style):
+    # a cap far below the steps this seed takes: every step is capped, so after k iterations
+    # no coordinate has moved farther than k dmax (bundle/lbfgs's dmax keyword, LAMMPS's
+    # min_modify dmax for its styles); with a cap the minimisation reaches the uncapped minimum
+    b, m = _seeded("5", 3.0, n=1, gamma=300.0, A=0.3)
+    dmax, k = 1e-3, 4
+    d = tmp_path / "short"
+    rec = lammps_minimize(b, m, d, Minimizer(style, etol=0.0, ftol=0.0, maxiter=k, dmax=dmax, polish="none"))
+    assert rec.stop_criterion == "max iterations" and rec.iterations == k
+    moved = np.abs(read_bundle(d / "minimum.data").xy - b.xy).max()
+    assert 0.5 * dmax < moved <= k * dmax * (1 + 1e-9)
+    log = "".join(p.read_text() for p in d.glob("*log*"))
+    if style == "bundle/lbfgs":
+        assert re.search(rf"Step cap dmax = 0.001, {k} steps capped", log)
+        # (from a seed with one minimum: from the one above, E_coh's kinks hold minima 1e-5
+        # apart, and which one a path reaches depends on its steps)
+        b, m = _seeded("5", 3.0, n=0, gamma=300.0, A=0.1)
+        free = lammps_minimize(b, m, tmp_path / "free", Minimizer(style, etol=1e-13, ftol=1e-9))
+        capped = lammps_minimize(b, m, tmp_path / "cap", Minimizer(style, etol=1e-13, ftol=1e-9, dmax=0.02))
+        assert free.converged and capped.converged
+        assert capped.E_total == pytest.approx(free.E_total, rel=1e-8)  # (paths' minima spread 7e-9)
+        assert "steps capped" in "".join(p.read_text() for p in (tmp_path / "cap").glob("*log*"))
+    else:
+        assert "min_modify      dmax 0.001" in log
+
+
 @pytest.mark.parametrize(
     "args, message",
     [
@@ -240,6 +267,7 @@ def test_the_coarse_correction_takes_a_stalled_minimisation_to_a_lower_minimum(t
         ("1e-10 1e-8 100 100 coarse 17", "coarse = 17"),
         ("1e-10 1e-8 100 100 maxrun -1", "maxrun = -1"),
         ("1e-10 1e-8 100 100 maxrun 1 patience 0", "patience = 0"),
+        ("1e-10 1e-8 100 100 dmax 0", "dmax = 0"),
         ("1.5 1e-8 100 100", "etol = 1.5"),
         ("1e-10 1e-8 100", "Illegal bundle/minimize command"),
     ],

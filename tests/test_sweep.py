@@ -305,6 +305,9 @@ def test_lbfgs_runs_on_one_rank_without_polish():
         ({"max_run_patience": 0}, "minimizer.max_run_patience"),
         ({"coarse": 17}, "minimizer.coarse"),
         ({"coarse": "all"}, "minimizer.coarse"),
+        ({"dmax": 0.0}, "minimizer.dmax"),
+        ({"dmax": "short"}, "minimizer.dmax"),
+        ({"style": "lbfgs", "dmax": 0.1}, "minimizer.dmax"),
         ({"style": "bfgs"}, "minimizer.style"),
         ({"style": "cg", "polish": "cg2"}, "minimizer.polish"),
     ],
@@ -318,6 +321,7 @@ def test_minimizer_settings_are_checked_once_under_one_name(settings, field):
     assert str(from_config.value) == str(direct.value) and str(direct.value).startswith(f"{field} = ")
     assert Minimizer("cg").polish == "hftn" and Minimizer("cg", polish="none").polish is None
     assert Minimizer("fire", maxiter=7).maxiter == 7 and isinstance(Minimizer(etol=0).etol, float)
+    assert Minimizer(dmax="none").dmax is None and Minimizer(dmax=1).dmax == 1.0
 
 
 def test_unknown_keys_and_core_budget(tmp_path):

@@ -69,6 +69,7 @@ def _minimizer_vars(minimizer: Minimizer) -> dict:
         max_run=minimizer.max_run,
         max_run_patience=int(minimizer.max_run_patience),
         coarse="none" if minimizer.coarse is None else int(minimizer.coarse),
+        dmax=minimizer.dmax,
     )
 
 

@@ -41,6 +41,12 @@ class Minimizer:
     ``"none"`` or None: off. The Python ``lbfgs`` has none (it is the reference for the
     minimum, not for the path).
 
+    ``dmax`` (Delta0): the largest change of any coordinate in one step, as LAMMPS's
+    ``min_modify dmax`` (there, with a LAMMPS style); bundle/lbfgs's line search then starts at
+    and never goes beyond that step. A cap keeps a continuation step near the minimum it starts
+    from where soft modes would make long steps. ``"none"`` or None: no cap for bundle/lbfgs,
+    LAMMPS's default (0.1) for its styles; not for the Python ``lbfgs``.
+
     ``max_run`` (Delta0): the largest in-plane run of a segment over one layer that a minimum
     may have (docs/model.md, "Resolution"); a minimum beyond it is not converged. The two
     L-BFGS styles stop with ``max run`` once their state has exceeded it for
@@ -61,6 +67,7 @@ class Minimizer:
     max_run: float = 1.0
     max_run_patience: int = 250
     coarse: int | None = 4
+    dmax: float | None = None
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731
@@ -92,6 +99,11 @@ class Minimizer:
             set_("coarse", integer("minimizer.coarse", self.coarse, allowed, lambda x: 0 <= x <= 16))
         else:
             set_("coarse", None)
+        if self.dmax is not None and self.dmax != "none":
+            require(style != "lbfgs", "minimizer.dmax", self.dmax, "none with minimizer.style = lbfgs")
+            set_("dmax", number("minimizer.dmax", self.dmax, "dmax > 0 (Delta0) or none", lambda x: x > 0))
+        else:
+            set_("dmax", None)
         set_(
             "max_run_patience",
             integer("minimizer.max_run_patience", self.max_run_patience, "integer >= 1", lambda x: x >= 1),

@@ -215,6 +215,7 @@ _SCHEMA = {
         "max_run",
         "max_run_patience",
         "coarse",
+        "dmax",
     },
     "resources": {"ranks_per_run", "parallel_runs"},
     "cluster": {

@@ -181,6 +181,7 @@ def _comparable(resolved: dict) -> dict:
     d["minimizer"].setdefault("max_run", None)  # no limit
     d["minimizer"].setdefault("max_run_patience", 250)  # (without a limit, no matter)
     d["minimizer"].setdefault("coarse", None)  # bundle/lbfgs had no coarse correction
+    d["minimizer"].setdefault("dmax", None)  # no step cap
     if d["minimizer"].get("style", "bundle/lbfgs") != "bundle/lbfgs":
         d["minimizer"].pop("coarse")  # the other styles have none
     return d
@@ -249,10 +250,18 @@ def _added_tasks(old: dict, new: dict) -> list[str] | None:
     return [name for name in after if name not in before]
 
 
-def _existing(root: Path, config: RunConfig) -> list[str] | None:
-    """None if ``root`` holds no run; else the tasks ``config`` adds to the run it holds (empty
-    for the same configuration, or one that only lengthens its path); InputError if it holds
-    another configuration's run."""
+@dataclass(frozen=True)
+class _Extension:
+    """What a configuration adds to the run a directory holds: the names of its new tasks, and
+    the path's length in the run when it lengthens the gamma path (else None)."""
+
+    added: list[str]
+    steps_before: int | None
+
+
+def _existing(root: Path, config: RunConfig) -> _Extension | None:
+    """None if ``root`` holds no run; else what ``config`` adds to the run it holds (nothing for
+    the same configuration); InputError if it holds another configuration's run."""
     _refuse_foreign(root)
     resolved = root / "config.resolved.json"
     if not resolved.exists():
@@ -268,7 +277,7 @@ def _existing(root: Path, config: RunConfig) -> list[str] | None:
             "a scanned list, more seeds) or lengthens its gamma path (the same values first), "
             "--force to start over, or another name"
         )
-    return added
+    return _Extension(added, len(old["protocol"]["gamma"]) if _lengthened(old, new) else None)
 
 
 def check_existing(root: Path, config: RunConfig) -> bool:
@@ -737,13 +746,9 @@ def execute(config: RunConfig, root: str | Path, force: bool = False, quiet: boo
         client, where = connect() if spec.kind == "scheduler" else (None, "")
         created = not root.exists()
         run = stack.enter_context(RunDirectory(root, config))
-        added = [] if force else (_existing(root, config) or [])
-        # the path's length in the run when this configuration lengthens it, else None
-        steps_before = None
-        if not force and (root / "config.resolved.json").exists():
-            previous = _comparable(json.loads((root / "config.resolved.json").read_text()))
-            if _lengthened(previous, _comparable(config.resolved())):
-                steps_before = len(previous["protocol"]["gamma"])
+        extension = None if force else _existing(root, config)
+        added = extension.added if extension else []
+        steps_before = extension.steps_before if extension else None
         console = _console(quiet)
         log = stack.enter_context(_run_log(root / "run.log", console, quiet))
         log.info(
