@@ -213,6 +213,20 @@ def energy(data, topology, gamma, R, B, eps, bending, np_ranks, as_json, engine)
     show_default=True,
     help="The L-BFGS styles stop ('max run') after this many checks in a row beyond --max-run.",
 )
+@click.option("--memory", type=int, default=8, show_default=True, help="L-BFGS pairs kept (1 .. 100).")
+@click.option(
+    "--coarse",
+    default="4",
+    show_default=True,
+    help="bundle/lbfgs: Legendre order of the coarse correction (0 .. 16) or none (docs/minimizers.md).",
+)
+@click.option(
+    "--dmax",
+    type=float,
+    default=None,
+    help="Delta0: the largest change of a coordinate in one step (bundle/lbfgs's dmax, LAMMPS's "
+    "min_modify dmax); default: no cap (LAMMPS styles: their 0.1).",
+)
 @click.option("-o", "output", type=click.Path(path_type=Path), required=True, help="OUT.data")
 def minimize(
     data,
@@ -231,6 +245,9 @@ def minimize(
     maxeval,
     max_run,
     max_run_patience,
+    memory,
+    coarse,
+    dmax,
     output,
 ):
     """One minimisation on LAMMPS's forces; writes OUT.data and OUT.topology."""
@@ -241,7 +258,16 @@ def minimize(
         bundle = read_bundle(data, topology)
         model, radius = _model(bundle, data, gamma, R, B, eps, bending)
         minimizer = Minimizer(
-            min_style, etol, ftol, maxiter, maxeval, max_run=max_run, max_run_patience=max_run_patience
+            min_style,
+            etol,
+            ftol,
+            maxiter,
+            maxeval,
+            memory=memory,
+            max_run=max_run,
+            max_run_patience=max_run_patience,
+            coarse=int(coarse) if coarse.lstrip("-").isdigit() else coarse,  # (only bundle/lbfgs has one)
+            dmax=dmax,
         )
         require_writable(output, "-o")
         require_writable(topology_path(output), "-o")

@@ -103,6 +103,31 @@ def test_minimize_reports_a_minimum_beyond_max_run_and_refuses_a_bad_limit(tmp_p
     out = json.loads(r.stdout)
     assert out["stop_criterion"] == "max run" and out["converged"] is False and out["max_run"] > 1e-4
     _refused(_cli(*args, "--max-run", "0", cwd=tmp_path), "minimizer.max_run", "> 0")
+    # the L-BFGS settings: the deck has them, bad ones are named before anything runs
+    r = _cli(
+        *args,
+        "--memory",
+        "5",
+        "--coarse",
+        "none",
+        "--dmax",
+        "1e-3",
+        "--maxiter",
+        "3",
+        "--ftol",
+        "0",
+        "--etol",
+        "0",
+        cwd=tmp_path,
+    )
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["stop_criterion"] == "max iterations" and out["iterations"] == 3
+    moved = np.abs(read_bundle(tmp_path / "m.data").xy - read_bundle(tmp_path / "b.data").xy).max()
+    assert moved <= 3e-3 * (1 + 1e-9)
+    _refused(_cli(*args, "--coarse", "two", cwd=tmp_path), "minimizer.coarse = 'two'", "0 .. 16")
+    _refused(_cli(*args, "--memory", "0", cwd=tmp_path), "minimizer.memory = 0", "1 .. 100")
+    _refused(_cli(*args, "--dmax", "-1", cwd=tmp_path), "minimizer.dmax = -1", "> 0")
 
 
 def test_a_lammps_written_minimum_knows_its_bundle_from_its_topology(tmp_path):
