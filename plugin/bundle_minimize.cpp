@@ -356,7 +356,7 @@ class Lbfgs : protected Pointers {
   bool refresh_preconditioner(double B, double shift);
   bool build_coarse(bigint it);
   int refreshes = 0;
-  bigint capped = 0;    // steps the dmax cap shortened
+  bigint capped = 0;    // accepted steps as long as the dmax cap allows
 
   void setup_blocks();
   void setup_system();
@@ -644,7 +644,6 @@ bool Lbfgs::wolfe(double dphi0, double amax, double &alpha)
     if (dphi >= 0.0) return zoom(dphi0, a, phi, dphi, aprev, pprev, dprev, alpha);
     if (a >= amax) {
       alpha = a;
-      ++capped;
       return true;
     }
     aprev = a;
@@ -937,6 +936,7 @@ void Lbfgs::run()
       if (!(dphi0 < 0.0)) continue;    // lost descent in the last bits
       const double amax = longest_step();
       ok = attempt < 2 ? wolfe(dphi0, amax, alpha) : backtrack(dphi0, amax, alpha);
+      if (ok && alpha >= amax) ++capped;
       atoms_at_x = false;
     }
     if (!ok) {
