@@ -27,6 +27,7 @@ from .geometry.bundle import (
 )
 from .geometry.crosssection import DEFECTS, disclination, validate_geometry
 from .lammps.datafiles import read_bundle, require_writable, topology_path, write_bundle
+from .minimize.settings import Minimizer
 
 
 def _fail(exc: Exception):
@@ -189,19 +190,19 @@ def energy(data, topology, gamma, R, B, eps, bending, np_ranks, as_json, engine)
 @_model_options
 @click.option(
     "--min-style",
-    default="bundle/lbfgs",
+    default=Minimizer.style,
     show_default=True,
     help="bundle/lbfgs (lmpbundle's preconditioned L-BFGS inside LAMMPS, any --np), lbfgs (the same "
     "in Python, one rank) or a LAMMPS min style (cg, fire, hftn, ...).",
 )
-@click.option("--etol", type=float, default=1e-12, show_default=True)
-@click.option("--ftol", type=float, default=1e-8, show_default=True)
-@click.option("--maxiter", type=int, default=20000, show_default=True)
-@click.option("--maxeval", type=int, default=200000, show_default=True)
+@click.option("--etol", type=float, default=Minimizer.etol, show_default=True)
+@click.option("--ftol", type=float, default=Minimizer.ftol, show_default=True)
+@click.option("--maxiter", type=int, default=Minimizer.maxiter, show_default=True)
+@click.option("--maxeval", type=int, default=Minimizer.maxeval, show_default=True)
 @click.option(
     "--max-run",
     type=float,
-    default=1.0,
+    default=Minimizer.max_run,
     show_default=True,
     help="Delta0: a minimum whose segments run farther in-plane over one layer is not converged "
     "(docs/model.md, Resolution).",
@@ -209,14 +210,16 @@ def energy(data, topology, gamma, R, B, eps, bending, np_ranks, as_json, engine)
 @click.option(
     "--max-run-patience",
     type=int,
-    default=250,
+    default=Minimizer.max_run_patience,
     show_default=True,
     help="The L-BFGS styles stop ('max run') after this many checks in a row beyond --max-run.",
 )
-@click.option("--memory", type=int, default=8, show_default=True, help="L-BFGS pairs kept (1 .. 100).")
+@click.option(
+    "--memory", type=int, default=Minimizer.memory, show_default=True, help="L-BFGS pairs kept (1 .. 100)."
+)
 @click.option(
     "--coarse",
-    default="4",
+    default=str(Minimizer.coarse),
     show_default=True,
     help="bundle/lbfgs: Legendre order of the coarse correction (0 .. 16) or none (docs/minimizers.md).",
 )
@@ -251,7 +254,6 @@ def minimize(
     output,
 ):
     """One minimisation on LAMMPS's forces; writes OUT.data and OUT.topology."""
-    from .minimize.settings import Minimizer
     from .workflow.backends import minimize as lammps_minimize
 
     try:
