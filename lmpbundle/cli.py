@@ -219,7 +219,7 @@ def energy(data, topology, gamma, R, B, eps, bending, np_ranks, as_json, engine)
 )
 @click.option(
     "--coarse",
-    default=str(Minimizer.coarse),
+    default="none" if Minimizer.coarse is None else str(Minimizer.coarse),
     show_default=True,
     help="bundle/lbfgs: Legendre order of the coarse correction (0 .. 16) or none (docs/minimizers.md).",
 )

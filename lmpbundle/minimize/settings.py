@@ -45,8 +45,8 @@ class Minimizer:
     ``min_modify dmax`` (there, with a LAMMPS style); bundle/lbfgs's line search then starts at
     and never goes beyond that step (on the 7-fold paper path it changes nothing, and it slows
     minimisations that start far from a minimum: docs/benchmarks.md, "A step cap"). ``"none"``
-    or None: no cap for bundle/lbfgs,
-    LAMMPS's default (0.1) for its styles; not for the Python ``lbfgs``.
+    or None: no cap for bundle/lbfgs, LAMMPS's default (0.1) for its styles; not for the Python
+    ``lbfgs``.
 
     ``max_run`` (Delta0): the largest in-plane run of a segment over one layer that a minimum
     may have (docs/model.md, "Resolution"); a minimum beyond it is not converged. The two
