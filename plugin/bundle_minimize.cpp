@@ -62,14 +62,6 @@ void kernel_norms(const double *__restrict v, size_t n, double out[2])
   out[1] = mx;
 }
 
-// xt = x + alpha d
-LMPBUNDLE_SIMD_CLONES
-void kernel_step(const double *__restrict x, const double *__restrict d, double alpha, double *__restrict xt, size_t n)
-{
-#pragma omp simd
-  for (size_t q = 0; q < n; ++q) xt[q] = x[q] + alpha * d[q];
-}
-
 // the new pair s = xt - x, z = pgt - pg into sn, zn and, with y = gt - g, at the new point:
 // out = s.y, s.s, y.y, y.z, s.gt, z.gt, gt.gt, max |gt|
 LMPBUNDLE_SIMD_CLONES
@@ -218,19 +210,21 @@ class AtomMap {
     return all == 1;
   }
 
-  // block entries (x, y) -> the atoms' x and y
-  void to_atoms(const double *block)
+  // block entries (x, y) -> the atoms' x and y: those of `block` or, with d (a line search's
+  // trial point), block + alpha d, also stored into xt, in one pass
+  void to_atoms(const double *block, const double *d = nullptr, double alpha = 0.0, double *xt = nullptr)
   {
+    const auto entry = [&](int p) { return d ? (xt[p] = block[p] + alpha * d[p]) : block[p]; };
     double **x = lmp->atom->x;
     for (size_t k = 0; k < local_atom.size(); ++k) {
-      x[local_atom[k]][0] = block[local_pos[k]];
-      x[local_atom[k]][1] = block[local_pos[k] + 1];
+      x[local_atom[k]][0] = entry(local_pos[k]);
+      x[local_atom[k]][1] = entry(local_pos[k] + 1);
     }
     if (blocks.nprocs == 1) return;
     out.resize(2 * recv_pos.size());
     for (size_t k = 0; k < recv_pos.size(); ++k) {
-      out[2 * k] = block[recv_pos[k]];
-      out[2 * k + 1] = block[recv_pos[k] + 1];
+      out[2 * k] = entry(recv_pos[k]);
+      out[2 * k + 1] = entry(recv_pos[k] + 1);
     }
     in.resize(2 * send_atom.size());
     exchange(out, recv_count, recv_displ, in, send_count, send_displ);
@@ -242,8 +236,9 @@ class AtomMap {
 
   // the atoms' x and y positions -> block entries
   void positions(double *block) { gather(lmp->atom->x, 1.0, block); }
-  // minus the atoms' x and y forces -> block entries (the gradient)
-  void gradient(double *block) { gather(lmp->atom->f, -1.0, block); }
+  // minus the atoms' x and y forces -> block entries (the gradient); with d, returns the
+  // gradient's dot product with d over this rank's block, summed in the same pass
+  double gradient(double *block, const double *d = nullptr) { return gather(lmp->atom->f, -1.0, block, d); }
 
  private:
   LAMMPS *lmp;
@@ -268,14 +263,20 @@ class AtomMap {
     displ.assign(count.size() + 1, 0);
     for (size_t r = 0; r < count.size(); ++r) displ[r + 1] = displ[r] + count[r];
   }
-  // sign * the atoms' (v_x, v_y) -> block entries
-  void gather(double **v, double sign, double *block)
+  // sign * the atoms' (v_x, v_y) -> block entries; with d, returns their dot product with d
+  double gather(double **v, double sign, double *block, const double *d = nullptr)
   {
-    for (size_t k = 0; k < local_atom.size(); ++k) {
-      block[local_pos[k]] = sign * v[local_atom[k]][0];
-      block[local_pos[k] + 1] = sign * v[local_atom[k]][1];
-    }
-    if (blocks.nprocs == 1) return;
+    double sx = 0.0, sy = 0.0;    // the x and the y entries
+    const auto put = [&](int p, double vx, double vy) {
+      block[p] = vx;
+      block[p + 1] = vy;
+      if (d) {
+        sx += vx * d[p];
+        sy += vy * d[p + 1];
+      }
+    };
+    for (size_t k = 0; k < local_atom.size(); ++k) put(local_pos[k], sign * v[local_atom[k]][0], sign * v[local_atom[k]][1]);
+    if (blocks.nprocs == 1) return sx + sy;
     out.resize(2 * send_atom.size());
     for (size_t k = 0; k < send_atom.size(); ++k) {
       out[2 * k] = sign * v[send_atom[k]][0];
@@ -283,10 +284,8 @@ class AtomMap {
     }
     in.resize(2 * recv_pos.size());
     exchange(out, send_count, send_displ, in, recv_count, recv_displ);
-    for (size_t k = 0; k < recv_pos.size(); ++k) {
-      block[recv_pos[k]] = in[2 * k];
-      block[recv_pos[k] + 1] = in[2 * k + 1];
-    }
+    for (size_t k = 0; k < recv_pos.size(); ++k) put(recv_pos[k], in[2 * k], in[2 * k + 1]);
+    return sx + sy;
   }
 
   // pairs of doubles: count[r] pairs to rank r
@@ -361,7 +360,10 @@ class Lbfgs : protected Pointers {
   void setup_blocks();
   void setup_system();
   double energy_forces(bool setup);
-  double evaluate(const std::vector<double> &at, std::vector<double> &grad);
+  // one counted evaluation at the block positions `at` or, with d, at + alpha d (stored into xt):
+  // returns E, the gradient into grad and, with d and slope, grad.d (over all ranks) into *slope
+  double evaluate(const double *at, double *grad, const double *d = nullptr, double alpha = 0.0,
+                  double *xt = nullptr, double *slope = nullptr);
   void precondition(const std::vector<double> &v, std::vector<double> &out);
   // LAMMPS's energy tolerance between two energies: etol (|a| + |b| + EPS_ENERGY) / 2
   double energy_tolerance(double a, double b) const
@@ -494,14 +496,15 @@ double Lbfgs::energy_forces(bool setup)
   return pe->compute_scalar();
 }
 
-double Lbfgs::evaluate(const std::vector<double> &at, std::vector<double> &grad)
+double Lbfgs::evaluate(const double *at, double *grad, const double *d, double alpha, double *xt, double *slope)
 {
   const double t = platform::walltime();
-  map->to_atoms(at.data());
+  map->to_atoms(at, d, alpha, xt);
   const double e = energy_forces(false);
-  map->gradient(grad.data());
+  const double local = map->gradient(grad, d);
   ++neval;
   time_forces += platform::walltime() - t;
+  if (slope) MPI_Allreduce(&local, slope, 1, MPI_DOUBLE, MPI_SUM, world);
   return e;
 }
 
@@ -612,9 +615,9 @@ void Lbfgs::update_products(double gnorm[2])
 // E at x + alpha d (into xt, gt, Et); returns the slope gt.d
 double Lbfgs::trial(double alpha)
 {
-  kernel_step(x.data(), dir.data(), alpha, xt.data(), n);
-  Et = evaluate(xt, gt);
-  return dot(gt, dir);
+  double slope = 0.0;
+  Et = evaluate(x.data(), gt.data(), dir.data(), alpha, xt.data(), &slope);
+  return slope;
 }
 
 // The longest step along dir that dmax allows (as LAMMPS's min_modify dmax: dmax / max_q |dir_q|);
@@ -817,8 +820,7 @@ bool Lbfgs::build_coarse(bigint it)
     MPI_Allreduce(&loc[1], &top, 1, MPI_DOUBLE, MPI_MAX, world);
     if (!(top > 0.0)) continue;    // no such direction (a dependent one: Z^T Z drops it)
     const double h = kCoarseStep / top;
-    kernel_step(x.data(), zj.data(), h, xt.data(), n);
-    evaluate(xt, gt);
+    evaluate(x.data(), gt.data(), zj.data(), h, xt.data());
     ++coarse_evaluations;
     for (size_t q = 0; q < n; ++q) gt[q] = (gt[q] - g[q]) / h;
     const std::vector<double> hz = c->project(gt.data());
