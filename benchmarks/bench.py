@@ -607,6 +607,50 @@ def time_to_minimum(
     return {**out, **compare_runs(runs, rel_energy)}
 
 
+def nudged_evaluations(
+    case: Case,
+    workdir: Path,
+    minimizer: Minimizer,
+    nudges: int,
+    amplitude: float = 1e-6,
+    rel_energy: float = 1e-6,
+) -> dict:
+    """The default minimiser (bundle/lbfgs, 1 rank) from the case's seed and from ``nudges``
+    copies of it with every coordinate moved by ``amplitude`` (Delta0) times a standard normal
+    draw (numpy's generator seeded 1 .. ``nudges``). Where a symmetric seed breaks its symmetry on
+    the way (the 7-fold bundle leans), round-off picks the way, so one run's evaluation count is
+    one draw from a spread; these runs measure the spread. Per run: evaluations to within
+    ``rel_energy`` of the lowest energy of all of them (None: not reached), and in all."""
+    b, m = case.build()
+    traces, finals, totals = [], [], []
+    for k in range(nudges + 1):
+        start = (
+            b
+            if k == 0
+            else b.with_xy(b.xy + amplitude * np.random.default_rng(k).standard_normal(b.xy.shape))
+        )
+        r = _bundle_minimum(start, m, workdir / f"nudge_{k}", minimizer, 1)
+        traces.append(r["trace"])
+        finals.append(r["E"])
+        totals.append(r["evaluations"])
+    best = min(finals)
+    to_target: list[float | None] = []
+    for tr in traces:
+        hit = np.flatnonzero(np.abs(tr["E"] - best) <= rel_energy * abs(best))
+        to_target.append(float(tr["evals"][hit[0]]) if len(hit) else None)
+    reached = [c for c in to_target if c is not None]
+    return {
+        "amplitude": amplitude,
+        "rel_energy": rel_energy,
+        "E_best": best,
+        "E": finals,
+        "evaluations": totals,
+        "evaluations_to_target": to_target,
+        "reached": len(reached),
+        "median_to_target": float(np.median(reached)) if reached else None,
+    }
+
+
 def ttm_minimizer(maxiter: int = 30000, maxeval: int = 60000) -> Minimizer:
     """Tolerances and caps of every time-to-minimum method: one stage, etol 1e-12, ftol 1e-10."""
     return Minimizer(etol=1e-12, ftol=1e-10, maxiter=maxiter, maxeval=maxeval, polish=None)
@@ -666,12 +710,14 @@ def run(
     scipy_wall_s: float | None = None,
     all_methods: bool = False,
     rounds: int = 3,
+    nudges: int = 0,
 ) -> dict:
     """The benchmarks of one call of this script: force evaluation at ``size``, optionally the
     time-to-minimum cases (5-fold at gamma = 100 of that size, a 7-fold R = size, L/R = 2 at
     gamma = 3000: the default minimiser on 1 and 2 ranks, ``rounds`` rounds each, and the Python
-    L-BFGS; with ``all_methods`` also LAMMPS cg, fire, hftn, scipy and the numpy reference arms)
-    and the scaling series."""
+    L-BFGS; with ``all_methods`` also LAMMPS cg, fire, hftn, scipy and the numpy reference arms;
+    with ``nudges`` the spread of the default minimiser's evaluations from nudged seeds,
+    :func:`nudged_evaluations`) and the scaling series."""
     with tempfile.TemporaryDirectory(prefix="lmpbundle-bench-") as tmp:
         w = Path(workdir) if workdir is not None else Path(tmp)
         out = force_benchmark(size, w / f"force_{size}")
@@ -700,6 +746,11 @@ def run(
                 )
                 for name, c in ttm_cases(size).items()
             ]
+            if nudges:
+                for t, (name, c) in zip(out["time_to_minimum"], ttm_cases(size).items()):
+                    t["nudged"] = nudged_evaluations(
+                        c, w / f"nudged_{name}_{size}", minimizer or ttm_minimizer(), nudges
+                    )
     return out
 
 
@@ -811,6 +862,17 @@ def ttm_markdown(t: dict) -> str:
             two = mz["ranks_2"]
             line += f"; on 2 ranks {two['ms_per_eval']:.2f} ms ({two['speedup_per_eval']:.2f}x)"
         lines += ["", line + "."]
+    if "nudged" in t:
+        nd = t["nudged"]
+        counts = ", ".join("not reached" if c is None else f"{c:.0f}" for c in nd["evaluations_to_target"])
+        median = "-" if nd["median_to_target"] is None else f"{nd['median_to_target']:.0f}"
+        lines += [
+            "",
+            f"Default minimiser from the seed and {len(nd['E']) - 1} nudged copies (every coordinate "
+            f"moved by {nd['amplitude']:g} Delta0 x N(0, 1)): evaluations to within {nd['rel_energy']:g} of "
+            f"E = {nd['E_best']:.10g}: {counts} (the seed first); median {median}, "
+            f"{nd['reached']} of {len(nd['E'])} reached.",
+        ]
     return "\n".join(lines)
 
 
@@ -862,6 +924,14 @@ def ttm_markdown(t: dict) -> str:
     show_default=True,
     help="With --minimize: rounds of bundle/lbfgs per rank count, taken in turn; the fastest counts.",
 )
+@click.option(
+    "--nudges",
+    type=click.IntRange(min=0),
+    default=0,
+    show_default=True,
+    help="With --minimize: also run the default minimiser from this many nudged copies of each seed "
+    "(the spread of its evaluation count).",
+)
 @click.option("--scaling", is_flag=True, help="Also measure cost against vertex count (R = 3 ... 10).")
 @click.option(
     "--workdir", type=click.Path(path_type=Path), default=None, help="Keep the benchmark's files here."
@@ -871,7 +941,18 @@ def ttm_markdown(t: dict) -> str:
 )
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def main(
-    size, with_minimize, all_methods, maxiter, maxeval, scipy_wall, rounds, scaling, workdir, md_path, as_json
+    size,
+    with_minimize,
+    all_methods,
+    maxiter,
+    maxeval,
+    scipy_wall,
+    rounds,
+    nudges,
+    scaling,
+    workdir,
+    md_path,
+    as_json,
 ):
     """Force evaluation (plugin, fix external + numpy, numpy reference), MPI 1 vs 2 ranks, peak
     memory; optionally time to a minimum and scaling. All measured in this one call."""
@@ -884,6 +965,7 @@ def main(
         scipy_wall_s=scipy_wall,
         all_methods=all_methods,
         rounds=rounds,
+        nudges=nudges,
     )
     if md_path is not None:
         md_path.write_text(markdown(result))

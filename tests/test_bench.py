@@ -88,6 +88,26 @@ def test_time_to_minimum_methods_agree_on_the_minimum(tmp_path):
         assert x["E_at_common_evals"] >= x["E"] * (1 - 1e-12)
 
 
+def test_nudged_runs_measure_the_spread_of_the_default_minimiser(tmp_path):
+    case = bench.Case(R=2.0, length_ratio=2.0)
+    nd = bench.nudged_evaluations(case, tmp_path, bench.ttm_minimizer(), nudges=2)
+    assert len(nd["E"]) == len(nd["evaluations"]) == len(nd["evaluations_to_target"]) == 3
+    # the first run is the seed itself: the plain benchmark run, to the last bit
+    b, m = case.build()
+    plain = bench._bundle_minimum(b, m, tmp_path / "plain", bench.ttm_minimizer(), 1)
+    assert (nd["E"][0], nd["evaluations"][0]) == (plain["E"], plain["evaluations"])
+    # a nudge of 1e-6 Delta0 reaches the same minimum of this small bundle, by another path
+    assert nd["E_best"] == min(nd["E"]) and max(nd["E"]) <= nd["E_best"] * (1 + 1e-6)
+    assert nd["reached"] == 3 and len(set(nd["E"])) > 1
+    for to_target, total in zip(nd["evaluations_to_target"], nd["evaluations"]):
+        assert 0 < to_target <= total
+    assert nd["median_to_target"] == float(np.median(nd["evaluations_to_target"]))
+    assert "nudged copies" in bench.ttm_markdown(
+        {"case": case.__dict__, "vertices": 0, "rel_energy": 1e-6, "E_best": 1.0, "runs": [], "fastest": None}
+        | {"nudged": nd}
+    )
+
+
 def test_bench_script_json_has_every_engine(tmp_path):
     proc = subprocess.run(
         [
