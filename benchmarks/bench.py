@@ -411,14 +411,19 @@ def _bundle_minimum(b: Bundle, m: Model, workdir: Path, minimizer: Minimizer, ra
 def _best_bundle_minima(
     b: Bundle, m: Model, workdir: Path, minimizer: Minimizer, ranks: tuple[int, ...], repeats: int
 ) -> list[dict]:
-    """:func:`_bundle_minimum` on each rank count, ``repeats`` rounds taken in turn; per rank
-    count the first run's record with ``ms_per_eval`` the best of the rounds (every round's in
+    """:func:`_bundle_minimum` on each rank count, ``repeats`` rounds taken in turn, each round
+    closed by the plugin's own evaluation (1 rank, ``run 50``) at that round's 1-rank minimum; per
+    rank count the first run's record with ``ms_per_eval`` the best of the rounds (every round's in
     ``ms_per_eval_runs``) and ``reproducible``: every round ended on the same energy after the
-    same evaluations (a minimisation is deterministic on a given rank count)."""
-    rounds = [
-        [_bundle_minimum(b, m, workdir / f"min_bundle_np{r}", minimizer, r) for r in ranks]
-        for _ in range(max(repeats, 1))
-    ]
+    same evaluations (a minimisation is deterministic on a given rank count). The first record
+    also holds the plugin's time of each round, ``plugin_ms_per_eval_runs``: paired in time with
+    that round's minimisations, so that their ratio is free of the machine's drift between rounds."""
+    rounds, plugin = [], []
+    for _ in range(max(repeats, 1)):
+        rnd = [_bundle_minimum(b, m, workdir / f"min_bundle_np{r}", minimizer, r) for r in ranks]
+        at_min = b.with_xy(rnd[0]["xy"])
+        plugin.append(plugin_eval(at_min, m, workdir / "plugin_at_minimum", 1, 50)["ms_per_eval"])
+        rounds.append(rnd)
     out = []
     for k in range(len(ranks)):
         runs = [rnd[k] for rnd in rounds]
@@ -429,6 +434,7 @@ def _best_bundle_minima(
             r["E"] == first["E"] and r["evaluations"] == first["evaluations"] for r in runs
         )
         out.append(first)
+    out[0]["plugin_ms_per_eval_runs"] = plugin
     return out
 
 
@@ -579,11 +585,13 @@ def time_to_minimum(
     out = {"case": case.__dict__, "vertices": b.n_filaments * b.n_layers, "settings": minimizer.__dict__}
     if bundle_runs:
         # the default minimiser per evaluation against the plugin's own evaluation at the same
-        # minimum (the cost of a contact search depends on the tilt), measured in this run
+        # minimum (the cost of a contact search depends on the tilt), measured in this run: the
+        # best of each, and round by round (each round's minimisation against the plugin right after)
         one = bundle_runs[0]
-        at_min = best_plugin_evals(
-            {"at_minimum": (b.with_xy(one.pop("xy")), 1)}, m, workdir, steps=50, repeats=3
-        )["at_minimum"]["ms_per_eval"]
+        one.pop("xy")
+        plugin_runs = one.pop("plugin_ms_per_eval_runs")
+        at_min = min(plugin_runs)
+        per_round = [t / p for t, p in zip(one["ms_per_eval_runs"], plugin_runs)]
         summary: dict = {
             "style": "bundle/lbfgs",
             "ms_per_eval": one["ms_per_eval"],
@@ -591,7 +599,10 @@ def time_to_minimum(
             "reproducible": one["reproducible"],
             "evaluations": one["evaluations"],
             "plugin_ms_per_eval_at_minimum": at_min,
+            "plugin_ms_per_eval_at_minimum_runs": plugin_runs,
             "ratio_to_plugin": one["ms_per_eval"] / at_min,
+            "ratio_to_plugin_runs": per_round,
+            "ratio_to_plugin_median": float(np.median(per_round)),
         }
         for r in bundle_runs[1:]:
             r.pop("xy")
@@ -856,7 +867,9 @@ def ttm_markdown(t: dict) -> str:
             f"{len(mz['ms_per_eval_runs'])}) over "
             f"{mz['evaluations']} evaluations, {mz['ratio_to_plugin']:.2f}x the plugin's own evaluation "
             "at the minimum "
-            f"({mz['plugin_ms_per_eval_at_minimum']:.2f} ms)"
+            f"({mz['plugin_ms_per_eval_at_minimum']:.2f} ms; round by round "
+            + ", ".join(f"{x:.2f}" for x in mz["ratio_to_plugin_runs"])
+            + f"x, median {mz['ratio_to_plugin_median']:.2f}x)"
         )
         if "ranks_2" in mz:
             two = mz["ranks_2"]

@@ -67,6 +67,13 @@ def test_time_to_minimum_methods_agree_on_the_minimum(tmp_path):
     assert len(mz["ms_per_eval_runs"]) == 3 and mz["ms_per_eval"] == min(mz["ms_per_eval_runs"])
     assert mz["reproducible"] and mz["ranks_2"]["reproducible"]
     assert mz["ratio_to_plugin"] == pytest.approx(mz["ms_per_eval"] / mz["plugin_ms_per_eval_at_minimum"])
+    # round by round: each round's minimisation against the plugin's evaluation right after it
+    plugin = mz["plugin_ms_per_eval_at_minimum_runs"]
+    assert len(plugin) == 3 and mz["plugin_ms_per_eval_at_minimum"] == min(plugin) > 0
+    assert mz["ratio_to_plugin_runs"] == pytest.approx(
+        [t / p for t, p in zip(mz["ms_per_eval_runs"], plugin)]
+    )
+    assert mz["ratio_to_plugin_median"] == pytest.approx(float(np.median(mz["ratio_to_plugin_runs"])))
     assert abs(mz["ranks_2"]["E_difference"]) <= 1e-6 * abs(e_scipy)
     for engine in ("plugin", "reference"):
         ours = by[f"lmpbundle L-BFGS ({engine})"]
