@@ -3,6 +3,7 @@
 import json
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -21,6 +22,7 @@ from lmpbundle.energy.model import Model, metastable_previous
 from lmpbundle.errors import InputError
 from lmpbundle.geometry.bundle import SEED_AMPLITUDE, closest_approach, extrude, mean_tilt
 from lmpbundle.geometry.crosssection import disclination
+from lmpbundle.lammps import environment
 from lmpbundle.lammps.datafiles import read_bundle
 from lmpbundle.minimize.settings import Minimizer
 from lmpbundle.workflow.config import load_config, parse_config
@@ -32,7 +34,7 @@ from lmpbundle.workflow.protocols import (
     richardson,
 )
 from lmpbundle.workflow.storage import read_results
-from lmpbundle.workflow.sweep import check_existing, execute
+from lmpbundle.workflow.sweep import check_existing, execute, versions
 
 TINY = """
 name = "tiny"
@@ -719,3 +721,43 @@ def test_a_configuration_with_more_tasks_extends_the_run(tmp_path):
     more = TINY.replace("seeds = [0, 1]", "seeds = [0, 1, 2]").replace("etol = 1e-10", "etol = 1e-9")
     with pytest.raises(InputError, match=r"different configuration: minimizer.etol"):
         execute(_config(tmp_path, more, "more.toml"), out, quiet=True)
+
+
+def test_a_resume_with_other_software_is_logged_and_the_digest_follows_the_code(tmp_path, monkeypatch):
+    """results.h5 records the versions a run started with, lmpbundle's own code by a digest of its
+    files; a resume with other software (a rebuilt plugin, say) says so in the run's log, since
+    its steps are then not bit for bit an uninterrupted run's."""
+    cfg = _config(tmp_path, TINY.replace("seeds = [0, 1]", "seeds = [0]"))
+    out = tmp_path / "run"
+    execute(cfg, out, quiet=True)
+    recorded = read_results(out)["attrs"]["versions"]
+    assert recorded == versions() and re.fullmatch(r"[0-9a-f]{16}", recorded["lmpbundle_build"])
+    execute(cfg, out, quiet=True)  # the same software: nothing to say
+    assert "other software" not in (out / "run.log").read_text()
+    with h5py.File(out / "results.h5", "a") as f:
+        f.attrs["versions"] = json.dumps({**recorded, "lmpbundle_build": "0123456789abcdef"})
+    execute(cfg, out, quiet=True)
+    assert (
+        f"other software (lmpbundle_build 0123456789abcdef -> {recorded['lmpbundle_build']})"
+        in (out / "run.log").read_text()
+    )
+    # the digest: a copy of the same code in another place gives the same, a one-byte change of a
+    # module or of the plugin another
+    copy = tmp_path / "copy" / "lmpbundle"
+    shutil.copytree(environment.PACKAGE_DIR, copy, ignore=shutil.ignore_patterns("__pycache__"))
+    for folder in ("templates", "_plugin"):
+        if not (copy / folder).is_dir():
+            source = (
+                environment.templates_directory() if folder == "templates" else environment.plugin_directory()
+            )
+            shutil.copytree(source, copy / folder)
+    monkeypatch.setattr(environment, "PACKAGE_DIR", copy)
+    assert environment.plugin_directory() == str(copy / "_plugin")
+    assert environment.build_digest() == recorded["lmpbundle_build"]
+    module = copy / "workflow" / "sweep.py"
+    module.write_text(module.read_text() + "\n")
+    changed = environment.build_digest()
+    assert changed != recorded["lmpbundle_build"]
+    plugin = copy / "_plugin" / environment.PLUGIN_FILE
+    plugin.write_bytes(plugin.read_bytes() + b"\0")
+    assert environment.build_digest() not in (changed, recorded["lmpbundle_build"])

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import ctypes
 import functools
+import hashlib
 import importlib.metadata as metadata
 import importlib.util
 import os
@@ -38,6 +39,20 @@ def plugin_directory() -> str:
         if (d / "_plugin" / PLUGIN_FILE).is_file():
             return str(d / "_plugin")
     raise FileNotFoundError(f"{PLUGIN_FILE} not found: reinstall lmpbundle with pip install .")
+
+
+def build_digest() -> str:
+    """The first 16 hex digits of a SHA-256 over the files of this lmpbundle that decide its
+    numbers: its Python modules, the deck templates and the compiled plugin, each with its name
+    relative to its folder (so two installs of the same code agree). It changes with any change
+    to the code, where the version number may not."""
+    files = [(str(p.relative_to(PACKAGE_DIR)), p) for p in PACKAGE_DIR.rglob("*.py")]
+    files += [(f"templates/{p.name}", p) for p in templates_directory().glob("*.j2")]
+    files.append((PLUGIN_FILE, Path(plugin_directory()) / PLUGIN_FILE))
+    h = hashlib.sha256()
+    for name, path in sorted(files):
+        h.update(name.encode() + b"\0" + path.read_bytes() + b"\0")
+    return h.hexdigest()[:16]
 
 
 def templates_directory() -> Path:

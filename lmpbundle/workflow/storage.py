@@ -269,6 +269,18 @@ def read_task(path: Path, name: str, positions: bool = True) -> dict:
         return _read_group(f["tasks"][name], positions)
 
 
+def _run_attrs(f: h5py.File) -> dict:
+    attrs = dict(f.attrs)
+    attrs["versions"] = json.loads(attrs.get("versions", "{}"))
+    return attrs
+
+
+def run_versions(path: Path) -> dict:
+    """The software versions a results file records (its ``versions`` attribute, decoded)."""
+    with h5py.File(path, "r") as f:
+        return _run_attrs(f)["versions"]
+
+
 def read_results(path: str | Path, positions: bool = False) -> dict:
     """``{"attrs": run attributes, "tasks": {name: fields}}`` of a results file or run
     directory; positions only if asked."""
@@ -276,10 +288,10 @@ def read_results(path: str | Path, positions: bool = False) -> dict:
     if path.is_dir():
         path = path / "results.h5"
     with h5py.File(path, "r") as f:
-        attrs = dict(f.attrs)
-        tasks = {name: _read_group(g, positions) for name, g in f["tasks"].items()}
-    attrs["versions"] = json.loads(attrs.get("versions", "{}"))
-    return {"attrs": attrs, "tasks": tasks}
+        return {
+            "attrs": _run_attrs(f),
+            "tasks": {name: _read_group(g, positions) for name, g in f["tasks"].items()},
+        }
 
 
 def analysed_steps(path: Path, task: str, version: int) -> int:

@@ -78,7 +78,7 @@ from .. import __version__
 from ..errors import InputError, require
 from ..geometry.bundle import mean_tilt
 from ..lammps.datafiles import read_dump_positions, write_bundle
-from ..lammps.environment import available_cores
+from ..lammps.environment import available_cores, build_digest
 from ..lammps.processes import Stopped
 from ..minimize.record import StepFiles, StepRecord, complete_steps
 from . import cluster, storage
@@ -92,8 +92,10 @@ WIDE = 200  # console columns when stderr is not a terminal (no table cut at 80)
 
 
 def versions() -> dict:
-    """Versions of the software a run used."""
-    out: dict[str, str | None] = {"lmpbundle": __version__}
+    """Versions of the software a run used; ``lmpbundle_build`` is a digest of lmpbundle's own
+    code (:func:`lmpbundle.lammps.environment.build_digest`), which changes where the version
+    number does not."""
+    out: dict[str, str | None] = {"lmpbundle": __version__, "lmpbundle_build": build_digest()}
     for pkg in ("lammps", "mpich", "numpy", "scipy", "h5py", "distributed"):
         try:
             out[pkg] = metadata.version(pkg)
@@ -278,6 +280,20 @@ def _existing(root: Path, config: RunConfig) -> _Extension | None:
             "--force to start over, or another name"
         )
     return _Extension(added, len(old["protocol"]["gamma"]) if _lengthened(old, new) else None)
+
+
+def _warn_other_software(recorded: dict, log: logging.Logger) -> None:
+    """A warning in the run's log when the software differs from what started the run (results.h5
+    records that): the steps computed from here on are then not bit for bit those of an
+    uninterrupted run."""
+    now = versions()
+    differ = [f"{k} {recorded.get(k)} -> {v}" for k, v in now.items() if recorded.get(k) != v]
+    if differ:
+        log.warning(
+            "the run was started with other software (%s): the steps computed from here on are not "
+            "bit for bit those of an uninterrupted run (results.h5 keeps the versions it started with)",
+            ", ".join(differ),
+        )
 
 
 def check_existing(root: Path, config: RunConfig) -> bool:
@@ -784,6 +800,7 @@ def execute(config: RunConfig, root: str | Path, force: bool = False, quiet: boo
         if steps_before is not None:
             log.info("the configuration lengthens the gamma path: %d -> %d steps", steps_before, n_total)
         states = _initialise(run, extended=bool(added) or steps_before is not None)
+        _warn_other_software(storage.run_versions(run.results), log)
         for s in states:
             _ingest(run, s, log)
             if s.n_stored == s.n_total:
