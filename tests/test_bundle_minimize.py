@@ -11,8 +11,10 @@ from lmpbundle.energy.model import Model, bending_from_gamma
 from lmpbundle.geometry.bundle import apply_seed, extrude, largest_run
 from lmpbundle.geometry.crosssection import disclination
 from lmpbundle.lammps.datafiles import read_bundle
+from lmpbundle.lammps.processes import run_deck
 from lmpbundle.lammps.session import LammpsSession
 from lmpbundle.minimize.precondition import slope_stiffness
+from lmpbundle.minimize.record import StepRecord
 from lmpbundle.minimize.settings import Minimizer
 from lmpbundle.workflow.backends import minimize as lammps_minimize
 from lmpbundle.workflow.config import load_config
@@ -51,6 +53,25 @@ def test_same_minimum_as_the_python_lbfgs_on_one_and_two_ranks(tmp_path, gamma, 
         e = reference.energy(xy, b.pairs, m)
         assert e.E_total == pytest.approx(rec.E_total, rel=1e-12)
         assert np.linalg.norm(e.gradient) == pytest.approx(rec.fnorm, rel=1e-6, abs=1e-12)
+
+
+def test_a_processor_grid_across_the_layers_gives_the_same_minimum(tmp_path):
+    """With LAMMPS's atoms split across x (``processors 2 1 1``) no rank owns whole layers:
+    bundle/minimize then splits the layers evenly, and positions, trial points, forces and slopes
+    go through its all-to-all exchange. The minimum is that of the layer decomposition."""
+    b, m = _seeded("5", 3.0, n=1, gamma=300.0, A=0.3)
+    mz = Minimizer("bundle/lbfgs", etol=1e-13, ftol=1e-9)
+    layers = lammps_minimize(b, m, tmp_path, mz, 2)
+    deck = (tmp_path / "minimize.in").read_text()
+    assert "processors      1 1 *" in deck
+    (tmp_path / "split.in").write_text(deck.replace("processors      1 1 *", "processors      2 1 1"))
+    log = run_deck(tmp_path / "split.in", tmp_path, 2, log_name="split.log")
+    assert "2 by 1 by 1 MPI processor grid" in log
+    split = StepRecord.from_log(log)
+    assert split.converged and layers.converged
+    assert split.E_total == pytest.approx(layers.E_total, rel=1e-9)
+    xy = read_bundle(tmp_path / "minimum.data").xy  # the split run's minimum, as the numpy reference sees it
+    assert reference.energy(xy, b.pairs, m).E_total == pytest.approx(split.E_total, rel=1e-12)
 
 
 def test_the_tilted_preconditioner_follows_a_bundle_that_twists_up(tmp_path):
