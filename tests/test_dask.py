@@ -342,6 +342,21 @@ def _unshare_works():
     )
 
 
+def _scheduler_address(sched_file, scheduler, timeout=120.0):
+    """The address in a scheduler file, once the scheduler has written all of it.
+
+    The scheduler creates the file before it writes the JSON, so an existing file may still be
+    empty or half written."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        assert scheduler.poll() is None, "the Dask scheduler exited before writing its file"
+        try:
+            return json.loads(sched_file.read_text())["address"]
+        except (FileNotFoundError, json.JSONDecodeError, KeyError):
+            time.sleep(0.1)
+    raise AssertionError(f"no address in {sched_file} after {timeout:.0f} s")
+
+
 @pytest.mark.skipif(not _unshare_works(), reason="needs unshare -m (a private mount namespace)")
 def test_external_scheduler_runs_the_sweep_and_a_worker_that_cannot_see_the_directory_is_refused(tmp_path):
     cfg_path = _write(tmp_path, TINY)
@@ -376,9 +391,7 @@ def test_external_scheduler_runs_the_sweep_and_a_worker_that_cannot_see_the_dire
         "--no-dashboard",
     ]
     try:
-        while not sched_file.exists():
-            time.sleep(0.1)
-        address = json.loads(sched_file.read_text())["address"]
+        address = _scheduler_address(sched_file, procs[0])
         # a worker in its own mount namespace, where the run directory's parent is a private tmpfs
         # holding a directory of the same name
         run = hidden / "run"
