@@ -736,32 +736,27 @@ def run(
         if scale:
             out["scaling"] = scaling(w / "scaling")
         if minimize:
-            out["time_to_minimum"] = [
-                time_to_minimum(
+            # the default minimiser and the Python L-BFGS only, unless all methods are asked for
+            arms = (
+                {}
+                if all_methods
+                else {"styles": (), "scipy": False, "scipy_plugin": False, "reference_arms": False}
+            )
+            out["time_to_minimum"] = []
+            for name, c in ttm_cases(size).items():
+                t = time_to_minimum(
                     c,
                     w / f"ttm_{name}_{size}",
                     minimizer=minimizer,
                     scipy_wall_s=scipy_wall_s,
                     bundle_repeats=rounds,
+                    **arms,
                 )
-                if all_methods
-                else time_to_minimum(
-                    c,
-                    w / f"ttm_{name}_{size}",
-                    styles=(),
-                    scipy=False,
-                    scipy_plugin=False,
-                    minimizer=minimizer,
-                    reference_arms=False,
-                    bundle_repeats=rounds,
-                )
-                for name, c in ttm_cases(size).items()
-            ]
-            if nudges:
-                for t, (name, c) in zip(out["time_to_minimum"], ttm_cases(size).items()):
+                if nudges:
                     t["nudged"] = nudged_evaluations(
                         c, w / f"nudged_{name}_{size}", minimizer or ttm_minimizer(), nudges
                     )
+                out["time_to_minimum"].append(t)
     return out
 
 
